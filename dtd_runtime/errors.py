@@ -1,0 +1,57 @@
+"""One exception hierarchy for the whole package, mapped to CLI exit codes.
+
+Every public function of :mod:`dtd_runtime` (and of the torch-side ``export``
+package) raises one of these, never a bare ``ValueError`` from deep inside, so
+a vehicle stack can catch :class:`DTDError` and keep running.
+"""
+
+from __future__ import annotations
+
+
+class DTDError(Exception):
+    """Base class of every error raised on purpose by this package."""
+
+    #: exit code the CLIs return for this error class
+    exit_code = 1
+
+
+class UsageError(DTDError):
+    """Bad command-line usage or an argument combination that makes no sense."""
+
+    exit_code = 2
+
+
+class InputError(DTDError):
+    """An input image, ground-truth file or array is missing, unreadable or invalid."""
+
+    exit_code = 3
+
+
+class CalibrationError(DTDError):
+    """A calibration file is missing, malformed or physically meaningless."""
+
+    exit_code = 4
+
+
+class ModelError(DTDError):
+    """A model or checkpoint file is missing, corrupt, unsafe or incompatible."""
+
+    exit_code = 5
+
+
+class OutputError(DTDError):
+    """An output location cannot be written."""
+
+    exit_code = 6
+
+
+#: exit codes of the CLIs, documented in README.md
+EXIT_CODES = {
+    "ok": 0,
+    "error": DTDError.exit_code,
+    "usage": UsageError.exit_code,
+    "input": InputError.exit_code,
+    "calibration": CalibrationError.exit_code,
+    "model": ModelError.exit_code,
+    "output": OutputError.exit_code,
+}
