@@ -1,0 +1,195 @@
+"""The contract between an exported DTD ONNX model and the runtime.
+
+``dtd-export`` writes these keys into the ONNX ``metadata_props``; the runtime
+reads them back (through onnxruntime's ``custom_metadata_map``) and refuses a
+model that lacks them or was written by an incompatible package version.
+
+Graph contract (contract version 1):
+
+* inputs ``left`` and ``right``: float32 of shape (1, 3, H, W), RGB in [0, 1];
+  any input normalisation happens inside the graph;
+* output ``disparity``: float32 of shape (1, 1, H, W), in pixels of the network
+  input, positive, left-referenced (a left pixel at x matches the right pixel
+  at x - d);
+* output ``mask``: float32 of shape (1, 1, H, W), 1 where the feature-distance
+  mask marks the pixel as distinctive, 0 elsewhere.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+from dtd_runtime.errors import ModelError
+
+#: bumped whenever the graph's inputs, outputs or their meaning change
+CONTRACT_VERSION = 1
+#: metadata key prefix
+PREFIX = "dtd."
+
+INPUT_NAMES = ("left", "right")
+OUTPUT_NAMES = ("disparity", "mask")
+
+KEY_CONTRACT_VERSION = PREFIX + "contract_version"
+KEY_CONFIG = PREFIX + "config"
+KEY_ZETA = PREFIX + "zeta"
+KEY_INPUT_HEIGHT = PREFIX + "input_height"
+KEY_INPUT_WIDTH = PREFIX + "input_width"
+KEY_INPUT_LAYOUT = PREFIX + "input_layout"
+KEY_DISPARITY_UNITS = PREFIX + "disparity_units"
+KEY_WEIGHTS = PREFIX + "weights"
+KEY_SOURCE_SHA256 = PREFIX + "source_sha256"
+KEY_PACKAGE_VERSION = PREFIX + "package_version"
+KEY_EXPORT_DATE = PREFIX + "export_date"
+KEY_PRECISION = PREFIX + "precision"
+KEY_QUANT_DEVIATION = PREFIX + "quantization_deviation"
+
+INPUT_LAYOUT = "NCHW float32 RGB in [0, 1]"
+DISPARITY_UNITS = "pixels of the network input, positive, left-referenced"
+
+REQUIRED_KEYS = (
+    KEY_CONTRACT_VERSION,
+    KEY_CONFIG,
+    KEY_ZETA,
+    KEY_INPUT_HEIGHT,
+    KEY_INPUT_WIDTH,
+    KEY_INPUT_LAYOUT,
+    KEY_DISPARITY_UNITS,
+    KEY_WEIGHTS,
+    KEY_PACKAGE_VERSION,
+    KEY_PRECISION,
+)
+
+
+@dataclass(frozen=True)
+class ModelContract:
+    """What an exported model promises, parsed from its metadata."""
+
+    contract_version: int
+    config: dict[str, Any]
+    zeta: float
+    input_height: int
+    input_width: int
+    weights: str  # "trained" or "random"
+    package_version: str
+    precision: str  # "fp32" or "int8"
+    export_date: str = ""
+    source_sha256: dict[str, str] = field(default_factory=dict)
+    quantization_deviation: dict[str, Any] = field(default_factory=dict)
+
+
+def _major(version: str) -> str:
+    return version.split(".")[0]
+
+
+def build_metadata(
+    *,
+    config: Mapping[str, Any],
+    zeta: float,
+    input_height: int,
+    input_width: int,
+    weights: str,
+    package_version: str,
+    precision: str,
+    export_date: str,
+    source_sha256: Mapping[str, str] | None = None,
+    quantization_deviation: Mapping[str, Any] | None = None,
+) -> dict[str, str]:
+    """Return the metadata_props dict (all values strings) for an exported model."""
+    meta = {
+        KEY_CONTRACT_VERSION: str(CONTRACT_VERSION),
+        KEY_CONFIG: json.dumps(dict(config), sort_keys=True),
+        KEY_ZETA: repr(float(zeta)),
+        KEY_INPUT_HEIGHT: str(int(input_height)),
+        KEY_INPUT_WIDTH: str(int(input_width)),
+        KEY_INPUT_LAYOUT: INPUT_LAYOUT,
+        KEY_DISPARITY_UNITS: DISPARITY_UNITS,
+        KEY_WEIGHTS: weights,
+        KEY_PACKAGE_VERSION: package_version,
+        KEY_EXPORT_DATE: export_date,
+        KEY_PRECISION: precision,
+        KEY_SOURCE_SHA256: json.dumps(dict(source_sha256 or {}), sort_keys=True),
+    }
+    if quantization_deviation is not None:
+        meta[KEY_QUANT_DEVIATION] = json.dumps(dict(quantization_deviation), sort_keys=True)
+    return meta
+
+
+def parse_contract(meta: Mapping[str, str], *, source: str = "model",
+                   runtime_version: str | None = None) -> ModelContract:
+    """Parse and validate metadata_props; raise :class:`ModelError` naming what is wrong.
+
+    ``runtime_version`` defaults to this package's version; a model exported by
+    a different major version is refused with both versions named.
+    """
+    if runtime_version is None:
+        from dtd_runtime import __version__ as runtime_version
+    if not isinstance(meta, Mapping):
+        raise ModelError(f"{source}: metadata must be a mapping, got {type(meta).__name__}")
+    missing = [k for k in REQUIRED_KEYS if k not in meta]
+    if missing:
+        raise ModelError(
+            f"{source}: not a DTD model export (metadata lacks {', '.join(missing[:4])}"
+            f"{'...' if len(missing) > 4 else ''}); export it with dtd-export"
+        )
+    try:
+        version = int(meta[KEY_CONTRACT_VERSION])
+    except (TypeError, ValueError):
+        raise ModelError(f"{source}: {KEY_CONTRACT_VERSION}={meta[KEY_CONTRACT_VERSION]!r} is not an integer") from None
+    if version != CONTRACT_VERSION:
+        raise ModelError(
+            f"{source}: contract version {version} is not supported (this runtime reads version {CONTRACT_VERSION})"
+        )
+    pkg = str(meta[KEY_PACKAGE_VERSION])
+    if _major(pkg) != _major(runtime_version):
+        raise ModelError(
+            f"{source}: exported by dtd-runtime {pkg}, incompatible with this runtime {runtime_version} "
+            "(major versions differ); re-export the model"
+        )
+    if meta[KEY_DISPARITY_UNITS] != DISPARITY_UNITS:
+        raise ModelError(f"{source}: disparity units {meta[KEY_DISPARITY_UNITS]!r}, expected {DISPARITY_UNITS!r}")
+    if meta[KEY_INPUT_LAYOUT] != INPUT_LAYOUT:
+        raise ModelError(f"{source}: input layout {meta[KEY_INPUT_LAYOUT]!r}, expected {INPUT_LAYOUT!r}")
+
+    def _json(key: str, default: Any) -> Any:
+        raw = meta.get(key)
+        if raw is None:
+            return default
+        try:
+            value = json.loads(raw)
+        except (TypeError, ValueError):
+            raise ModelError(f"{source}: {key} is not valid JSON") from None
+        if not isinstance(value, dict):
+            raise ModelError(f"{source}: {key} must be a JSON object, got {type(value).__name__}")
+        return value
+
+    try:
+        height = int(meta[KEY_INPUT_HEIGHT])
+        width = int(meta[KEY_INPUT_WIDTH])
+        zeta = float(meta[KEY_ZETA])
+    except (TypeError, ValueError) as exc:
+        raise ModelError(f"{source}: malformed input size or zeta in metadata ({exc})") from None
+    if height <= 0 or width <= 0:
+        raise ModelError(f"{source}: input size {height}x{width} must be positive")
+    if not (0.0 <= zeta <= 2.0):
+        raise ModelError(f"{source}: zeta={zeta} outside [0, 2] (distance of unit vectors)")
+    weights = str(meta[KEY_WEIGHTS])
+    if weights not in ("trained", "random"):
+        raise ModelError(f"{source}: weights={weights!r}, expected 'trained' or 'random'")
+    precision = str(meta[KEY_PRECISION])
+    if precision not in ("fp32", "int8"):
+        raise ModelError(f"{source}: precision={precision!r}, expected 'fp32' or 'int8'")
+    return ModelContract(
+        contract_version=version,
+        config=_json(KEY_CONFIG, {}),
+        zeta=zeta,
+        input_height=height,
+        input_width=width,
+        weights=weights,
+        package_version=pkg,
+        precision=precision,
+        export_date=str(meta.get(KEY_EXPORT_DATE, "")),
+        source_sha256={str(k): str(v) for k, v in _json(KEY_SOURCE_SHA256, {}).items()},
+        quantization_deviation=_json(KEY_QUANT_DEVIATION, {}),
+    )
