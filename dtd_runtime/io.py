@@ -1,0 +1,119 @@
+"""File input/output shared by the runtime, the CLIs and evaluation.
+
+Everything written goes through :func:`atomic_output`: a temporary name in the
+target folder, renamed into place only once complete, so a crash never leaves
+a partial file under the final name.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import re
+import tempfile
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from dtd_runtime.errors import InputError, OutputError
+
+_PFM_HEADER = re.compile(rb"^(PF|Pf)\s+(\d+)\s+(\d+)\s+([-+0-9.eE]+)\s", re.ASCII)
+#: largest PFM accepted (pixels), checked from the header before allocating
+MAX_PFM_PIXELS = 100_000_000
+
+
+@contextlib.contextmanager
+def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path next to ``path``; rename it to ``path`` on success.
+
+    On any exception the temporary file is removed and nothing appears under
+    ``path``. Raises :class:`OutputError` when the folder is not writable.
+    """
+    target = Path(path)
+    folder = target.parent if str(target.parent) else Path(".")
+    if not folder.is_dir():
+        raise OutputError(f"output folder {str(folder)!r} does not exist or is not a folder")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix="." + target.name + ".", suffix=".tmp" + target.suffix, dir=folder)
+    except OSError as exc:
+        raise OutputError(f"cannot write into {str(folder)!r}: {exc.strerror or exc}") from None
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        os.replace(tmp_path, target)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp_path.unlink()
+        raise
+
+
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically."""
+    with atomic_output(path) as tmp:
+        try:
+            tmp.write_bytes(data)
+        except OSError as exc:
+            raise OutputError(f"cannot write {str(path)!r}: {exc.strerror or exc}") from None
+
+
+def decode_pfm(data: bytes, *, source: str = "PFM") -> np.ndarray:
+    """Decode PFM bytes to float32 of shape (H, W) or (H, W, 3), top row first.
+
+    The scale field is used only for its sign (byte order): Middlebury writes
+    -1/255 there, which OpenCV wrongly divides by.
+    """
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise InputError(f"{source}: expected bytes, got {type(data).__name__}")
+    data = bytes(data)
+    match = _PFM_HEADER.match(data[:256])
+    if match is None:
+        raise InputError(f"{source}: not a PFM file (expected 'PF' or 'Pf', width, height, scale)")
+    channels = 3 if match.group(1) == b"PF" else 1
+    width, height = int(match.group(2)), int(match.group(3))
+    try:
+        scale = float(match.group(4))
+    except ValueError:
+        raise InputError(f"{source}: PFM scale {match.group(4)!r} is not a number") from None
+    if width <= 0 or height <= 0:
+        raise InputError(f"{source}: PFM size {width}x{height} must be positive")
+    if width * height > MAX_PFM_PIXELS:
+        raise InputError(f"{source}: PFM size {width}x{height} exceeds the limit of {MAX_PFM_PIXELS} pixels")
+    if scale == 0 or not np.isfinite(scale):
+        raise InputError(f"{source}: PFM scale {scale} must be non-zero and finite")
+    dtype = "<f4" if scale < 0 else ">f4"
+    count = width * height * channels
+    payload = data[match.end():]
+    if len(payload) < 4 * count:
+        raise InputError(f"{source}: PFM data truncated ({len(payload)} bytes, expected {4 * count})")
+    arr = np.frombuffer(payload, dtype=dtype, count=count).astype(np.float32)
+    shape = (height, width, 3) if channels == 3 else (height, width)
+    return np.ascontiguousarray(np.flipud(arr.reshape(shape)))  # PFM stores the bottom row first
+
+
+def read_pfm(path: str | os.PathLike) -> np.ndarray:
+    """Read a PFM file; see :func:`decode_pfm`. Raises :class:`InputError`."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise InputError(f"cannot read {str(path)!r}: {exc.strerror or exc}") from None
+    return decode_pfm(data, source=str(path))
+
+
+def encode_pfm(array: np.ndarray) -> bytes:
+    """Encode float32 (H, W) or (H, W, 3) as little-endian PFM bytes."""
+    arr = np.asarray(array, dtype=np.float32)
+    if arr.ndim == 2:
+        kind = b"Pf"
+    elif arr.ndim == 3 and arr.shape[2] == 3:
+        kind = b"PF"
+    else:
+        raise InputError(f"PFM holds (H, W) or (H, W, 3) arrays, got shape {arr.shape}")
+    header = kind + b"\n%d %d\n-1.0\n" % (arr.shape[1], arr.shape[0])
+    return header + np.flipud(arr).astype("<f4").tobytes()
+
+
+def write_pfm(path: str | os.PathLike, array: np.ndarray) -> None:
+    """Write ``array`` as PFM atomically."""
+    write_bytes_atomic(path, encode_pfm(array))
