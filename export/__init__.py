@@ -1,0 +1,1 @@
+"""Torch side of dtd-runtime: model, checkpoints, losses, training and ONNX export."""
