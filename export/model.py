@@ -1,0 +1,144 @@
+"""The DTD network: encoder, projection head, mask, transformer, matching, refinement, upsampling.
+
+Disparity conventions at this boundary: positive, left-referenced (left pixel x
+matches right pixel x - d). ``disparity_raw`` is in the network's native units
+(for the authors' checkpoint: pixel disparity at the input width divided by
+``config.px_per_unit()`` = 2.45761 at 320 px); ``disparity`` is in pixels of
+the input image.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from export.config import IMAGENET_MEAN, IMAGENET_STD, DTDConfig
+from export.encoder import ViTEncoder
+from export.head import projection_head
+from export.mask import feature_distance_mask
+from export.matching import global_match, local_match
+from export.position import sine_position_encoding, windowed_position_encoding
+from export.propagation import SelfAttnPropagation
+from export.refinement import upsample_disparity_x2, warp_by_disparity
+from export.transformer import FeatureTransformer
+from export.upsampler import convex_upsample, convex_upsampler
+
+#: prefix of every head key in the authors' checkpoint (StereoDepthNet.model)
+AUTHORS_PREFIX = "model."
+
+
+class DTDNet(nn.Module):
+    """Dusk Till Dawn stereo network as the authors' released code computes it.
+
+    Submodule names match the authors' checkpoint (``projector``, ``transformer``,
+    ``feature_flow_attn``, ``upsampler``) and the DINO checkpoint (``encoder.*``).
+    """
+
+    def __init__(self, cfg: DTDConfig) -> None:
+        super().__init__()
+        self.config = cfg
+        self.encoder = ViTEncoder(cfg)
+        self.projector = projection_head(cfg)
+        self.transformer = FeatureTransformer(cfg)
+        self.feature_flow_attn = SelfAttnPropagation(cfg)
+        self.upsampler = convex_upsampler(cfg)
+        self.register_buffer("image_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("image_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    # ------------------------------------------------------------------------------------
+    def head_state_dict(self) -> dict[str, torch.Tensor]:
+        """Trainable state (everything but the frozen encoder)."""
+        return {k: v for k, v in self.state_dict().items() if not k.startswith("encoder.")}
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        return [p for p in self.parameters() if p.requires_grad]
+
+    # ------------------------------------------------------------------------------------
+    def forward(self, left: torch.Tensor, right: torch.Tensor) -> dict[str, torch.Tensor | list[torch.Tensor]]:
+        """Left/right RGB images in [0, 1] of shape (B, 3, H, W).
+
+        Returns a dict with ``disparity`` (B, 1, H, W) in input pixels, ``disparity_raw``
+        (B, 1, H, W) in native units and ``mask`` (B, 1, H, W) (1 = distinctive feature),
+        and in training mode also ``preds`` (the four supervised predictions, raw units,
+        each (B, 1, H, W)), ``nn_distance_fine`` (B, H/4*W/4), ``nn_distance_coarse``,
+        ``mask_fine`` and ``mask_coarse``.
+        """
+        s = self.stages(left, right, with_train_preds=self.training)
+        out: dict[str, torch.Tensor | list[torch.Tensor]] = {
+            "disparity": s["disp_final"] * self.config.px_per_unit(left.shape[3]),
+            "disparity_raw": s["disp_final"],
+            "mask": s["mask_full"],
+        }
+        if self.training:
+            out["preds"] = s["train_preds"]
+            for key in ("nn_distance_fine", "nn_distance_coarse", "mask_fine", "mask_coarse"):
+                out[key] = s[key]
+        return out
+
+    def stages(self, left: torch.Tensor, right: torch.Tensor, with_train_preds: bool = False) -> dict:
+        """Every intermediate tensor of one forward pass (used by forward and the parity tests)."""
+        cfg = self.config
+        b, _, height, width = left.shape
+        cfg.check_input_size(height, width)
+        s: dict = {}
+        images = torch.cat((left, right), dim=0)  # [2B, 3, H, W], both views in one encoder call
+        if cfg.normalization == "imagenet":
+            images = (images - self.image_mean) / self.image_std
+        coarse, fine = self.encoder(images)  # [2B, 384, H/8, W/8], [2B, 384, H/4, W/4]
+        s["dino_coarse"], s["dino_fine"] = coarse, fine
+        train_preds = []
+
+        # --- 1/8: global matching and propagation ---------------------------------------
+        proj = self.projector(coarse)  # [2B, 128, h8, w8]
+        p0, p1 = proj[:b], proj[b:]
+        mask_c, dist_c = feature_distance_mask(p0, cfg.zeta)  # [B, 1, h8, w8], [B, h8*w8]
+        h8, w8 = p0.shape[2:]
+        pos = sine_position_encoding(h8, w8, cfg.feature_dim, dtype=p0.dtype, device=p0.device)
+        t_in0, t_in1 = p0 + pos, p1 + pos
+        t0, t1 = self.transformer(t_in0, t_in1, splits=1)
+        disp_g, prob_g = global_match(t0, t1)  # [B, 1, h8, w8] in 1/8 px
+        disp = (disp_g * mask_c).clamp(min=0)
+        s.update(proj_coarse=proj, mask_coarse=mask_c, nn_distance_coarse=dist_c, tr_in_coarse=(t_in0, t_in1),
+                 tr_out_coarse=(t0, t1), global_match_disp=disp_g, global_match_prob=prob_g,
+                 disp_coarse_matched=disp)
+        if with_train_preds:
+            train_preds.append(_bilinear_up(disp, 8))
+        disp = self.feature_flow_attn.forward_global(t0, disp.detach())
+        s["disp_coarse_propagated"] = disp
+        if with_train_preds:
+            train_preds.append(_bilinear_up(disp, 8))
+
+        # --- 1/4: warp, local matching, residual, local propagation -----------------------
+        up = upsample_disparity_x2(disp).detach()  # [B, 1, h4, w4] in 1/4 px
+        proj_f = self.projector(fine)  # [2B, 128, h4, w4]
+        q0, q1 = proj_f[:b], proj_f[b:]
+        mask_f, dist_f = feature_distance_mask(q0, cfg.zeta)  # [B, 1, h4, w4], [B, h4*w4]
+        q1w = warp_by_disparity(q1, up)
+        h4, w4 = q0.shape[2:]
+        splits = cfg.attn_splits_fine
+        pos_f = windowed_position_encoding(h4, w4, cfg.feature_dim, splits, dtype=q0.dtype, device=q0.device)
+        u_in0, u_in1 = q0 + pos_f, q1w + pos_f
+        u0, u1 = self.transformer(u_in0, u_in1, splits=splits)
+        residual, prob_l = local_match(u0, u1, cfg.local_radius)  # [B, 1, h4, w4] in 1/4 px
+        disp = (up + residual * mask_f).clamp(min=0)
+        s.update(disp_coarse_up2=up, proj_fine=proj_f, mask_fine=mask_f, nn_distance_fine=dist_f,
+                 warped_right_proj_fine=q1w, tr_in_fine=(u_in0, u_in1), tr_out_fine=(u0, u1),
+                 local_match_disp=residual, local_match_prob=prob_l, disp_fine_refined=disp)
+        if with_train_preds:
+            train_preds.append(_bilinear_up(disp, cfg.upsample_factor))
+        disp = self.feature_flow_attn.forward_local(u0, disp.detach(), cfg.prop_radius_fine)
+        s["disp_fine_propagated"] = disp
+        final = convex_upsample(self.upsampler, disp, u0, cfg.upsample_factor)  # [B, 1, H, W]
+        f = cfg.upsample_factor
+        s["disp_final"] = final
+        s["mask_full"] = mask_f.repeat_interleave(f, dim=2).repeat_interleave(f, dim=3)  # [B, 1, H, W]
+        if with_train_preds:
+            train_preds.append(final)
+            s["train_preds"] = train_preds
+        return s
+
+
+def _bilinear_up(disparity: torch.Tensor, factor: int) -> torch.Tensor:
+    """(B, 1, h, w) in grid px -> (B, 1, f*h, f*w) in input px (bilinear, align_corners, values x f)."""
+    return F.interpolate(disparity, scale_factor=factor, mode="bilinear", align_corners=True) * factor

@@ -1,0 +1,140 @@
+"""Checkpoint loading: official layouts, ours, and every documented failure."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+import torch
+
+import export
+from dtd_runtime.errors import ModelError, UsageError
+from export.checkpoints import PACKAGE_FORMAT, read_package_checkpoint, save_checkpoint
+from export.config import DTDConfig
+from export.model import DTDNet
+
+
+class _Payload:
+    """Unpickling this would run os.system: weights_only must refuse it."""
+
+    def __reduce__(self):
+        return (os.system, ("echo pwned > /tmp/dtd_pwned",))
+
+
+@pytest.fixture()
+def tiny_files(tmp_path):
+    """A tiny model's encoder file (DINO layout) and head file (authors' layout)."""
+    torch.manual_seed(0)
+    model = DTDNet(DTDConfig.tiny())
+    enc = {k: v.half() for k, v in model.encoder.state_dict().items()}
+    head = {"model." + k: v for k, v in model.head_state_dict().items()}
+    torch.save(enc, tmp_path / "dino.pth")
+    torch.save(head, tmp_path / "dtd.pth")
+    return model, enc, head, tmp_path
+
+
+def test_round_trip_authors_layout(tiny_files):
+    model, _, _, d = tiny_files
+    loaded = export.load_model(d / "dino.pth", d / "dtd.pth", config=DTDConfig.tiny())
+    for k, v in model.head_state_dict().items():
+        torch.testing.assert_close(loaded.state_dict()[k], v, rtol=0, atol=0)
+    for k, v in model.encoder.state_dict().items():  # fp16 file cast into fp32 parameters
+        torch.testing.assert_close(loaded.encoder.state_dict()[k], v.half().float(), rtol=0, atol=0)
+
+
+def test_package_checkpoint_carries_config(tiny_files):
+    model, _, _, d = tiny_files
+    cfg = DTDConfig.tiny(normalization="imagenet")
+    m = DTDNet(cfg)
+    m.load_state_dict(model.state_dict())
+    save_checkpoint(d / "ours.pth", m, cfg, step=7)
+    info = read_package_checkpoint(d / "ours.pth")
+    assert info["format"] == PACKAGE_FORMAT and info["step"] == 7
+    loaded = export.load_model(d / "dino.pth", d / "ours.pth", details=True)
+    assert loaded.config == cfg and loaded.trained
+    assert set(loaded.sources) == {"dino.pth", "ours.pth"}
+    with pytest.raises(UsageError, match="differs"):
+        export.load_model(d / "dino.pth", d / "ours.pth", config=DTDConfig.tiny())
+
+
+def _mutate(state, how):
+    state = dict(state)
+    key = sorted(state)[3]
+    if how == "renamed":
+        state[key + "_renamed"] = state.pop(key)
+    elif how == "shape":
+        state[key] = torch.zeros(tuple(s + 1 for s in state[key].shape))
+    elif how == "missing":
+        del state[key]
+    elif how == "extra":
+        state["model.unexpected.weight" if key.startswith("model.") else "unexpected"] = torch.zeros(1)
+    return state
+
+
+@pytest.mark.parametrize("which", ["encoder", "head"])
+@pytest.mark.parametrize("how,message", [("renamed", "missing keys"), ("shape", "shape mismatch"),
+                                         ("missing", "missing keys"), ("extra", "unexpected keys")])
+def test_mismatched_files_fail_clearly(tiny_files, which, how, message):
+    _, enc, head, d = tiny_files
+    bad = d / "bad.pth"
+    torch.save(_mutate(enc if which == "encoder" else head, how), bad)
+    args = (bad, d / "dtd.pth") if which == "encoder" else (d / "dino.pth", bad)
+    with pytest.raises(ModelError, match=message) as info:
+        export.load_model(*args, config=DTDConfig.tiny())
+    assert "bad.pth" in str(info.value)
+
+
+@pytest.mark.parametrize("payload,message", [
+    ([1, 2, 3], "not a .* state dict"),
+    ({"a": 1}, "not a .* state dict"),
+    (torch.zeros(3), "not a .* state dict"),
+    (_Payload(), "refused"),
+])
+def test_not_a_state_dict(tmp_path, tiny_files, payload, message):
+    _, _, _, d = tiny_files
+    path = tmp_path / "odd.pth"
+    torch.save(payload, path)
+    with pytest.raises(ModelError, match=message):
+        export.load_model(path, d / "dtd.pth", config=DTDConfig.tiny())
+    with pytest.raises(ModelError, match=message):
+        export.load_model(d / "dino.pth", path, config=DTDConfig.tiny())
+    assert not os.path.exists("/tmp/dtd_pwned")
+
+
+def test_head_without_authors_prefix(tiny_files):
+    model, _, _, d = tiny_files
+    torch.save(model.head_state_dict(), d / "noprefix.pth")  # strict=False in the authors' code loads nothing
+    with pytest.raises(ModelError, match="prefix"):
+        export.load_model(d / "dino.pth", d / "noprefix.pth", config=DTDConfig.tiny())
+
+
+@pytest.mark.parametrize("content", [b"", b"not a torch file", b"PK\x03\x04truncated"])
+def test_corrupt_and_missing_files(tmp_path, tiny_files, content):
+    _, _, _, d = tiny_files
+    path = tmp_path / "corrupt.pth"
+    path.write_bytes(content)
+    with pytest.raises(ModelError, match="corrupt"):
+        export.load_model(path, config=DTDConfig.tiny())
+    with pytest.raises(ModelError, match="does not exist"):
+        export.load_model(tmp_path / "nope.pth", config=DTDConfig.tiny())
+
+
+def test_truncated_checkpoint(tiny_files):
+    _, _, _, d = tiny_files
+    data = (d / "dtd.pth").read_bytes()
+    (d / "trunc.pth").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ModelError, match="corrupt"):
+        export.load_model(d / "dino.pth", d / "trunc.pth", config=DTDConfig.tiny())
+
+
+def test_encoder_required_unless_random():
+    with pytest.raises(UsageError, match="dino_weights"):
+        export.load_model(config=DTDConfig.tiny())
+    assert isinstance(export.load_model(config=DTDConfig.tiny(), random_encoder=True), DTDNet)
+
+
+def test_reference_files_load_strictly(reference_dir):
+    loaded = export.load_model(reference_dir / "dino_vits8_random_fp16.pth", reference_dir / "dtd_head_random.pth",
+                               details=True)
+    assert loaded.trained and len(loaded.sources) == 2
+    assert all(len(v) == 64 for v in loaded.sources.values())
