@@ -121,6 +121,7 @@ class _PairDataset(torch.utils.data.Dataset):
         self._label = label
         self.pairs: list[tuple[str, Path, Path]] = []  # (name, left path, right path)
         self.skipped: list[SkippedEntry] = []
+        self._failed: set[int] = set()  # indices into pairs that failed to decode when loaded
         self._total = 0
 
     def _skip(self, name: str, path: Path, reason: str, detail: str = "") -> None:
@@ -140,8 +141,8 @@ class _PairDataset(torch.utils.data.Dataset):
             raise InputError(f"{self._label}: no usable stereo pairs ({self._total} entries, {len(self.skipped)} bad)")
 
     def summary(self) -> dict:
-        """Counts: ``total`` entries seen, ``kept``, ``skipped`` and ``by_reason``."""
-        return {"total": self._total, "kept": len(self.pairs), "skipped": len(self.skipped),
+        """Counts: ``total`` entries seen, ``kept``, ``skipped`` and ``by_reason`` (in this process)."""
+        return {"total": self._total, "kept": len(self.pairs) - len(self._failed), "skipped": len(self.skipped),
                 "by_reason": dict(Counter(s.reason for s in self.skipped))}
 
     def __len__(self) -> int:
@@ -154,13 +155,19 @@ class _PairDataset(torch.utils.data.Dataset):
         return {}
 
     def __getitem__(self, index: int) -> dict:
+        if not 0 <= index < len(self.pairs):
+            raise IndexError(f"index {index} out of range for {len(self.pairs)} pairs")
         for attempt in range(len(self.pairs)):
-            name, *paths = self.pairs[(index + attempt) % len(self.pairs)]
+            k = (index + attempt) % len(self.pairs)
+            if k in self._failed:
+                continue
+            name, *paths = self.pairs[k]
             views = []
             for path in paths:
                 try:
                     views.append(self._load_view(path))  # [3, H, W]
                 except InputError as e:
+                    self._failed.add(k)  # reported once, then passed over
                     self._skip(name, path, UNREADABLE, f"at load time: {e}")
                     break
             if len(views) == 2:

@@ -210,15 +210,18 @@ class SyntheticStereo(torch.utils.data.Dataset):
 
     Items are dicts: ``left``, ``right`` float32 (3, H, W) in [0, 1]; ``disp`` float32
     (1, H, W) in pixels (positive, left-referenced); ``valid`` bool (1, H, W); ``name`` str.
+    A 192x320 pair takes about 0.1 s to render on one core; ``cache=True`` keeps rendered items
+    in memory (about 1.8 MB each at 192x320, per process: each DataLoader worker has its own).
     """
 
     def __init__(self, n: int, height: int = 192, width: int = 320, seed: int = 0, max_disp: float = 24.0,
-                 min_disp: float = 2.0, n_objects: tuple[int, int] = (3, 6)) -> None:
+                 min_disp: float = 2.0, n_objects: tuple[int, int] = (3, 6), cache: bool = False) -> None:
         if n < 1:
             raise UsageError(f"SyntheticStereo needs n >= 1 pairs, got {n}")
         _check_args(height, width, min_disp, max_disp, n_objects)
         self.n, self.height, self.width, self.seed = int(n), int(height), int(width), int(seed)
         self.min_disp, self.max_disp, self.n_objects = float(min_disp), float(max_disp), tuple(n_objects)
+        self._cache: dict[int, dict] | None = {} if cache else None
 
     def __len__(self) -> int:
         return self.n
@@ -226,12 +229,17 @@ class SyntheticStereo(torch.utils.data.Dataset):
     def __getitem__(self, index: int) -> dict:
         if not 0 <= index < self.n:
             raise IndexError(f"index {index} out of range for {self.n} synthetic pairs")
+        if self._cache is not None and index in self._cache:
+            return dict(self._cache[index])
         pair = render_pair(self.height, self.width, seed=[self.seed, int(index)], min_disp=self.min_disp,
                            max_disp=self.max_disp, n_objects=self.n_objects)
-        return {
+        item = {
             "left": torch.from_numpy(pair.left),  # [3, H, W]
             "right": torch.from_numpy(pair.right),  # [3, H, W]
             "disp": torch.from_numpy(pair.disp)[None],  # [1, H, W], pixels
             "valid": torch.from_numpy(pair.valid)[None],  # [1, H, W]
             "name": f"synthetic_{self.seed}_{index:06d}",
         }
+        if self._cache is not None:
+            self._cache[index] = item
+        return dict(item)

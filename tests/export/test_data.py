@@ -126,6 +126,8 @@ def test_folder_pairs_truncated_png_full_check_and_load_time(folder, caplog):
         item = ds[0]  # ... and loading reports it and moves on to the next pair
     assert item["name"] == "b"
     assert str(folder / "left" / "a.png") in caplog.text and ds.summary()["skipped"] == 5
+    assert [it["name"] for it in ds] == ["b", "b"]  # iteration ends: out-of-range is an IndexError
+    assert ds.summary()["skipped"] == 5 and ds.summary()["kept"] == 1  # reported once
 
 
 def test_folder_pairs_bad_root(tmp_path):
@@ -262,6 +264,8 @@ def test_synthetic_deterministic_by_seed():
     assert later["disp"].shape == (1, 64, 96) and later["valid"].dtype == torch.bool
     assert not torch.equal(ds[0]["left"], ds[1]["left"])
     assert not torch.equal(later["left"], SyntheticStereo(4, 64, 96, seed=3, max_disp=10)[3]["left"])
+    cached = SyntheticStereo(4, 64, 96, seed=2, max_disp=10, cache=True)
+    assert torch.equal(cached[3]["disp"], later["disp"]) and cached[3]["left"] is cached[3]["left"]
 
 
 @pytest.mark.parametrize("kwargs", [dict(max_disp=200.0), dict(min_disp=5.0, max_disp=4.0), dict(height=4)])
