@@ -1,0 +1,153 @@
+"""dtd-eval end to end: authors' format, a folder of cases with --pred, SGM, outputs and errors."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from dtd_runtime.cli.eval import main
+from dtd_runtime.errors import EXIT_CODES
+from dtd_runtime.metrics import METRIC_NAMES
+
+
+def _case(root, name, depth, calib=True):
+    folder = root / name
+    folder.mkdir(parents=True)
+    img = np.random.default_rng(len(name)).integers(0, 255, (*depth.shape, 3), dtype=np.uint8)
+    cv2.imwrite(str(folder / "left.png"), img)
+    cv2.imwrite(str(folder / "right.png"), img)
+    if calib:  # fx = 100 px, baseline = 0.5 m: disparity = 50 / depth
+        (folder / "calib.txt").write_text("cam0=[100 0 32; 0 100 24; 0 0 1]\ncam1=[100 0 32; 0 100 24; 0 0 1]\ndoffs=0\nbaseline=500\n")
+        disp = np.where(depth > 0, 50.0 / np.maximum(depth, 1e-9), 0)
+        cv2.imwrite(str(folder / "disp_gt.png"), np.round(disp * 256).astype(np.uint16))
+    else:
+        np.save(folder / "depth_gt.npy", depth.astype(np.float32))
+
+
+@pytest.fixture()
+def dataset(tmp_path):
+    data, preds_good, preds_bad = tmp_path / "data", tmp_path / "good", tmp_path / "noisy"
+    preds_good.mkdir()
+    preds_bad.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        depth = rng.uniform(2, 45, (48, 64))
+        _case(data, f"case{i}", depth, calib=i != 2)
+        np.save(preds_good / f"case{i}_depth.npy", depth.astype(np.float32))
+        np.save(preds_bad / f"case{i}_depth.npy", (depth * rng.uniform(0.8, 1.25, depth.shape)).astype(np.float32))
+    (data / "case_nogt").mkdir()
+    cv2.imwrite(str(data / "case_nogt" / "left.png"), np.zeros((8, 8), np.uint8))
+    cv2.imwrite(str(data / "case_nogt" / "right.png"), np.zeros((8, 8), np.uint8))
+    return data, preds_good, preds_bad
+
+
+def test_pred_folders_table_json_csv_plot(dataset, tmp_path, capsys):
+    data, good, noisy = dataset
+    out_json, out_csv, out_png = tmp_path / "r.json", tmp_path / "r.csv", tmp_path / "r.png"
+    code = main(["--data", str(data), "--pred", str(good), "--pred", str(noisy), "--json", str(out_json),
+                 "--csv", str(out_csv), "--plot", str(out_png)])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    rows = [line.split()[:2] for line in captured.out.splitlines() if line[:2] in ("U ", "W ")]
+    assert rows == [["U", "good"], ["U", "noisy"], ["W", "good"], ["W", "noisy"]]
+    assert "case_nogt" in captured.err and "skipped: 1" in captured.out
+    report = json.loads(out_json.read_text())
+    assert report["images"] == 3 and [s["image"] for s in report["skipped"]] == ["case_nogt"]
+    good_m, noisy_m = report["methods"]
+    assert good_m["unweighted"]["abs_rel"] < 2e-3  # GT quantised to 1/256 px and good_m["unweighted"]["a1"] == 1.0
+    assert 0.01 < noisy_m["unweighted"]["abs_rel"] < 0.2
+    assert set(good_m["weighted_by_aggregation"]) == {"dataset-bins", "per-image"}
+    assert sum(report["gt_histogram"]) == 3 * 48 * 64
+    assert out_csv.read_text().splitlines()[0].split(",")[4:] == list(METRIC_NAMES)
+    img = cv2.imread(str(out_png))
+    assert img is not None and img.shape[0] > 200
+
+
+def test_authors_format_matches_reference(reference_dir, tmp_path, capsys):
+    ref_path = reference_dir / "metrics_reference.npz"
+    if not ref_path.is_file():
+        pytest.skip("metrics_reference.npz not found")
+    ref = np.load(ref_path)
+    np.save(tmp_path / "preds.npy", ref["pred_disps"])
+    np.save(tmp_path / "gt.npy", ref["gt_depths"])
+    out = tmp_path / "r.json"
+    assert main(["--pred", str(tmp_path / "preds.npy"), "--gt", str(tmp_path / "gt.npy"), "--json", str(out)]) == 0
+    m = json.loads(out.read_text())["methods"][0]
+    np.testing.assert_allclose([m["unweighted"][k] for k in METRIC_NAMES], ref["unweighted"], rtol=1e-6)
+    np.testing.assert_allclose([m["weighted"][k] for k in METRIC_NAMES], ref["weighted"], rtol=1e-6)
+
+
+@pytest.mark.parametrize("argv, code, message", [
+    (["--max-depth", "0.0001"], "usage", "max_depth must be greater"),
+    (["--bins", "0"], "usage", "bins must be an integer >= 1"),
+    (["--min-depth", "5", "--max-depth", "5"], "usage", "max_depth must be greater"),
+    (["--aggregation", "median"], "usage", "invalid choice"),
+    (["--bogus"], "usage", "unrecognized arguments"),
+])
+def test_bad_arguments(dataset, argv, code, message, capsys):
+    data, good, _ = dataset
+    assert main(["--data", str(data), "--pred", str(good), *argv]) == EXIT_CODES[code]
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0] and "Traceback" not in err[0]
+
+
+def test_count_mismatch_and_missing_inputs(tmp_path, capsys):
+    np.save(tmp_path / "p.npy", np.ones((3, 8, 8), np.float32))
+    np.save(tmp_path / "g.npy", np.ones((2, 16, 16), np.float32))
+    assert main(["--pred", str(tmp_path / "p.npy"), "--gt", str(tmp_path / "g.npy")]) == EXIT_CODES["input"]
+    assert "3 predictions but 2 GT" in capsys.readouterr().err
+    assert main(["--pred", str(tmp_path / "p.npy")]) == EXIT_CODES["usage"]
+    assert main([]) == EXIT_CODES["usage"]
+    (tmp_path / "bad.npy").write_bytes(b"\x93NUMPY garbage")
+    assert main(["--pred", str(tmp_path / "bad.npy"), "--gt", str(tmp_path / "g.npy")]) == EXIT_CODES["input"]
+
+
+def test_missing_prediction_and_unknown_gt_encoding_skip_the_case(dataset, capsys):
+    data, good, _ = dataset
+    (good / "case1_depth.npy").unlink()
+    (data / "case0" / "manifest.json").write_text(json.dumps({"ground_truth": {"format": "exr_half"},
+                                                             "calibration": {"fx_px": 1.0, "baseline_m": 1.0},
+                                                             "files": {"gt": {"file": "disp_gt.png"}}}))
+    assert main(["--data", str(data), "--pred", str(good)]) == 0
+    captured = capsys.readouterr()
+    assert "case0" in captured.err and "unknown GT encoding" in captured.err
+    assert "case1" in captured.err and "no prediction" in captured.err
+    assert "skipped: 3" in captured.out
+
+
+def test_all_cases_bad_is_an_input_error(tmp_path, capsys):
+    (tmp_path / "a").mkdir()
+    cv2.imwrite(str(tmp_path / "a" / "left.png"), np.zeros((8, 8), np.uint8))
+    cv2.imwrite(str(tmp_path / "a" / "right.png"), np.zeros((8, 8), np.uint8))
+    assert main(["--data", str(tmp_path), "--backend", "sgm"]) == EXIT_CODES["input"]
+    assert "no usable evaluation case" in capsys.readouterr().err
+
+
+def test_sgm_and_pred_share_one_pass(tmp_path, capsys):
+    pytest.importorskip("dtd_runtime.stereo")
+    rng = np.random.default_rng(3)
+    data = tmp_path / "data"
+    folder = data / "shifted"
+    folder.mkdir(parents=True)
+    texture = cv2.GaussianBlur(rng.integers(0, 255, (96, 400), dtype=np.uint8), (3, 3), 0)
+    shift = 8  # right image = left shifted by 8 px: disparity 8 everywhere (away from the border)
+    left, right = texture[:, :360], texture[:, shift:shift + 360]  # right[x - 8] == left[x]
+    cv2.imwrite(str(folder / "left.png"), left)
+    cv2.imwrite(str(folder / "right.png"), right)
+    (folder / "calib.txt").write_text("cam0=[100 0 180; 0 100 48; 0 0 1]\ncam1=[100 0 180; 0 100 48; 0 0 1]\ndoffs=0\nbaseline=500\n")
+    gt = np.full((96, 360), shift * 256, np.uint16)
+    gt[:, :140] = 0  # no GT left of the matcher's search range (128 px)
+    gt[:, -8:] = 0
+    cv2.imwrite(str(folder / "disp_gt.png"), gt)
+    preds = tmp_path / "preds"
+    preds.mkdir()
+    np.save(preds / "shifted_disparity.npy", np.full((96, 360), float(shift), np.float32))
+    out = tmp_path / "r.json"
+    assert main(["--data", str(data), "--backend", "sgm", "--pred", str(preds), "--json", str(out)]) == 0, capsys.readouterr().err
+    methods = {m["method"]: m for m in json.loads(out.read_text())["methods"]}
+    assert methods["preds"]["unweighted"]["abs_rel"] < 1e-6
+    assert methods["sgm"]["coverage"] > 0.8
+    assert methods["sgm"]["unweighted"]["a1"] > 0.8
