@@ -23,14 +23,8 @@ _PFM_HEADER = re.compile(rb"^(PF|Pf)\s+(\d+)\s+(\d+)\s+([-+0-9.eE]+)\s", re.ASCI
 MAX_PFM_PIXELS = 100_000_000
 
 
-@contextlib.contextmanager
-def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary path next to ``path``; rename it to ``path`` on success.
-
-    On any exception the temporary file is removed and nothing appears under
-    ``path``. Raises :class:`OutputError` when the folder is not writable.
-    """
-    target = Path(path)
+def _temp_path(target: Path) -> Path:
+    """Create an empty temporary file next to ``target``; :class:`OutputError` if the folder is unusable."""
     folder = target.parent if str(target.parent) else Path(".")
     if not folder.is_dir():
         raise OutputError(f"output folder {str(folder)!r} does not exist or is not a folder")
@@ -39,7 +33,19 @@ def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
     except OSError as exc:
         raise OutputError(f"cannot write into {str(folder)!r}: {exc.strerror or exc}") from None
     os.close(fd)
-    tmp_path = Path(tmp)
+    os.chmod(tmp, 0o644)  # mkstemp creates 0600; outputs are meant to be shared like ordinary files
+    return Path(tmp)
+
+
+@contextlib.contextmanager
+def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path next to ``path``; rename it to ``path`` on success.
+
+    On any exception the temporary file is removed and nothing appears under
+    ``path``. Raises :class:`OutputError` when the folder is not writable.
+    """
+    target = Path(path)
+    tmp_path = _temp_path(target)
     try:
         yield tmp_path
         os.replace(tmp_path, target)
@@ -117,3 +123,27 @@ def encode_pfm(array: np.ndarray) -> bytes:
 def write_pfm(path: str | os.PathLike, array: np.ndarray) -> None:
     """Write ``array`` as PFM atomically."""
     write_bytes_atomic(path, encode_pfm(array))
+
+
+def write_files_atomic(files: "dict[Path, bytes]") -> None:
+    """Write several files all-or-nothing: each to a temporary name, then rename them all.
+
+    If anything fails, the temporaries and the targets already renamed are
+    removed, so either every file appears or none does.
+    """
+    tmps: list[Path] = []
+    renamed: list[Path] = []
+    try:
+        for path, data in files.items():
+            tmps.append(_temp_path(Path(path)))
+            tmps[-1].write_bytes(data)
+        for tmp, path in zip(tmps, files):
+            os.replace(tmp, path)
+            renamed.append(Path(path))
+    except BaseException as exc:
+        for p in tmps + renamed:
+            with contextlib.suppress(OSError):
+                p.unlink()
+        if isinstance(exc, OSError):
+            raise OutputError(f"cannot write outputs: {exc.strerror or exc}") from None
+        raise

@@ -1,0 +1,384 @@
+"""Stereo calibration: loading from common file formats, validation, rectification.
+
+:class:`StereoCalibration` holds what depth needs (rectified focal length in
+pixels, baseline in metres, disparity offset ``doffs`` in pixels) and, for a
+rig that still needs rectifying, the raw intrinsics and extrinsics. The file
+formats read by :meth:`StereoCalibration.from_file`:
+
+* OpenCV FileStorage YAML/XML as ``cv2.stereoCalibrate`` users save it:
+  ``K1``/``M1``/``cameraMatrix1``, ``D1``/``distCoeffs1``, the same for camera 2,
+  ``R``, ``T`` (metres unless a ``T_units`` entry says ``mm`` or ``cm``) and
+  the image size (``image_size``/``imageSize`` as [width, height], or
+  ``image_width`` + ``image_height``);
+* KITTI ``calib_cam_to_cam.txt`` (``P_rect_02``/``P_rect_03``, also ``P2``/``P3``
+  as in the odometry/object ``calib.txt``);
+* Middlebury / ETH3D ``calib.txt`` (``cam0``, ``cam1``, ``doffs``, ``baseline`` in mm);
+* Oxford RobotCar SDK camera models (``models/stereo_wide_left.txt``: first
+  line ``fx fy cx cy``, then the 4x4 ``G_camera_image`` transform). The
+  baseline is the distance between the translations of the left and right
+  model files; pass either file and its sibling (``*_left.txt`` <->
+  ``*_right.txt``) is read from the same folder.
+
+Conventions: OpenCV's ``R``, ``T`` map left-camera coordinates to the right
+camera (``X_r = R X_l + T``), so a right camera to the right of the left one
+has ``T[0] < 0``. Rectification uses ``CALIB_ZERO_DISPARITY`` (so ``doffs`` is
+0 afterwards) and keeps the input image size.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import re
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from dtd_runtime.errors import CalibrationError, InputError
+
+log = logging.getLogger(__name__)
+
+#: calibration files larger than this are refused unread (they are all tiny text files)
+MAX_CALIB_BYTES = 1_000_000
+_UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+
+
+def _positive(name: str, value: Any, source: str) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise CalibrationError(f"{source}: {name}={value!r} is not a number") from None
+    if not math.isfinite(v) or v <= 0:
+        raise CalibrationError(f"{source}: {name}={v} must be positive and finite")
+    return v
+
+
+def _finite_matrix(name: str, value: Any, shape: tuple[int, ...] | None, source: str) -> np.ndarray:
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise CalibrationError(f"{source}: {name} is not numeric") from None
+    if shape is not None:
+        if arr.size != math.prod(shape):
+            raise CalibrationError(f"{source}: {name} has {arr.size} values, expected shape {shape}")
+        arr = arr.reshape(shape)
+    if not np.all(np.isfinite(arr)):
+        raise CalibrationError(f"{source}: {name} contains non-finite values")
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class StereoCalibration:
+    """Calibration of a stereo pair.
+
+    ``fx`` (pixels), ``baseline`` (metres) and ``doffs`` (pixels, the
+    difference of the principal points ``cx_right - cx_left``) describe the
+    rectified pair: depth = fx * baseline / (disparity + doffs). ``cx``/``cy``
+    (rectified left principal point, pixels) are used for point clouds. When
+    ``K1, D1, K2, D2, R, T`` and ``image_size`` (width, height) are set the
+    images are raw and :meth:`rectifier` rectifies them; ``fx``, ``baseline``
+    and ``doffs`` are then those of the rectified pair.
+    """
+
+    fx: float
+    baseline: float
+    doffs: float = 0.0
+    cx: float | None = None
+    cy: float | None = None
+    K1: np.ndarray | None = None
+    D1: np.ndarray | None = None
+    K2: np.ndarray | None = None
+    D2: np.ndarray | None = None
+    R: np.ndarray | None = None
+    T: np.ndarray | None = None
+    image_size: tuple[int, int] | None = None
+    source: str = "calibration"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "fx", _positive("focal length", self.fx, self.source))
+        object.__setattr__(self, "baseline", _positive("baseline", self.baseline, self.source))
+        doffs = float(self.doffs)
+        if not math.isfinite(doffs):
+            raise CalibrationError(f"{self.source}: doffs={doffs} must be finite")
+        object.__setattr__(self, "doffs", doffs)
+        raw = [self.K1, self.K2, self.R, self.T]
+        if any(x is not None for x in raw) and not all(x is not None for x in raw):
+            raise CalibrationError(f"{self.source}: K1, K2, R and T must be given together")
+        if self.needs_rectification and self.image_size is None:
+            raise CalibrationError(f"{self.source}: the image size is needed to rectify (image_size: [width, height])")
+        if self.image_size is not None:
+            w, h = (int(v) for v in self.image_size)
+            if w <= 0 or h <= 0:
+                raise CalibrationError(f"{self.source}: image size {w}x{h} must be positive")
+            object.__setattr__(self, "image_size", (w, h))
+
+    @property
+    def needs_rectification(self) -> bool:
+        """True when the calibration describes a raw (unrectified) rig."""
+        return self.R is not None
+
+    # ---- constructors -------------------------------------------------
+    @classmethod
+    def from_focal_baseline(cls, focal_px: float, baseline_m: float, doffs: float = 0.0) -> "StereoCalibration":
+        """Calibration of an already rectified pair."""
+        return cls(fx=focal_px, baseline=baseline_m, doffs=doffs, source="focal/baseline")
+
+    @classmethod
+    def from_rig(cls, K1, D1, K2, D2, R, T, image_size, *, source: str = "rig") -> "StereoCalibration":
+        """Raw rig (OpenCV conventions, ``T`` in metres); rectified fx/baseline are derived."""
+        K1 = _finite_matrix("K1", K1, (3, 3), source)
+        K2 = _finite_matrix("K2", K2, (3, 3), source)
+        D1 = _finite_matrix("D1", D1 if D1 is not None else np.zeros(5), None, source).reshape(-1)
+        D2 = _finite_matrix("D2", D2 if D2 is not None else np.zeros(5), None, source).reshape(-1)
+        R = _finite_matrix("R", R, None, source)
+        if R.size == 3:
+            R = cv2.Rodrigues(R.reshape(3, 1))[0]
+        R = R.reshape(3, 3) if R.size == 9 else _finite_matrix("R", R, (3, 3), source)
+        if abs(np.linalg.det(R) - 1.0) > 1e-3:
+            raise CalibrationError(f"{source}: R is not a rotation (det={np.linalg.det(R):.4f})")
+        T = _finite_matrix("T", T, (3,), source)
+        for name, K in (("K1", K1), ("K2", K2)):
+            _positive(f"{name} focal length", K[0, 0], source)
+            _positive(f"{name} focal length fy", K[1, 1], source)
+        baseline = float(np.linalg.norm(T))
+        _positive("baseline |T|", baseline, source)
+        if baseline > 5.0:
+            log.warning("%s: baseline |T|=%.3f m is large; is T in millimetres? (set T_units: mm)", source, baseline)
+        w, h = (int(v) for v in image_size)
+        P1, P2 = _rectify(K1, D1, K2, D2, R, T, (w, h), source)[2:4]
+        return cls(fx=P1[0, 0], baseline=-P2[0, 3] / P2[0, 0], doffs=P2[0, 2] - P1[0, 2],
+                   cx=P1[0, 2], cy=P1[1, 2], K1=K1, D1=D1, K2=K2, D2=D2, R=R, T=T,
+                   image_size=(w, h), source=source)
+
+    @classmethod
+    def from_file(cls, path: str | os.PathLike) -> "StereoCalibration":
+        """Load a calibration file, detecting its format (see the module docstring)."""
+        p = Path(path)
+        source = str(path)
+        try:
+            if p.stat().st_size > MAX_CALIB_BYTES:
+                raise CalibrationError(f"{source}: {p.stat().st_size} bytes, larger than any calibration file "
+                                       f"(limit {MAX_CALIB_BYTES})")
+            data = p.read_bytes()
+        except OSError as exc:
+            raise CalibrationError(f"cannot read calibration {source!r}: {exc.strerror or exc}") from None
+        try:
+            text = data.decode("utf-8")
+        except UnicodeDecodeError:
+            raise CalibrationError(f"{source}: not a text calibration file") from None
+        if not text.strip():
+            raise CalibrationError(f"{source}: calibration file is empty")
+        head = text.lstrip()[:200]
+        if head.startswith("%YAML") or head.startswith("<?xml") or "opencv_storage" in head \
+                or p.suffix.lower() in (".yml", ".yaml", ".xml"):
+            return _from_opencv(text, source)
+        if re.search(r"^\s*(P_rect_02|P2)\s*:", text, re.M):
+            return _from_kitti(text, source)
+        if re.search(r"^\s*cam0\s*=", text, re.M):
+            return _from_middlebury(text, source)
+        if _robotcar_rows(text) is not None:
+            return _from_robotcar(p, text, source)
+        raise CalibrationError(f"{source}: unrecognised calibration format (expected OpenCV YAML/XML, KITTI "
+                               "calib_cam_to_cam.txt, Middlebury calib.txt or a RobotCar camera model)")
+
+    # ---- rectification ------------------------------------------------
+    def rectifier(self) -> "Rectifier":
+        """Return a :class:`Rectifier` (maps computed once, on first use)."""
+        if not self.needs_rectification:
+            raise CalibrationError(f"{self.source}: calibration describes an already rectified pair")
+        return Rectifier(self)
+
+
+def _rectify(K1, D1, K2, D2, R, T, size, source):
+    try:
+        R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(K1, D1, K2, D2, size, R, T.reshape(3, 1),
+                                                    flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
+    except cv2.error as exc:
+        raise CalibrationError(f"{source}: cv2.stereoRectify failed ({str(exc).strip().splitlines()[-1]})") from None
+    if not (np.all(np.isfinite(P1)) and np.all(np.isfinite(P2))):
+        raise CalibrationError(f"{source}: rectification produced non-finite projections")
+    if abs(P2[1, 3]) > abs(P2[0, 3]):
+        raise CalibrationError(f"{source}: vertical stereo rig (T={T.tolist()}); only horizontal rigs are supported")
+    if P2[0, 3] >= 0:
+        raise CalibrationError(f"{source}: right camera is left of the left camera (T[0]={T[0]:.4f} >= 0); "
+                               "swap the images and the cameras")
+    return R1, R2, P1, P2, Q
+
+
+class Rectifier:
+    """Undistorts and rectifies frames of a raw rig with maps computed once.
+
+    Thread-safe: the maps are built under a lock on first use and only read
+    afterwards. ``map_computations`` counts how often they were built (1).
+    """
+
+    def __init__(self, calibration: StereoCalibration) -> None:
+        self.calibration = calibration
+        self._lock = threading.Lock()
+        self._maps: tuple[np.ndarray, ...] | None = None
+        self.map_computations = 0
+
+    def _get_maps(self) -> tuple[np.ndarray, ...]:
+        with self._lock:
+            if self._maps is None:
+                c = self.calibration
+                R1, R2, P1, P2, _ = _rectify(c.K1, c.D1, c.K2, c.D2, c.R, c.T, c.image_size, c.source)
+                m1 = cv2.initUndistortRectifyMap(c.K1, c.D1, R1, P1, c.image_size, cv2.CV_16SC2)
+                m2 = cv2.initUndistortRectifyMap(c.K2, c.D2, R2, P2, c.image_size, cv2.CV_16SC2)
+                self._maps = (*m1, *m2)
+                self.map_computations += 1
+            return self._maps
+
+    def __call__(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rectify a raw pair of shape (H, W[, C]); returns arrays of the same shape and dtype."""
+        w, h = self.calibration.image_size
+        if left.shape[:2] != (h, w):
+            raise InputError(f"image size {left.shape[1]}x{left.shape[0]} does not match the calibration's "
+                             f"{w}x{h} ({self.calibration.source})")
+        l1, l2, r1, r2 = self._get_maps()
+        # remap drops a trailing channel axis of size 1: reshape back to the input's shape
+        return (cv2.remap(left, l1, l2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT).reshape(left.shape),
+                cv2.remap(right, r1, r2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT).reshape(right.shape))
+
+
+# ---- format readers -------------------------------------------------------
+def _fs_value(node) -> Any:
+    if node.empty() or node.isNone():
+        return None
+    if node.isMap():
+        return node.mat()
+    if node.isSeq():
+        return [_fs_value(node.at(i)) for i in range(node.size())]
+    if node.isString():
+        return node.string()
+    return node.real()
+
+
+def _from_opencv(text: str, source: str) -> StereoCalibration:
+    try:
+        fs = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
+        values = {k: _fs_value(fs.getNode(k)) for k in fs.root().keys()} if fs.isOpened() else None
+    except (cv2.error, SystemError) as exc:
+        msg = str(exc.__cause__ or exc).strip().splitlines()
+        raise CalibrationError(f"{source}: malformed OpenCV YAML/XML ({msg[0] if msg else 'parse error'})") from None
+    if not values:
+        raise CalibrationError(f"{source}: OpenCV YAML/XML file holds no entries")
+
+    def pick(*names: str) -> Any:
+        for n in names:
+            if values.get(n) is not None:
+                return values[n]
+        return None
+
+    K1, K2 = pick("K1", "M1", "cameraMatrix1", "camera_matrix_left"), pick("K2", "M2", "cameraMatrix2", "camera_matrix_right")
+    R, T = pick("R"), pick("T")
+    missing = [n for n, v in (("K1", K1), ("K2", K2), ("R", R), ("T", T)) if v is None]
+    if missing:
+        raise CalibrationError(f"{source}: OpenCV calibration lacks {', '.join(missing)}")
+    size = pick("image_size", "imageSize", "size")
+    if size is None and pick("image_width", "width") is not None and pick("image_height", "height") is not None:
+        size = [pick("image_width", "width"), pick("image_height", "height")]
+    if size is None:
+        raise CalibrationError(f"{source}: OpenCV calibration lacks image_size ([width, height])")
+    size_arr = _finite_matrix("image_size", size, (2,), source)
+    units = str(pick("T_units", "units") or "m").strip().lower()
+    if units not in _UNITS:
+        raise CalibrationError(f"{source}: T_units={units!r}, expected one of {', '.join(_UNITS)}")
+    T = _finite_matrix("T", T, (3,), source) * _UNITS[units]
+    return StereoCalibration.from_rig(K1, pick("D1", "distCoeffs1"), K2, pick("D2", "distCoeffs2"), R, T,
+                                      (int(size_arr[0]), int(size_arr[1])), source=source)
+
+
+def _numbers(text: str, source: str, key: str) -> list[float]:
+    try:
+        return [float(x) for x in text.replace(";", " ").replace("[", " ").replace("]", " ").split()]
+    except ValueError:
+        raise CalibrationError(f"{source}: {key} holds non-numeric values") from None
+
+
+def _key_values(text: str, sep: str) -> dict[str, str]:
+    out = {}
+    for line in text.splitlines():
+        if sep in line:
+            k, v = line.split(sep, 1)
+            out[k.strip()] = v.strip()
+    return out
+
+
+def _from_kitti(text: str, source: str) -> StereoCalibration:
+    kv = _key_values(text, ":")
+    name_l, name_r = ("P_rect_02", "P_rect_03") if "P_rect_02" in kv else ("P2", "P3")
+    if name_r not in kv:
+        raise CalibrationError(f"{source}: KITTI calibration has {name_l} but no {name_r}")
+    P2 = _finite_matrix(name_l, _numbers(kv[name_l], source, name_l), (3, 4), source)
+    P3 = _finite_matrix(name_r, _numbers(kv[name_r], source, name_r), (3, 4), source)
+    fx = _positive(f"{name_l} focal length", P2[0, 0], source)
+    _positive(f"{name_r} focal length", P3[0, 0], source)
+    # P[0, 3] = -fx * (camera x position relative to the reference camera)
+    baseline = P2[0, 3] / P2[0, 0] - P3[0, 3] / P3[0, 0]
+    size = None
+    if "S_rect_02" in kv:
+        s = _numbers(kv["S_rect_02"], source, "S_rect_02")
+        if len(s) == 2:
+            size = (int(s[0]), int(s[1]))
+    return StereoCalibration(fx=fx, baseline=baseline, doffs=P3[0, 2] - P2[0, 2], cx=P2[0, 2], cy=P2[1, 2],
+                             image_size=size, source=source)
+
+
+def _from_middlebury(text: str, source: str) -> StereoCalibration:
+    kv = _key_values(text, "=")
+    for key in ("cam0", "cam1", "baseline"):
+        if key not in kv:
+            raise CalibrationError(f"{source}: Middlebury calib.txt lacks {key}")
+    cam0 = _finite_matrix("cam0", _numbers(kv["cam0"], source, "cam0"), (3, 3), source)
+    cam1 = _finite_matrix("cam1", _numbers(kv["cam1"], source, "cam1"), (3, 3), source)
+    baseline_mm = _positive("baseline", _numbers(kv["baseline"], source, "baseline")[0] if kv["baseline"] else "", source)
+    doffs = float(_numbers(kv["doffs"], source, "doffs")[0]) if kv.get("doffs") else cam1[0, 2] - cam0[0, 2]
+    size = None
+    if kv.get("width") and kv.get("height"):
+        size = (int(_numbers(kv["width"], source, "width")[0]), int(_numbers(kv["height"], source, "height")[0]))
+    return StereoCalibration(fx=_positive("cam0 focal length", cam0[0, 0], source), baseline=baseline_mm / 1000.0,
+                             doffs=doffs, cx=cam0[0, 2], cy=cam0[1, 2], image_size=size, source=source)
+
+
+def _robotcar_rows(text: str) -> list[list[float]] | None:
+    try:
+        rows = [[float(x) for x in line.split()] for line in text.splitlines() if line.strip()]
+    except ValueError:
+        return None
+    if len(rows) == 5 and all(len(r) == 4 for r in rows):
+        return rows
+    return None
+
+
+def _from_robotcar(path: Path, text: str, source: str) -> StereoCalibration:
+    name = path.name
+    if "left" in name:
+        other = path.with_name(name.replace("left", "right"))
+    elif "right" in name:
+        other = path.with_name(name.replace("right", "left"))
+    else:
+        raise CalibrationError(f"{source}: RobotCar camera model name must contain 'left' or 'right' "
+                               "(e.g. stereo_wide_left.txt) to find its pair")
+    try:
+        other_text = other.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise CalibrationError(f"{source}: the RobotCar stereo pair model {str(other)!r} cannot be read "
+                               f"({getattr(exc, 'strerror', None) or exc})") from None
+    other_rows = _robotcar_rows(other_text)
+    if other_rows is None:
+        raise CalibrationError(f"{other}: not a RobotCar camera model (expected 'fx fy cx cy' and a 4x4 matrix)")
+    left, right = (_robotcar_rows(text), other_rows) if "left" in name else (other_rows, _robotcar_rows(text))
+    fx, fy, cx, cy = left[0]
+    G_left = _finite_matrix("G_camera_image", left[1:], (4, 4), source)
+    G_right = _finite_matrix("G_camera_image", right[1:], (4, 4), str(other))
+    if abs(right[0][0] - fx) > 1e-3 * abs(fx):
+        raise CalibrationError(f"{source}: left and right focal lengths differ ({fx} vs {right[0][0]}); "
+                               "RobotCar stereo images are expected rectified")
+    baseline = float(np.linalg.norm(G_right[:3, 3] - G_left[:3, 3]))
+    return StereoCalibration(fx=fx, baseline=baseline, doffs=right[0][2] - cx, cx=cx, cy=cy, source=source)

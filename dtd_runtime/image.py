@@ -1,0 +1,297 @@
+"""Image reading with size limits, normalisation for the network, and output writers.
+
+Reading: the file is read with numpy (so paths with spaces or non-ASCII
+characters work everywhere) and decoded with ``cv2.imdecode``. For PNG, JPEG,
+BMP and PNM the image size is parsed from the header and checked against
+``max_pixels`` before any pixel is decoded; other formats cv2 reads are
+checked right after decoding. Truncated PNG (no ``IEND``) and JPEG (no
+``EOI`` marker) files are refused, since decoders fill their missing rows
+silently. Arrays come back as uint8 or uint16 of shape (H, W) gray,
+(H, W, 3) RGB or (H, W, 4) RGBA (channel order RGB, not OpenCV's BGR).
+
+Normalisation (:func:`to_float_rgb`): uint8 is divided by 255; uint16 by
+``2**bits - 1`` where ``bits`` is given, or else the smallest of 8, 10, 12, 14,
+16 that holds the largest value of the images normalised together (a 12-bit
+sensor stored in uint16 maps to [0, 1] like an 8-bit one); floats must be
+finite and are clipped to [0, 1]. Alpha is dropped; gray is replicated to 3
+channels.
+
+Every writer goes through :func:`dtd_runtime.io.atomic_output`.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import struct
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from dtd_runtime.errors import InputError, OutputError
+from dtd_runtime.io import write_bytes_atomic
+
+#: default limit on decoded image size (pixels), checked before decoding
+DEFAULT_MAX_PIXELS = 50_000_000
+#: image files larger than this are refused unread
+MAX_FILE_BYTES = 1 << 30
+_BIT_DEPTHS = (8, 10, 12, 14, 16)
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int] | None:
+    i = 2
+    while i + 9 < len(data):
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            i += 2
+            continue
+        (length,) = struct.unpack(">H", data[i + 2:i + 4])
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            h, w = struct.unpack(">HH", data[i + 5:i + 9])
+            return w, h
+        i += 2 + length
+    return None
+
+
+def _pnm_size(data: bytes) -> tuple[int, int] | None:
+    tokens: list[bytes] = []
+    for line in data[:1024].split(b"\n"):
+        tokens += line.split(b"#")[0].split()
+        if len(tokens) >= 3:
+            break
+    try:
+        return int(tokens[1]), int(tokens[2])
+    except (IndexError, ValueError):
+        return None
+
+
+def header_size(data: bytes) -> tuple[str, tuple[int, int] | None]:
+    """(format, (width, height) from the header or None) without decoding pixels."""
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        if len(data) >= 24 and data[12:16] == b"IHDR":
+            return "PNG", struct.unpack(">II", data[16:24])
+        return "PNG", None
+    if data[:2] == b"\xff\xd8":
+        return "JPEG", _jpeg_size(data)
+    if data[:2] == b"BM" and len(data) >= 26:
+        w, h = struct.unpack("<ii", data[18:26])
+        return "BMP", (abs(w), abs(h))
+    if len(data) >= 2 and data[:1] == b"P" and data[1:2] in b"123456":
+        return "PNM", _pnm_size(data)
+    return "other", None
+
+
+def _check_pixels(w: int, h: int, max_pixels: int, source: str) -> None:
+    if w <= 0 or h <= 0:
+        raise InputError(f"{source}: image size {w}x{h} must be positive")
+    if w * h > max_pixels:
+        raise InputError(f"{source}: image of {w}x{h} pixels exceeds the limit of {max_pixels} pixels")
+
+
+def decode_image(data: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS, source: str = "image") -> np.ndarray:
+    """Decode image bytes to uint8/uint16 gray, RGB or RGBA; see the module docstring."""
+    if not data:
+        raise InputError(f"{source}: file is empty")
+    fmt, size = header_size(data)
+    if fmt in ("PNG", "JPEG", "BMP", "PNM"):
+        if size is None:
+            raise InputError(f"{source}: {fmt} header is truncated or malformed")
+        _check_pixels(size[0], size[1], max_pixels, source)
+    if fmt == "PNG" and b"IEND" not in data[-32:]:
+        raise InputError(f"{source}: PNG file is truncated (no IEND chunk)")
+    if fmt == "JPEG" and b"\xff\xd9" not in data[-1024:]:
+        raise InputError(f"{source}: JPEG file is truncated (no end-of-image marker)")
+    try:
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    except cv2.error as exc:
+        raise InputError(f"{source}: cannot decode image ({str(exc).strip().splitlines()[-1]})") from None
+    if img is None or img.size == 0:
+        kind = f"{fmt} file is corrupt" if fmt != "other" else "not an image file OpenCV can decode"
+        raise InputError(f"{source}: {kind}")
+    _check_pixels(img.shape[1], img.shape[0], max_pixels, source)
+    if img.dtype not in (np.uint8, np.uint16):
+        raise InputError(f"{source}: {img.dtype} images are not supported (expected 8 or 16 bits per channel)")
+    if img.ndim == 3:
+        if img.shape[2] == 1:
+            img = img[:, :, 0]
+        elif img.shape[2] == 3:
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        elif img.shape[2] == 4:
+            img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA)
+        else:
+            raise InputError(f"{source}: {img.shape[2]} channels are not supported")
+    return np.ascontiguousarray(img)
+
+
+def read_image(path: str | os.PathLike, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
+    """Read an image file; raises :class:`InputError` naming the file and the problem."""
+    p = Path(path)
+    try:
+        if not p.is_file():
+            raise InputError(f"{str(path)!r}: no such file" if not p.exists() else f"{str(path)!r}: not a file")
+        if p.stat().st_size > MAX_FILE_BYTES:
+            raise InputError(f"{str(path)!r}: file larger than {MAX_FILE_BYTES} bytes")
+        data = np.fromfile(p, np.uint8).tobytes()
+    except OSError as exc:
+        raise InputError(f"cannot read {str(path)!r}: {exc.strerror or exc}") from None
+    return decode_image(data, max_pixels=max_pixels, source=str(path))
+
+
+def uint16_bits(*images: np.ndarray) -> int:
+    """Smallest of 8, 10, 12, 14, 16 bits holding every value of the uint16 ``images``."""
+    peak = max(int(im.max()) if im.size else 0 for im in images)
+    return next(b for b in _BIT_DEPTHS if peak < (1 << b))
+
+
+def check_image(image: np.ndarray, name: str) -> np.ndarray:
+    """Validate an image array (uint8/uint16/float, gray/RGB/RGBA); returns it as (H, W, C)."""
+    if not isinstance(image, np.ndarray):
+        raise InputError(f"{name}: expected a numpy array, got {type(image).__name__}")
+    if image.ndim == 2:
+        image = image[:, :, None]
+    if image.ndim != 3 or image.shape[2] not in (1, 3, 4):
+        raise InputError(f"{name}: shape {image.shape}, expected (H, W), (H, W, 3) or (H, W, 4)")
+    if image.dtype not in (np.uint8, np.uint16) and not np.issubdtype(image.dtype, np.floating):
+        raise InputError(f"{name}: dtype {image.dtype}, expected uint8, uint16 or float in [0, 1]")
+    if np.issubdtype(image.dtype, np.floating) and not np.all(np.isfinite(image)):
+        raise InputError(f"{name}: float image contains NaN or inf")
+    return image
+
+
+def to_float_rgb(image: np.ndarray, *, bits: int | None = None, color_order: str = "rgb") -> np.ndarray:
+    """Normalise a checked (H, W[, C]) image to float32 RGB in [0, 1] of shape (H, W, 3)."""
+    if image.ndim == 2:
+        image = image[:, :, None]
+    if image.dtype == np.uint8:
+        out = image.astype(np.float32) / 255.0
+    elif image.dtype == np.uint16:
+        b = bits if bits is not None else uint16_bits(image)
+        out = image.astype(np.float32) / float((1 << b) - 1)
+    else:
+        out = image.astype(np.float32)
+    out = np.clip(out, 0.0, 1.0)
+    channels = out.shape[2]
+    if channels == 1:
+        return np.repeat(out, 3, axis=2)
+    out = out[:, :, :3]
+    if color_order == "bgr":
+        out = out[:, :, ::-1]
+    return np.ascontiguousarray(out)
+
+
+# ---- encoders and writers ---------------------------------------------------
+def _encode(ext: str, image: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(ext, image)
+    if not ok:
+        raise OutputError(f"cannot encode a {image.dtype} image of shape {image.shape} as {ext}")
+    return buf.tobytes()
+
+
+def encode_disparity_png16(disp: np.ndarray, mask: np.ndarray | None = None) -> bytes:
+    """KITTI convention: uint16 = round(px * 256), clipped to [1, 65535] where valid, 0 where invalid."""
+    d = np.asarray(disp, np.float64)
+    valid = np.isfinite(d) & (d > 0)
+    if mask is not None:
+        valid &= np.asarray(mask, bool)
+    out = np.zeros(d.shape, np.uint16)
+    out[valid] = np.clip(np.round(d[valid] * 256.0), 1, 65535).astype(np.uint16)
+    return _encode(".png", out)
+
+
+def encode_mask_png(mask: np.ndarray) -> bytes:
+    """uint8 PNG, 255 where valid, 0 elsewhere."""
+    return _encode(".png", np.asarray(mask, bool).astype(np.uint8) * 255)
+
+
+def colorize_disparity(disp: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """BGR uint8 preview: MAGMA over disparity (proportional to inverse depth), near = bright.
+
+    Scaled between the 2nd and 98th percentiles of the valid disparities;
+    invalid pixels are black.
+    """
+    d = np.asarray(disp, np.float32)
+    m = np.asarray(mask, bool) & np.isfinite(d)
+    lo, hi = np.percentile(d[m], [2, 98]) if m.any() else (0.0, 1.0)
+    scaled = np.clip((np.where(m, d, lo) - lo) / max(hi - lo, 1e-6), 0, 1)
+    img = cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_MAGMA)  # [H, W, 3] BGR
+    img[~m] = 0
+    return img
+
+
+def encode_preview_png(disp: np.ndarray, mask: np.ndarray) -> bytes:
+    """Colour-mapped preview PNG, see :func:`colorize_disparity`."""
+    return _encode(".png", colorize_disparity(disp, mask))
+
+
+def encode_npy(array: np.ndarray) -> bytes:
+    """``.npy`` bytes (no pickles)."""
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(array), allow_pickle=False)
+    return buf.getvalue()
+
+
+def point_cloud(depth: np.ndarray, fx: float, cx: float, cy: float,
+                colors: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+    """Points (N, 3) float32 in metres (x right, y down, z forward) of the pixels with depth > 0.
+
+    ``colors``: float RGB [0, 1] of shape (H, W, 3) -> (N, 3) uint8, else None.
+    """
+    v, u = np.nonzero(depth > 0)
+    z = depth[v, u].astype(np.float32)
+    pts = np.stack([(u - cx) * z / fx, (v - cy) * z / fx, z], axis=1).astype(np.float32)  # [N, 3]
+    rgb = None if colors is None else np.clip(colors[v, u] * 255 + 0.5, 0, 255).astype(np.uint8)  # [N, 3]
+    return pts, rgb
+
+
+def encode_ply(points: np.ndarray, colors: np.ndarray | None = None, *, binary: bool = True) -> bytes:
+    """PLY bytes (binary little-endian or ASCII) with float x, y, z and optional uchar red, green, blue."""
+    n = len(points)
+    props = ["property float x", "property float y", "property float z"]
+    if colors is not None:
+        props += ["property uchar red", "property uchar green", "property uchar blue"]
+    fmt = "binary_little_endian" if binary else "ascii"
+    header = "\n".join(["ply", f"format {fmt} 1.0", f"element vertex {n}", *props, "end_header"]) + "\n"
+    if binary:
+        fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+        if colors is not None:
+            fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+        rec = np.empty(n, dtype=fields)
+        rec["x"], rec["y"], rec["z"] = points[:, 0], points[:, 1], points[:, 2]
+        if colors is not None:
+            rec["red"], rec["green"], rec["blue"] = colors[:, 0], colors[:, 1], colors[:, 2]
+        return header.encode("ascii") + rec.tobytes()
+    rows = [" ".join(f"{v:.6g}" for v in p) + ("" if colors is None else " %d %d %d" % tuple(colors[i]))
+            for i, p in enumerate(points)]
+    return (header + "".join(r + "\n" for r in rows)).encode("ascii")
+
+
+def write_disparity_png16(path: str | os.PathLike, disp: np.ndarray, mask: np.ndarray | None = None) -> None:
+    """Write :func:`encode_disparity_png16` atomically."""
+    write_bytes_atomic(path, encode_disparity_png16(disp, mask))
+
+
+def write_mask_png(path: str | os.PathLike, mask: np.ndarray) -> None:
+    """Write :func:`encode_mask_png` atomically."""
+    write_bytes_atomic(path, encode_mask_png(mask))
+
+
+def write_preview_png(path: str | os.PathLike, disp: np.ndarray, mask: np.ndarray) -> None:
+    """Write :func:`encode_preview_png` atomically."""
+    write_bytes_atomic(path, encode_preview_png(disp, mask))
+
+
+def write_npy(path: str | os.PathLike, array: np.ndarray) -> None:
+    """Write :func:`encode_npy` atomically."""
+    write_bytes_atomic(path, encode_npy(array))
+
+
+def write_ply(path: str | os.PathLike, points: np.ndarray, colors: np.ndarray | None = None, *,
+              binary: bool = True) -> None:
+    """Write :func:`encode_ply` atomically."""
+    write_bytes_atomic(path, encode_ply(points, colors, binary=binary))

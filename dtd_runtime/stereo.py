@@ -1,0 +1,181 @@
+"""`StereoDepth`: images in, disparity / depth / mask out.
+
+Pipeline of :meth:`StereoDepth.predict`:
+
+1. check the pair (numpy uint8/uint16/float, gray/RGB/RGBA, same size,
+   at least ``MIN_SIDE`` px, at most ``max_pixels``);
+2. rectify with the calibration's maps when it describes a raw rig;
+3. normalise to float RGB [0, 1] (:func:`dtd_runtime.image.to_float_rgb`;
+   a uint16 pair shares one bit depth);
+4. crop the bottom ``crop_bottom`` fraction of rows (e.g. 0.2 drops a car
+   bonnet, as the DTD authors keep the top 4/5 of RobotCar frames);
+5. ONNX: resize to the model's input size, run, scale disparity by
+   (cropped width / network width) and resize it back with valid-normalised
+   interpolation; SGM: match at full resolution;
+6. cropped rows get disparity 0 and mask False; depth = fx * B / (d + doffs),
+   0 where d <= eps.
+
+Instances hold only read-only state (session, maps built once under a
+lock), so ``predict`` may be called from several threads at once.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Mapping
+
+import cv2
+import numpy as np
+
+from dtd_runtime.calibration import StereoCalibration
+from dtd_runtime.errors import InputError, UsageError
+from dtd_runtime.geometry import disparity_to_depth, resize_disparity
+from dtd_runtime.image import DEFAULT_MAX_PIXELS, check_image, to_float_rgb, uint16_bits
+from dtd_runtime.sgm import SGMParams, sgm_disparity
+
+#: smallest image side accepted, px
+MIN_SIDE = 32
+#: an ONNX model may upsample the (cropped) image at most this much per axis
+MAX_UPSAMPLING = 4.0
+#: disparities at or below this are invalid for depth, px
+DISPARITY_EPS = 1e-3
+
+
+@dataclass(frozen=True)
+class StereoResult:
+    """Output of :meth:`StereoDepth.predict`; arrays are read-only, all of shape (H, W) of the rectified input.
+
+    ``disparity``: float32 px, positive, left-referenced, 0 where invalid;
+    ``depth``: float32 metres, 0 where invalid, None without calibration;
+    ``mask``: bool, True where the disparity is valid;
+    ``timings``: seconds per stage (rectify, preprocess, inference, postprocess, depth, total).
+    """
+
+    disparity: np.ndarray
+    depth: np.ndarray | None
+    mask: np.ndarray
+    timings: Mapping[str, float] = field(default_factory=dict)
+    backend: str = ""
+
+
+def _readonly(a: np.ndarray | None) -> np.ndarray | None:
+    if a is not None:
+        a.setflags(write=False)
+    return a
+
+
+class StereoDepth:
+    """Stereo depth with an exported DTD ONNX model (``model=PATH``) or OpenCV SGM (``backend="sgm"``).
+
+    ``calibration``: a :class:`StereoCalibration` or a path to a calibration
+    file; without one, depth is None. ``color_order``: "rgb" (default) or
+    "bgr" (arrays from ``cv2.imread``) for 3/4-channel inputs. ``threads``:
+    onnxruntime intra-op threads. ``bits``: bit depth of uint16 images
+    (None: the smallest of 8/10/12/14/16 holding the pair's peak value; set it
+    for video so frames are scaled alike).
+    """
+
+    def __init__(self, model: str | os.PathLike | None = None, backend: str | None = None,
+                 calibration: StereoCalibration | str | os.PathLike | None = None, threads: int = 2,
+                 color_order: str = "rgb", crop_bottom: float = 0.0, sgm_params: SGMParams | None = None,
+                 max_pixels: int = DEFAULT_MAX_PIXELS, bits: int | None = None) -> None:
+        if backend not in (None, "onnx", "sgm"):
+            raise UsageError(f"backend={backend!r}, expected 'onnx' or 'sgm'")
+        if model is not None and backend == "sgm":
+            raise UsageError("give either model=PATH or backend='sgm', not both")
+        if model is None and backend in (None, "onnx"):
+            raise UsageError("no model: pass model=PATH (an exported DTD .onnx) or backend='sgm'")
+        if color_order not in ("rgb", "bgr"):
+            raise UsageError(f"color_order={color_order!r}, expected 'rgb' or 'bgr'")
+        if not 0.0 <= float(crop_bottom) < 0.9:
+            raise UsageError(f"crop_bottom={crop_bottom} must be in [0, 0.9)")
+        if bits is not None and bits not in (8, 10, 12, 14, 16):
+            raise UsageError(f"bits={bits}, expected 8, 10, 12, 14 or 16")
+        if isinstance(calibration, (str, os.PathLike)):
+            calibration = StereoCalibration.from_file(calibration)
+        self.calibration = calibration
+        self.rectifier = calibration.rectifier() if calibration is not None and calibration.needs_rectification else None
+        self.color_order = color_order
+        self.crop_bottom = float(crop_bottom)
+        self.max_pixels = int(max_pixels)
+        self.bits = bits
+        self.sgm_params = sgm_params or SGMParams()
+        if model is not None:
+            from dtd_runtime.onnx_backend import OnnxBackend
+
+            self.onnx: "OnnxBackend | None" = OnnxBackend(model, threads=threads)
+            self.backend = "onnx"
+        else:
+            self.onnx = None
+            self.backend = "sgm"
+
+    def _check_pair(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        left, right = check_image(left, "left image"), check_image(right, "right image")
+        if left.shape[:2] != right.shape[:2]:
+            raise InputError(f"left image is {left.shape[1]}x{left.shape[0]} but right image is "
+                             f"{right.shape[1]}x{right.shape[0]}; they must match")
+        if left.dtype != right.dtype:
+            raise InputError(f"left image is {left.dtype} but right image is {right.dtype}; they must match")
+        h, w = left.shape[:2]
+        if h * w > self.max_pixels:
+            raise InputError(f"image of {w}x{h} pixels exceeds the limit of {self.max_pixels} pixels")
+        if min(h, w) < MIN_SIDE:
+            raise InputError(f"image of {w}x{h} is too small (each side must be >= {MIN_SIDE} px)")
+        return left, right
+
+    def predict(self, left: np.ndarray, right: np.ndarray) -> StereoResult:
+        """Disparity, depth and mask of a stereo pair; see the module docstring for the pipeline."""
+        t0 = time.perf_counter()
+        timings: dict[str, float] = {}
+        left, right = self._check_pair(left, right)
+        if self.rectifier is not None:
+            left, right = self.rectifier(left, right)
+        t1 = time.perf_counter()
+        timings["rectify"] = t1 - t0
+        bits = self.bits
+        if left.dtype == np.uint16 and bits is None:
+            bits = uint16_bits(left, right)
+        left_f = to_float_rgb(left, bits=bits, color_order=self.color_order)  # [H, W, 3]
+        right_f = to_float_rgb(right, bits=bits, color_order=self.color_order)  # [H, W, 3]
+        h, w = left_f.shape[:2]
+        keep = h - int(round(h * self.crop_bottom))
+        left_f, right_f = left_f[:keep], right_f[:keep]
+        if self.onnx is not None:
+            net_w, net_h = self.onnx.input_size
+            if keep * MAX_UPSAMPLING < net_h or w * MAX_UPSAMPLING < net_w:
+                raise InputError(f"image region of {w}x{keep} is too small for the model's {net_w}x{net_h} input "
+                                 f"(at most {MAX_UPSAMPLING:g}x upsampling)")
+            interp = cv2.INTER_AREA if (net_w < w and net_h < keep) else cv2.INTER_LINEAR
+            left_n = cv2.resize(left_f, (net_w, net_h), interpolation=interp)  # [h, w, 3]
+            right_n = cv2.resize(right_f, (net_w, net_h), interpolation=interp)  # [h, w, 3]
+            t2 = time.perf_counter()
+            timings["preprocess"] = t2 - t1
+            disp_n, mask_n = self.onnx.run(left_n, right_n)
+            t3 = time.perf_counter()
+            timings["inference"] = t3 - t2
+            disp_c, mask_c = resize_disparity(disp_n, mask_n, (w, keep))  # scales values by w / net_w
+        else:
+            t2 = time.perf_counter()
+            timings["preprocess"] = t2 - t1
+            disp_c, mask_c = sgm_disparity(left_f, right_f, self.sgm_params)
+            t3 = time.perf_counter()
+            timings["inference"] = t3 - t2
+        disp = np.zeros((h, w), np.float32)
+        mask = np.zeros((h, w), bool)
+        disp[:keep], mask[:keep] = disp_c, mask_c
+        mask &= disp > DISPARITY_EPS
+        disp[~mask] = 0
+        t4 = time.perf_counter()
+        timings["postprocess"] = t4 - t3
+        depth = None
+        if self.calibration is not None:
+            c = self.calibration
+            depth = disparity_to_depth(disp, c.fx, c.baseline, c.doffs, eps=DISPARITY_EPS)
+        t5 = time.perf_counter()
+        timings["depth"] = t5 - t4
+        timings["total"] = t5 - t0
+        return StereoResult(disparity=_readonly(disp), depth=_readonly(depth), mask=_readonly(mask),
+                            timings=MappingProxyType(timings), backend=self.backend)
