@@ -32,7 +32,6 @@ from dtd_runtime.errors import DTDError, InputError, ModelError, OutputError, Us
 from dtd_runtime.geometry import disparity_to_depth
 from dtd_runtime.gt import Case, case_focal_baseline, discover, load_gt_depth
 from dtd_runtime.io import write_bytes_atomic
-from dtd_runtime.progress import Progress
 from dtd_runtime.metrics import (
     AGGREGATIONS,
     AUTHORS_SCALE_FACTOR,
@@ -83,8 +82,29 @@ def build_parser() -> argparse.ArgumentParser:
 # --------------------------------------------------------------------------- progress
 
 
-def _progress(total: int, enabled: bool) -> Progress:
-    return Progress(total, "dtd-eval", enabled=None if enabled else False)  # drawn only on a TTY
+def _progress(total: int, enabled: bool):
+    """The shared :mod:`dtd_runtime.progress` bar when present, else a minimal one; drawn only on a TTY."""
+    try:
+        from dtd_runtime.progress import Progress
+    except ImportError:
+        return _MiniProgress(total, enabled and sys.stderr.isatty())
+    return Progress(total, "dtd-eval", enabled=None if enabled else False)
+
+
+class _MiniProgress:
+    def __init__(self, total: int, enabled: bool) -> None:
+        self.total, self.enabled, self.done = max(total, 1), enabled, 0
+
+    def update(self, n: int = 1) -> None:
+        self.done += n
+        if self.enabled:
+            filled = 30 * self.done // self.total
+            sys.stderr.write(f"\rdtd-eval [{'#' * filled}{'.' * (30 - filled)}] {self.done}/{self.total}")
+            sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            sys.stderr.write("\n")
 
 
 # --------------------------------------------------------------------------- methods
