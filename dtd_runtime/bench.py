@@ -1,0 +1,152 @@
+"""Latency measurement of the runtime: the whole ``StereoDepth.predict`` path and the bare session.
+
+Used by ``dtd-bench`` and the scripts in ``benchmarks/``. Timings are wall-clock
+(``time.perf_counter``) after warm-up runs; peak RSS is the process's high-water mark.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import resource
+import statistics
+import time
+from dataclasses import asdict, dataclass, field
+from datetime import datetime, timezone
+from typing import Any, Callable
+
+import numpy as np
+
+from dtd_runtime.errors import UsageError
+
+
+@dataclass(frozen=True)
+class Timing:
+    """Summary of N timed calls, seconds."""
+
+    runs: int
+    p50: float
+    p90: float
+    mean: float
+    std: float
+    min: float
+    max: float
+
+    @classmethod
+    def of(cls, samples: list[float]) -> "Timing":
+        if not samples:
+            raise UsageError("no timed runs")
+        s = sorted(samples)
+        return cls(runs=len(s), p50=float(np.percentile(s, 50)), p90=float(np.percentile(s, 90)),
+                   mean=statistics.fmean(s), std=statistics.pstdev(s), min=s[0], max=s[-1])
+
+
+def time_calls(fn: Callable[[], Any], *, runs: int, warmup: int) -> Timing:
+    """Call ``fn`` ``warmup`` times untimed, then ``runs`` times timed."""
+    if runs < 1 or warmup < 0:
+        raise UsageError(f"runs={runs} must be >= 1 and warmup={warmup} >= 0")
+    for _ in range(warmup):
+        fn()
+    samples = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        fn()
+        samples.append(time.perf_counter() - t0)
+    return Timing.of(samples)
+
+
+def peak_rss_mb() -> float:
+    """High-water mark of this process's resident set, MiB (Linux reports KiB, macOS bytes)."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / (1024 * 1024) if platform.system() == "Darwin" else peak / 1024
+
+
+def current_rss_mb() -> float:
+    """Current resident set of this process, MiB (from /proc on Linux; peak elsewhere)."""
+    try:
+        with open("/proc/self/statm") as fh:
+            pages = int(fh.read().split()[1])
+        return pages * os.sysconf("SC_PAGE_SIZE") / (1024 * 1024)
+    except (OSError, ValueError, IndexError):
+        return peak_rss_mb()
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def machine_info() -> dict[str, Any]:
+    import onnxruntime
+
+    return {
+        "cpu": cpu_model(),
+        "cores_visible": os.cpu_count(),
+        "machine": platform.machine(),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "onnxruntime": onnxruntime.__version__,
+        "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    }
+
+
+def synthetic_pair(width: int, height: int, disparity: float = 8.0, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """A textured uint8 RGB pair (H, W, 3) whose right view is the left shifted by ``disparity`` px (rounded)."""
+    rng = np.random.default_rng(seed)
+    d = int(round(disparity))
+    base = rng.integers(0, 256, size=(height, width + d, 3), dtype=np.uint8)
+    left = np.ascontiguousarray(base[:, :width])  # left x ...
+    right = np.ascontiguousarray(base[:, d:d + width])  # ... is right x - d
+    return left, right
+
+
+@dataclass(frozen=True)
+class BenchReport:
+    model: str
+    backend: str
+    precision: str
+    threads: int
+    input_size: tuple[int, int]  # (width, height) fed to the network
+    image_size: tuple[int, int]  # (width, height) given to predict
+    predict: Timing
+    session: Timing | None
+    peak_rss_mb: float
+    machine: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def benchmark(model: str | None, *, backend: str | None = None, threads: int = 2, runs: int = 10, warmup: int = 2,
+              left: np.ndarray | None = None, right: np.ndarray | None = None) -> BenchReport:
+    """Time ``StereoDepth.predict`` (and, for an ONNX model, its bare session) on one pair.
+
+    Without images, a synthetic pair at the network's input size (SGM: 320x192) is used.
+    """
+    from dtd_runtime.stereo import StereoDepth
+
+    engine = StereoDepth(model=model, backend=backend, threads=threads)
+    if engine.onnx is not None:
+        net_w, net_h = engine.onnx.input_size
+        precision = engine.onnx.contract.precision
+    else:
+        net_w, net_h = (left.shape[1], left.shape[0]) if left is not None else (320, 192)
+        precision = "classical"
+    if left is None or right is None:
+        left, right = synthetic_pair(net_w, net_h)
+    predict = time_calls(lambda: engine.predict(left, right), runs=runs, warmup=warmup)
+    session = None
+    if engine.onnx is not None:
+        sess = engine.onnx.session
+        feeds = {name: np.random.default_rng(i).random((1, 3, net_h, net_w), dtype=np.float32)
+                 for i, name in enumerate(("left", "right"))}
+        session = time_calls(lambda: sess.run(None, feeds), runs=runs, warmup=warmup)
+    return BenchReport(model=str(model) if model else "", backend=engine.backend, precision=precision,
+                       threads=threads, input_size=(net_w, net_h), image_size=(left.shape[1], left.shape[0]),
+                       predict=predict, session=session, peak_rss_mb=peak_rss_mb(), machine=machine_info())
