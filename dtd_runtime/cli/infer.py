@@ -1,0 +1,333 @@
+"""``dtd-infer``: stereo depth for one pair, a batch, or the offline demo.
+
+    dtd-infer LEFT RIGHT [options]            one pair
+    dtd-infer LEFT_DIR RIGHT_DIR [options]    every file name present in both folders
+    dtd-infer --pairs LIST [options]          one "LEFT RIGHT" pair per line (tab or
+                                              shell quoting for spaces; relative to LIST)
+    dtd-infer --demo [options]                scikit-image's Middlebury motorcycle, offline
+
+Model: ``--model``, else ``$DTD_MODEL``, else the user cache file
+(``$XDG_CACHE_HOME/dtd-runtime/model.onnx``, default ``~/.cache/...``), else
+the SGM backend (said in one line on stderr); ``--backend sgm`` forces SGM.
+Errors: one line on stderr, exit code from :mod:`dtd_runtime.errors`,
+traceback only with ``--debug``; a failed pair leaves none of its files.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import os
+import shlex
+import sys
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator, Sequence
+
+import numpy as np
+
+from dtd_runtime.calibration import StereoCalibration
+from dtd_runtime.cli.common import ArgumentParser, run_cli
+from dtd_runtime.errors import DTDError, InputError, OutputError, UsageError
+from dtd_runtime.image import (DEFAULT_MAX_PIXELS, encode_disparity_png16, encode_mask_png, encode_npy,
+                               encode_ply, encode_preview_png, point_cloud, read_image, to_float_rgb, check_image)
+from dtd_runtime.io import write_files_atomic
+from dtd_runtime.onnx_backend import find_model
+from dtd_runtime.progress import Progress
+from dtd_runtime.sgm import SGMParams
+from dtd_runtime.stereo import StereoDepth, StereoResult
+
+log = logging.getLogger("dtd-infer")
+
+SAVE_CHOICES = ("npy", "depth", "png16", "preview", "mask", "ply")
+DEFAULT_SAVE = ("npy", "depth", "png16", "preview", "mask")
+IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".bmp", ".pgm", ".ppm", ".pnm", ".tif", ".tiff", ".webp"}
+#: calibration of skimage.data.stereo_motorcycle (from its docstring, scikit-image 0.26)
+DEMO_CALIB = dict(fx=994.978, baseline=0.193001, doffs=31.086, cx=311.193, cy=254.877)
+#: the motorcycle's disparities lie in 7-60 px
+DEMO_NUM_DISPARITIES = 80
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = ArgumentParser(prog="dtd-infer", description="Stereo depth (DTD ONNX model or SGM) for rectified or calibrated pairs.")
+    p.add_argument("left", nargs="?", help="left image, or folder of left images")
+    p.add_argument("right", nargs="?", help="right image, or folder of right images")
+    p.add_argument("--pairs", metavar="LIST", help="text file, one 'LEFT RIGHT' pair per line")
+    p.add_argument("--demo", action="store_true", help="run offline on scikit-image's motorcycle pair and print its error")
+    p.add_argument("--model", help="exported DTD .onnx (default: $DTD_MODEL, then the user cache file)")
+    p.add_argument("--backend", choices=("onnx", "sgm"), help="force a backend")
+    p.add_argument("--calib", metavar="FILE", help="OpenCV YAML/XML, KITTI, Middlebury or RobotCar calibration")
+    p.add_argument("--focal", type=float, help="focal length of the rectified pair, px")
+    p.add_argument("--baseline", type=float, help="baseline, metres")
+    p.add_argument("--doffs", type=float, default=0.0, help="principal point offset cx_right - cx_left, px")
+    p.add_argument("--out-dir", help="output folder (default: ., or ./dtd-demo for --demo)")
+    p.add_argument("--save", help=f"comma-separated outputs among {','.join(SAVE_CHOICES)} "
+                   f"(default: {','.join(DEFAULT_SAVE)}; without calibration no depth)")
+    p.add_argument("--ply-ascii", action="store_true", help="write the PLY as ASCII instead of binary")
+    p.add_argument("--crop-bottom", type=float, default=0.0, help="fraction of bottom rows to drop (e.g. 0.2)")
+    p.add_argument("--num-disparities", type=int,
+                   help=f"SGM search range, px, a multiple of 16 (default {SGMParams.num_disparities}; "
+                   f"{DEMO_NUM_DISPARITIES} for --demo)")
+    p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
+    p.add_argument("--max-pixels", type=int, default=DEFAULT_MAX_PIXELS, help="largest image accepted")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--debug", action="store_true", help="tracebacks and debug logging")
+    return p
+
+
+@dataclass(frozen=True)
+class Pair:
+    left: Path
+    right: Path
+
+
+def _parse_save(text: str | None, calibrated: bool) -> tuple[str, ...]:
+    if text is None:
+        return DEFAULT_SAVE if calibrated else tuple(s for s in DEFAULT_SAVE if s != "depth")
+    items = tuple(s.strip() for s in text.split(",") if s.strip())
+    bad = [s for s in items if s not in SAVE_CHOICES]
+    if bad or not items:
+        raise UsageError(f"--save {text!r}: unknown output {', '.join(bad) or '(none)'}; choose among {','.join(SAVE_CHOICES)}")
+    if not calibrated and ("depth" in items or "ply" in items):
+        raise UsageError("--save depth/ply needs a calibration (--calib FILE or --focal F --baseline B)")
+    return items
+
+
+def _calibration(args: argparse.Namespace) -> StereoCalibration | None:
+    if args.calib and (args.focal is not None or args.baseline is not None):
+        raise UsageError("give --calib FILE or --focal/--baseline, not both")
+    if args.calib:
+        return StereoCalibration.from_file(args.calib)
+    if (args.focal is None) != (args.baseline is None):
+        raise UsageError("--focal and --baseline must be given together")
+    if args.focal is not None:
+        return StereoCalibration.from_focal_baseline(args.focal, args.baseline, args.doffs)
+    return None
+
+
+def _images_in(folder: Path) -> dict[str, Path]:
+    return {p.name: p for p in sorted(folder.iterdir()) if p.suffix.lower() in IMAGE_EXTS and p.is_file()}
+
+
+def _pairs(args: argparse.Namespace) -> tuple[list[Pair], list[tuple[str, str]]]:
+    """Pairs to run and (name, reason) of unmatched inputs."""
+    if args.pairs:
+        if args.left or args.right:
+            raise UsageError("give LEFT RIGHT or --pairs LIST, not both")
+        lst = Path(args.pairs)
+        try:
+            lines = lst.read_text(encoding="utf-8").splitlines()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise InputError(f"cannot read pair list {args.pairs!r}: {getattr(exc, 'strerror', None) or exc}") from None
+        pairs = []
+        for n, line in enumerate(lines, 1):
+            if not line.strip() or line.lstrip().startswith("#"):
+                continue
+            try:
+                parts = line.split("\t") if "\t" in line else shlex.split(line)
+            except ValueError as exc:
+                raise InputError(f"{args.pairs}:{n}: {exc}") from None
+            if len(parts) != 2:
+                raise InputError(f"{args.pairs}:{n}: expected 'LEFT RIGHT', got {len(parts)} fields")
+            pairs.append(Pair(*(p if Path(p).is_absolute() else lst.parent / p for p in map(Path, parts))))
+        if not pairs:
+            raise InputError(f"pair list {args.pairs!r} holds no pairs")
+        return pairs, []
+    if not args.left or not args.right:
+        raise UsageError("give LEFT RIGHT images (or folders), --pairs LIST or --demo")
+    left, right = Path(args.left), Path(args.right)
+    if left.is_dir() != right.is_dir():
+        raise UsageError(f"{args.left!r} and {args.right!r} must both be files or both be folders")
+    if not left.is_dir():
+        return [Pair(left, right)], []
+    lefts, rights = _images_in(left), _images_in(right)
+    names = sorted(set(lefts) & set(rights))
+    if not names:
+        raise InputError(f"no image file name is present in both {args.left!r} and {args.right!r}")
+    unmatched = [(str(lefts.get(n) or rights[n]), "no image of that name in the other folder")
+                 for n in sorted(set(lefts) ^ set(rights))]
+    return [Pair(lefts[n], rights[n]) for n in names], unmatched
+
+
+def _out_dir(path: str) -> tuple[Path, bool]:
+    """The output folder (created if missing) and whether it was created here."""
+    out = Path(path)
+    if out.exists():
+        if not out.is_dir():
+            raise OutputError(f"output path {path!r} is not a folder")
+        if not os.access(out, os.W_OK | os.X_OK):
+            raise OutputError(f"output folder {path!r} is not writable")
+        return out, False
+    try:
+        out.mkdir(parents=True)
+    except OSError as exc:
+        raise OutputError(f"cannot create output folder {path!r}: {exc.strerror or exc}") from None
+    return out, True
+
+
+def encode_outputs(stem: str, result: StereoResult, left_rgb: np.ndarray | None, save: Sequence[str],
+                   calibration: StereoCalibration | None, *, ply_binary: bool = True) -> dict[str, bytes]:
+    """File name -> bytes for the requested outputs of one pair."""
+    files: dict[str, bytes] = {}
+    if "npy" in save:
+        files[f"{stem}_disparity.npy"] = encode_npy(result.disparity)
+    if "depth" in save and result.depth is not None:
+        files[f"{stem}_depth.npy"] = encode_npy(result.depth)
+    if "png16" in save:
+        files[f"{stem}_disparity.png"] = encode_disparity_png16(result.disparity, result.mask)
+    if "preview" in save:
+        files[f"{stem}_preview.png"] = encode_preview_png(result.disparity, result.mask)
+    if "mask" in save:
+        files[f"{stem}_mask.png"] = encode_mask_png(result.mask)
+    if "ply" in save and result.depth is not None and calibration is not None:
+        h, w = result.depth.shape
+        cx = calibration.cx if calibration.cx is not None else (w - 1) / 2
+        cy = calibration.cy if calibration.cy is not None else (h - 1) / 2
+        pts, rgb = point_cloud(result.depth, calibration.fx, cx, cy, left_rgb)
+        files[f"{stem}_points.ply"] = encode_ply(pts, rgb, binary=ply_binary)
+    return files
+
+
+def summary(name: str, result: StereoResult) -> str:
+    """One line: size, backend, latency, depth range."""
+    h, w = result.disparity.shape
+    valid = result.mask.mean() * 100
+    line = f"{name}: {w}x{h} {result.backend} {result.timings['total'] * 1000:.0f} ms, {valid:.0f}% valid"
+    if result.depth is not None and (result.depth > 0).any():
+        d = result.depth[result.depth > 0]
+        line += f", depth {d.min():.2f}-{d.max():.2f} m"
+    elif result.depth is None:
+        line += ", no calibration (disparity only)"
+    return line
+
+
+@contextlib.contextmanager
+def _quiet_native_stderr(enabled: bool) -> Iterator[None]:
+    """Silence libpng/libjpeg messages written straight to fd 2 (our own error line says it all)."""
+    if not enabled:
+        yield
+        return
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "wb") as devnull:
+            os.dup2(devnull.fileno(), 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+def _run_pair(engine: StereoDepth, pair: Pair, out: Path, save: Sequence[str], args: argparse.Namespace) -> str:
+    with _quiet_native_stderr(not args.debug):
+        left = read_image(pair.left, max_pixels=args.max_pixels)
+        right = read_image(pair.right, max_pixels=args.max_pixels)
+    result = engine.predict(left, right)
+    rgb = None
+    if "ply" in save:  # colours of the rectified left image
+        rect = engine.rectifier(left, right)[0] if engine.rectifier is not None else left
+        rgb = to_float_rgb(check_image(rect, "left image"))
+    files = encode_outputs(pair.left.stem, result, rgb, save, engine.calibration, ply_binary=not args.ply_ascii)
+    write_files_atomic({out / name: data for name, data in files.items()})
+    return summary(pair.left.name, result)
+
+
+def _engine(args: argparse.Namespace, calibration: StereoCalibration | None,
+            num_disparities: int = SGMParams.num_disparities) -> StereoDepth:
+    model = None if args.backend == "sgm" else find_model(args.model)
+    if model is None:
+        if args.backend == "onnx":
+            raise UsageError("--backend onnx needs a model (--model, $DTD_MODEL or the user cache file)")
+        if args.backend != "sgm":
+            print("dtd-infer: no model configured (--model, $DTD_MODEL, user cache); using the SGM backend",
+                  file=sys.stderr)
+    sgm = SGMParams(num_disparities=args.num_disparities or num_disparities)
+    return StereoDepth(model=model, backend=None if model else "sgm", calibration=calibration,
+                       threads=args.threads, crop_bottom=args.crop_bottom, sgm_params=sgm, max_pixels=args.max_pixels)
+
+
+def run_demo(args: argparse.Namespace, save: Sequence[str]) -> int:
+    """Motorcycle pair from scikit-image, its calibration, outputs into --out-dir, error against GT."""
+    try:
+        from skimage.data import stereo_motorcycle
+    except ImportError:
+        raise UsageError('--demo needs scikit-image: pip install -e ".[demo]"') from None
+    if args.calib or args.focal is not None or args.left or args.pairs:
+        raise UsageError("--demo brings its own pair and calibration; drop the image and calibration arguments")
+    left, right, gt = stereo_motorcycle()
+    calib = StereoCalibration(**DEMO_CALIB, source="skimage motorcycle")
+    engine = _engine(args, calib, DEMO_NUM_DISPARITIES)
+    out, created = _out_dir(args.out_dir or "dtd-demo")
+    try:
+        result = engine.predict(left, right)
+        files = encode_outputs("motorcycle", result, to_float_rgb(left), save, calib, ply_binary=not args.ply_ascii)
+        write_files_atomic({out / name: data for name, data in files.items()})
+    except BaseException:
+        _remove_if_empty(out, created)
+        raise
+    print(summary("motorcycle", result))
+    gt_valid = np.isfinite(gt) & (gt > 0)
+    both = gt_valid & result.mask
+    err = np.abs(result.disparity - gt)[both]
+    print(f"motorcycle vs GT ({both.sum() / gt_valid.sum() * 100:.0f}% of GT pixels have a prediction): "
+          f"EPE {err.mean():.3f} px, bad-3px {(err > 3).mean() * 100:.2f}%  -> {out}/")
+    return 0
+
+
+def _remove_if_empty(out: Path, created: bool) -> None:
+    if created:
+        try:
+            out.rmdir()
+        except OSError:
+            pass
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.demo:
+        return run_demo(args, _parse_save(args.save, True))
+    calibration = _calibration(args)
+    save = _parse_save(args.save, calibration is not None)
+    pairs, failures = _pairs(args)
+    stems = [p.left.stem for p in pairs]
+    dup = sorted({s for s in stems if stems.count(s) > 1})
+    if dup:
+        raise UsageError(f"several left images share the stem {dup[0]!r}; their outputs would collide")
+    engine = _engine(args, calibration)
+    out, created = _out_dir(args.out_dir or ".")
+    errors: list[tuple[str, DTDError]] = []
+    with Progress(len(pairs), "dtd-infer", enabled=False if args.no_progress or len(pairs) == 1 else None) as bar:
+        for pair in pairs:
+            try:
+                line = _run_pair(engine, pair, out, save, args)
+            except DTDError as exc:
+                if len(pairs) == 1:
+                    _remove_if_empty(out, created)
+                    raise
+                if args.debug:
+                    traceback.print_exc()
+                errors.append((str(pair.left), exc))
+                bar.write(f"dtd-infer: {pair.left}: {exc}", sys.stderr)
+            else:
+                bar.write(line, sys.stdout)
+            bar.update()
+    errors += [(name, InputError(reason)) for name, reason in failures]
+    if not errors:
+        return 0
+    if len(errors) == len(pairs) + len(failures):
+        _remove_if_empty(out, created)
+    print(f"dtd-infer: {len(pairs) + len(failures) - len(errors)} of {len(pairs) + len(failures)} pairs done, "
+          f"{len(errors)} failed:", file=sys.stderr)
+    for name, exc in errors:
+        print(f"  {name}: {exc}", file=sys.stderr)
+    codes = {type(exc).exit_code for _, exc in errors}
+    return codes.pop() if len(codes) == 1 else DTDError.exit_code
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_cli("dtd-infer", build_parser(), run, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
