@@ -59,3 +59,22 @@ def test_motorcycle_accuracy():
     err = np.abs(disp - gt)[both]
     assert both.sum() / np.isfinite(gt).sum() > 0.75
     assert err.mean() < 1.5 and (err > 3).mean() < 0.08
+
+
+@pytest.mark.parametrize("case, max_epe, max_bad3", [("kitti2015_000046_10", 1.0, 0.04),
+                                                     ("middlebury2014Q_motorcycle", 1.6, 0.08)])
+def test_real_pairs_with_gt(stereo_dir, case, max_epe, max_bad3):
+    import json
+
+    from dtd_runtime.gt import read_gt
+    from dtd_runtime.image import read_image
+    from dtd_runtime.stereo import StereoDepth
+
+    folder = stereo_dir / case
+    manifest = json.loads((folder / "manifest.json").read_text())
+    gt = read_gt(folder / manifest["files"]["gt"]["file"], manifest["ground_truth"]["format"]).values
+    res = StereoDepth(backend="sgm").predict(read_image(folder / "left.png"), read_image(folder / "right.png"))
+    both = res.mask & (gt > 0)
+    err = np.abs(res.disparity - gt)[both]
+    assert both.sum() > 0.6 * (gt > 0).sum()
+    assert err.mean() < max_epe and (err > 3).mean() < max_bad3
