@@ -7,6 +7,10 @@ RGB and RGBA inputs are treated alike, with the smoothness penalties of the
 OpenCV samples: ``P1 = 8 * cn * block_size**2`` for disparity changes of
 1 px and ``P2 = 32 * cn * block_size**2`` for larger jumps.
 
+StereoSGBM matches 8-bit images only: inputs are normalised to [0, 1] first
+(:func:`dtd_runtime.image.to_float_rgb`) and quantised to 8-bit gray, so a
+16-bit input loses its low bits here (the ONNX backend keeps them).
+
 A new matcher is created per call: OpenCV's matcher keeps scratch buffers on
 itself, so sharing one between threads is unsafe, and creating it is cheap.
 """

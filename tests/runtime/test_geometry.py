@@ -66,12 +66,11 @@ def test_resize_disparity_constant_and_mask(src, dst):
 
 
 def test_resize_disparity_linear_ramp():
-    # a disparity plane d = a*x stays a plane: after resizing by s, d' = s * a * x / s... = a*x' (per new pixel)
+    # doubling the width: new pixel x' samples old x = (x' + 0.5) / 2 - 0.5, and values double
     h, w = 40, 80
     x = np.arange(w, dtype=np.float32)
     disp = np.tile(0.25 * x + 3.0, (h, 1))
     out, m = resize_disparity(disp, np.ones_like(disp, bool), (2 * w, h))
-    # new pixel x' sees old coordinate (x' + 0.5) / 2 - 0.5, values scaled by 2
     xs = (np.arange(2 * w) + 0.5) / 2 - 0.5
     expect = 2 * (0.25 * np.clip(xs, 0, w - 1) + 3.0)
     np.testing.assert_allclose(out[5], expect, rtol=1e-5)

@@ -72,6 +72,27 @@ def test_single_pair_all_outputs(moto, tmp_path, capsys):
     assert not [p for p in out_dir.iterdir() if p.name.startswith(".")]  # no temporaries left
 
 
+@pytest.mark.parametrize("variant", ["gray", "rgba", "u16", "u16_gray", "jpeg"])
+def test_valid_file_variants(moto, tmp_path, capsys, variant):
+    _, left, right = moto
+    folder = tmp_path / "dir with space ü"
+    folder.mkdir()
+    ext = ".jpg" if variant == "jpeg" else ".png"
+    paths = []
+    for name, img in (("l", left), ("r", right)):
+        bgr = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+        conv = {"gray": cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY), "rgba": cv2.cvtColor(bgr, cv2.COLOR_BGR2BGRA),
+                "u16": bgr.astype(np.uint16) * 257, "u16_gray": cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY).astype(np.uint16) * 16,
+                "jpeg": bgr}[variant]
+        paths.append(folder / f"ïmage {name}{ext}")
+        cv2.imencode(ext, conv)[1].tofile(paths[-1])
+    out_dir = tmp_path / "out"
+    code, out, err = _run(capsys, *paths, "--focal", F, "--baseline", B, "--out-dir", out_dir)
+    assert code == 0, err
+    disp = np.load(out_dir / "ïmage l_disparity.npy")
+    assert disp.shape == (200, 400) and (disp > 0).mean() > 0.5
+
+
 def test_demo(tmp_path, capsys):
     code, out, err = _run(capsys, "--demo", "--out-dir", tmp_path / "demo")
     assert code == 0, err
