@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+from torch import nn
 
 
 def nearest_neighbour_distance(features: torch.Tensor) -> torch.Tensor:
@@ -33,3 +34,15 @@ def feature_distance_mask(features: torch.Tensor, zeta: float) -> tuple[torch.Te
     distance = nearest_neighbour_distance(features)  # [B, HW]
     mask = (distance > zeta).to(features.dtype).reshape(b, 1, h, w)  # [B, 1, H, W]
     return mask, distance
+
+
+class FeatureDistanceMask(nn.Module):
+    """Module form of :func:`feature_distance_mask` (no parameters; zeta fixed at build time)."""
+
+    def __init__(self, zeta: float) -> None:
+        super().__init__()
+        self.zeta = float(zeta)
+
+    def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Features (B, C, H, W) -> (mask (B, 1, H, W), distance (B, H*W))."""
+        return feature_distance_mask(features, self.zeta)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+from torch import nn
 
 NEG = -1e9  # logit of an excluded candidate, as the authors' code
 
@@ -52,3 +53,21 @@ def local_match(feature0: torch.Tensor, feature1: torch.Tensor, radius: int) -> 
     correspondence = (prob * coords).sum(-1)  # [B, H, W]
     residual = x.view(1, 1, w) - correspondence  # [B, H, W]
     return residual.unsqueeze(1), prob.reshape(b, h * w, -1)
+
+
+class GlobalMatching(nn.Module):
+    """Module form of :func:`global_match` (no parameters), so profiles and exports name the stage."""
+
+    def forward(self, feature0: torch.Tensor, feature1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return global_match(feature0, feature1)
+
+
+class LocalMatching(nn.Module):
+    """Module form of :func:`local_match` with a fixed radius (no parameters)."""
+
+    def __init__(self, radius: int) -> None:
+        super().__init__()
+        self.radius = int(radius)
+
+    def forward(self, feature0: torch.Tensor, feature1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return local_match(feature0, feature1, self.radius)

@@ -16,11 +16,11 @@ from torch import nn
 from export.config import IMAGENET_MEAN, IMAGENET_STD, DTDConfig
 from export.encoder import ViTEncoder
 from export.head import projection_head
-from export.mask import feature_distance_mask
-from export.matching import global_match, local_match
+from export.mask import FeatureDistanceMask
+from export.matching import GlobalMatching, LocalMatching
 from export.position import sine_position_encoding, windowed_position_encoding
 from export.propagation import SelfAttnPropagation
-from export.refinement import upsample_disparity_x2, warp_by_disparity
+from export.refinement import Refinement
 from export.transformer import FeatureTransformer
 from export.upsampler import convex_upsample, convex_upsampler
 
@@ -43,6 +43,11 @@ class DTDNet(nn.Module):
         self.transformer = FeatureTransformer(cfg)
         self.feature_flow_attn = SelfAttnPropagation(cfg)
         self.upsampler = convex_upsampler(cfg)
+        # parameter-free stages as modules, so exported graphs and profiles name them
+        self.distance_mask = FeatureDistanceMask(cfg.zeta)
+        self.global_matching = GlobalMatching()
+        self.refinement = Refinement()
+        self.local_matching = LocalMatching(cfg.local_radius)
         self.register_buffer("image_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("image_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
@@ -92,42 +97,41 @@ class DTDNet(nn.Module):
         # --- 1/8: global matching and propagation ---------------------------------------
         proj = self.projector(coarse)  # [2B, 128, h8, w8]
         p0, p1 = proj[:b], proj[b:]
-        mask_c, dist_c = feature_distance_mask(p0, cfg.zeta)  # [B, 1, h8, w8], [B, h8*w8]
+        mask_c, dist_c = self.distance_mask(p0)  # [B, 1, h8, w8], [B, h8*w8]
         h8, w8 = p0.shape[2:]
         pos = sine_position_encoding(h8, w8, cfg.feature_dim, dtype=p0.dtype, device=p0.device)
         t_in0, t_in1 = p0 + pos, p1 + pos
         t0, t1 = self.transformer(t_in0, t_in1, splits=1)
-        disp_g, prob_g = global_match(t0, t1)  # [B, 1, h8, w8] in 1/8 px
+        disp_g, prob_g = self.global_matching(t0, t1)  # [B, 1, h8, w8] in 1/8 px
         disp = (disp_g * mask_c).clamp(min=0)
         s.update(proj_coarse=proj, mask_coarse=mask_c, nn_distance_coarse=dist_c, tr_in_coarse=(t_in0, t_in1),
                  tr_out_coarse=(t0, t1), global_match_disp=disp_g, global_match_prob=prob_g,
                  disp_coarse_matched=disp)
         if with_train_preds:
             train_preds.append(_bilinear_up(disp, 8))
-        disp = self.feature_flow_attn.forward_global(t0, disp.detach())
+        disp = self.feature_flow_attn(t0, disp.detach())
         s["disp_coarse_propagated"] = disp
         if with_train_preds:
             train_preds.append(_bilinear_up(disp, 8))
 
         # --- 1/4: warp, local matching, residual, local propagation -----------------------
-        up = upsample_disparity_x2(disp).detach()  # [B, 1, h4, w4] in 1/4 px
         proj_f = self.projector(fine)  # [2B, 128, h4, w4]
         q0, q1 = proj_f[:b], proj_f[b:]
-        mask_f, dist_f = feature_distance_mask(q0, cfg.zeta)  # [B, 1, h4, w4], [B, h4*w4]
-        q1w = warp_by_disparity(q1, up)
+        mask_f, dist_f = self.distance_mask(q0)  # [B, 1, h4, w4], [B, h4*w4]
+        up, q1w = self.refinement(disp, q1)  # x2 disparity in 1/4 px (detached), right warped by it
         h4, w4 = q0.shape[2:]
         splits = cfg.attn_splits_fine
         pos_f = windowed_position_encoding(h4, w4, cfg.feature_dim, splits, dtype=q0.dtype, device=q0.device)
         u_in0, u_in1 = q0 + pos_f, q1w + pos_f
         u0, u1 = self.transformer(u_in0, u_in1, splits=splits)
-        residual, prob_l = local_match(u0, u1, cfg.local_radius)  # [B, 1, h4, w4] in 1/4 px
+        residual, prob_l = self.local_matching(u0, u1)  # [B, 1, h4, w4] in 1/4 px
         disp = (up + residual * mask_f).clamp(min=0)
         s.update(disp_coarse_up2=up, proj_fine=proj_f, mask_fine=mask_f, nn_distance_fine=dist_f,
                  warped_right_proj_fine=q1w, tr_in_fine=(u_in0, u_in1), tr_out_fine=(u0, u1),
                  local_match_disp=residual, local_match_prob=prob_l, disp_fine_refined=disp)
         if with_train_preds:
             train_preds.append(_bilinear_up(disp, cfg.upsample_factor))
-        disp = self.feature_flow_attn.forward_local(u0, disp.detach(), cfg.prop_radius_fine)
+        disp = self.feature_flow_attn(u0, disp.detach(), cfg.prop_radius_fine)
         s["disp_fine_propagated"] = disp
         final = convex_upsample(self.upsampler, disp, u0, cfg.upsample_factor)  # [B, 1, H, W]
         f = cfg.upsample_factor

@@ -24,6 +24,15 @@ class SelfAttnPropagation(nn.Module):
             if p.dim() > 1:
                 nn.init.xavier_uniform_(p)
 
+    def forward(self, feature: torch.Tensor, disparity: torch.Tensor, local_radius: int = 0) -> torch.Tensor:
+        """feature (B, C, H, W), disparity (B, 1, H, W) -> (B, 1, H, W); global when ``local_radius`` is 0.
+
+        ``local_radius`` is a static architecture choice (``DTDConfig.prop_radius_fine``), not data.
+        """
+        if local_radius > 0:
+            return self.forward_local(feature, disparity, local_radius)
+        return self.forward_global(feature, disparity)
+
     def forward_global(self, feature: torch.Tensor, disparity: torch.Tensor) -> torch.Tensor:
         """feature (B, C, H, W), disparity (B, 1, H, W) -> propagated disparity (B, 1, H, W)."""
         b, c, h, w = feature.shape

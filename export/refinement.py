@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+from torch import nn
 
 
 def upsample_disparity_x2(disparity: torch.Tensor) -> torch.Tensor:
@@ -29,3 +30,12 @@ def warp_by_disparity(feature: torch.Tensor, disparity: torch.Tensor) -> torch.T
     y_norm = (2 * ys / (h - 1) - 1).expand_as(x_norm)  # [B, H, W]
     grid = torch.stack([x_norm, y_norm], dim=-1)  # [B, H, W, 2]
     return F.grid_sample(feature, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+
+
+class Refinement(nn.Module):
+    """The parameter-free part of the 1/4 stage: x2 upsampling of the coarse disparity and the warp."""
+
+    def forward(self, disparity: torch.Tensor, right_feature: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Coarse disparity (B, 1, h, w) + right fine features (B, C, 2h, 2w) -> (detached x2 disparity, warped)."""
+        up = upsample_disparity_x2(disparity).detach()  # [B, 1, 2h, 2w] in fine px
+        return up, warp_by_disparity(right_feature, up)

@@ -1,0 +1,172 @@
+"""Per-stage time (onnxruntime profiler) and FLOPs (from the exported graph) of a DTD ONNX model.
+
+    python benchmarks/stages.py MODEL.onnx [--threads 2] [--runs 3] [--json out.json]
+
+Stages come from the module name scopes the torch exporter writes on every node:
+encoder blocks 1-6 / 7-12, projection, mask, transformer (both scales), global and
+local matching, propagation, refinement (upsample + warp), convex upsampling. Nodes that onnxruntime creates while optimising
+take the stage of the original node they are named after, else of the node that ran
+before them. FLOPs count MatMul/Gemm/Conv multiply-adds as 2 FLOPs from the shapes
+after onnx shape inference; elementwise work is not counted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import collections
+import json
+import re
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+from onnx import shape_inference
+
+#: module name scope (as the exporter records it) -> stage
+SCOPES = {"projector": "projection", "distance_mask": "mask", "transformer": "transformer",
+          "global_matching": "global matching", "feature_flow_attn": "propagation",
+          "refinement": "refinement (upsample, warp)", "local_matching": "local matching",
+          "upsampler": "convex upsampling"}
+#: stages grouped as the issue's breakdown
+GROUPS = {
+    "encoder blocks 1-6": ["encoder patch + pos", "encoder blocks 1-6"],
+    "encoder blocks 7-12": ["encoder blocks 7-12"],
+    "head: projection + mask": ["projection", "mask"],
+    "head: transformer (1/8 + 1/4)": ["transformer"],
+    "head: matching + propagation": ["global matching", "local matching", "propagation"],
+    "head: refinement (upsample, warp)": ["refinement (upsample, warp)"],
+    "head: convex upsampling": ["convex upsampling"],
+    "other": ["other"],
+}
+def _meta(node) -> dict[str, str]:
+    return {p.key: p.value for p in node.metadata_props}
+
+
+def node_stage(node, split_block: int = 6) -> str:
+    meta = _meta(node)
+    scopes = meta.get("pkg.torch.onnx.name_scopes", "")
+    try:
+        scopes = ast.literal_eval(scopes) if scopes else []
+    except (ValueError, SyntaxError):
+        scopes = []
+    for s in scopes:
+        m = re.search(r"encoder\.blocks\.(\d+)$", s)
+        if m:
+            return "encoder blocks 1-6" if int(m.group(1)) < split_block else "encoder blocks 7-12"
+    leaves = [s.rsplit(".", 1)[-1] for s in scopes]
+    if "encoder" in leaves:
+        return "encoder patch + pos"
+    for leaf in reversed(leaves):
+        if leaf in SCOPES:
+            return SCOPES[leaf]
+    return "other"
+
+
+def _shape(vi) -> list[int] | None:
+    dims = vi.type.tensor_type.shape.dim
+    if not dims or any(not d.HasField("dim_value") for d in dims):
+        return None
+    return [d.dim_value for d in dims]
+
+
+def node_flops(node, shapes: dict[str, list[int]]) -> float:
+    """Multiply-add FLOPs of a MatMul / Gemm / Conv node from its inferred shapes (else 0)."""
+    if node.op_type in ("MatMul", "Gemm", "FusedMatMul", "MatMulInteger"):
+        a, b = shapes.get(node.input[0]), shapes.get(node.input[1])
+        out = shapes.get(node.output[0])
+        if a is None or out is None:
+            return 0.0
+        k = a[-1] if not (node.op_type == "Gemm" and any(at.name == "transA" and at.i for at in node.attribute)) else a[-2]
+        return 2.0 * float(np.prod(out)) * k
+    if node.op_type in ("Conv", "ConvInteger"):
+        w, out = shapes.get(node.input[1]), shapes.get(node.output[0])
+        if w is None or out is None:
+            return 0.0
+        return 2.0 * float(np.prod(out)) * float(np.prod(w[1:]))
+    return 0.0
+
+
+def graph_stages(model: onnx.ModelProto) -> tuple[dict[str, str], dict[str, float]]:
+    """Stage of every node name, and FLOPs per stage."""
+    inferred = shape_inference.infer_shapes(model)
+    shapes = {vi.name: s for vi in list(inferred.graph.value_info) + list(inferred.graph.input)
+              + list(inferred.graph.output) if (s := _shape(vi)) is not None}
+    for init in model.graph.initializer:
+        shapes[init.name] = list(init.dims)
+    stage_of, flops = {}, collections.Counter()
+    split = 6
+    cfg = {p.key: p.value for p in model.metadata_props}.get("dtd.config")
+    if cfg:
+        split = int(json.loads(cfg).get("split_block", 6))
+    for node in model.graph.node:
+        st = node_stage(node, split)
+        stage_of[node.name] = st
+        flops[st] += node_flops(node, shapes)
+    return stage_of, dict(flops)
+
+
+def profile(path: str, *, threads: int = 2, runs: int = 3, warmup: int = 1) -> dict[str, float]:
+    """Mean seconds per stage over ``runs`` profiled runs (after warm-up)."""
+    model = onnx.load(path)
+    stage_of, _ = graph_stages(model)
+    with tempfile.TemporaryDirectory() as tmp:
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = threads
+        so.inter_op_num_threads = 1
+        so.enable_profiling = True
+        so.profile_file_prefix = str(Path(tmp) / "prof")
+        sess = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
+        feeds = {i.name: np.random.default_rng(k).random([d if isinstance(d, int) else 1 for d in i.shape],
+                                                          dtype=np.float32)
+                 for k, i in enumerate(sess.get_inputs())}
+        for _ in range(warmup + runs):
+            sess.run(None, feeds)
+        events = json.loads(Path(sess.end_profiling()).read_text())
+    per_run = [e for e in events if e.get("cat") == "Node" and e["name"].endswith("_kernel_time")]
+    totals: collections.Counter = collections.Counter()
+    last = "other"
+    n_nodes = len(per_run) // (warmup + runs)
+    for e in per_run[n_nodes * warmup:]:
+        name = e["name"][: -len("_kernel_time")]
+        base = name.split("/")[0]
+        st = stage_of.get(name) or stage_of.get(base) or last
+        last = st
+        totals[st] += e["dur"] * 1e-6
+    return {k: v / runs for k, v in totals.items()}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("model")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--runs", type=int, default=3)
+    p.add_argument("--json")
+    p.add_argument("--peak-gflops", type=float, default=333.0, help="fp32 peak of the machine, GFLOP/s")
+    args = p.parse_args(argv)
+    _, flops = graph_stages(onnx.load(args.model))
+    times = profile(args.model, threads=args.threads, runs=args.runs)
+    rows = []
+    total_t = sum(times.values())
+    for group, members in GROUPS.items():
+        t = sum(times.get(m, 0.0) for m in members)
+        f = sum(flops.get(m, 0.0) for m in members)
+        rows.append({"stage": group, "seconds": t, "share": t / total_t if total_t else 0.0, "gflop": f / 1e9,
+                     "gflops_per_s": (f / 1e9 / t) if t else 0.0, "detail": {m: times.get(m, 0.0) for m in members}})
+    print(f"{'stage':36s} {'ms':>9s} {'share':>7s} {'GFLOP':>8s} {'GFLOP/s':>8s} {'of peak':>8s}")
+    for r in rows:
+        print(f"{r['stage']:36s} {r['seconds'] * 1e3:9.1f} {r['share']:7.1%} {r['gflop']:8.2f} "
+              f"{r['gflops_per_s']:8.1f} {r['gflops_per_s'] / args.peak_gflops:8.1%}")
+    tf = sum(flops.values()) / 1e9
+    print(f"{'total (kernel time)':36s} {total_t * 1e3:9.1f} {'':7s} {tf:8.2f} {tf / total_t if total_t else 0:8.1f}")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"model": args.model, "threads": args.threads, "runs": args.runs,
+                                               "stages": rows, "peak_gflops": args.peak_gflops}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
