@@ -45,6 +45,8 @@ log = logging.getLogger(__name__)
 
 #: calibration files larger than this are refused unread (they are all tiny text files)
 MAX_CALIB_BYTES = 1_000_000
+#: largest image side a calibration may declare, px
+MAX_IMAGE_SIDE = 100_000
 _UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 
 
@@ -56,6 +58,17 @@ def _positive(name: str, value: Any, source: str) -> float:
     if not math.isfinite(v) or v <= 0:
         raise CalibrationError(f"{source}: {name}={v} must be positive and finite")
     return v
+
+
+def _image_size(value: Any, source: str) -> tuple[int, int]:
+    """(width, height) as positive ints from two finite whole numbers; :class:`CalibrationError` otherwise."""
+    try:
+        w, h = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise CalibrationError(f"{source}: image size {value!r} is not two numbers (width, height)") from None
+    if not all(math.isfinite(v) and v == int(v) and 0 < v <= MAX_IMAGE_SIDE for v in (w, h)):
+        raise CalibrationError(f"{source}: image size {w:g}x{h:g} must be whole numbers in [1, {MAX_IMAGE_SIDE}]")
+    return int(w), int(h)
 
 
 def _finite_matrix(name: str, value: Any, shape: tuple[int, ...] | None, source: str) -> np.ndarray:
@@ -102,7 +115,10 @@ class StereoCalibration:
     def __post_init__(self) -> None:
         object.__setattr__(self, "fx", _positive("focal length", self.fx, self.source))
         object.__setattr__(self, "baseline", _positive("baseline", self.baseline, self.source))
-        doffs = float(self.doffs)
+        try:
+            doffs = float(self.doffs)
+        except (TypeError, ValueError):
+            raise CalibrationError(f"{self.source}: doffs={self.doffs!r} is not a number") from None
         if not math.isfinite(doffs):
             raise CalibrationError(f"{self.source}: doffs={doffs} must be finite")
         object.__setattr__(self, "doffs", doffs)
@@ -112,10 +128,7 @@ class StereoCalibration:
         if self.needs_rectification and self.image_size is None:
             raise CalibrationError(f"{self.source}: the image size is needed to rectify (image_size: [width, height])")
         if self.image_size is not None:
-            w, h = (int(v) for v in self.image_size)
-            if w <= 0 or h <= 0:
-                raise CalibrationError(f"{self.source}: image size {w}x{h} must be positive")
-            object.__setattr__(self, "image_size", (w, h))
+            object.__setattr__(self, "image_size", _image_size(self.image_size, self.source))
 
     @property
     def needs_rectification(self) -> bool:
@@ -139,17 +152,20 @@ class StereoCalibration:
         if R.size == 3:
             R = cv2.Rodrigues(R.reshape(3, 1))[0]
         R = R.reshape(3, 3) if R.size == 9 else _finite_matrix("R", R, (3, 3), source)
-        if abs(np.linalg.det(R) - 1.0) > 1e-3:
-            raise CalibrationError(f"{source}: R is not a rotation (det={np.linalg.det(R):.4f})")
+        with np.errstate(all="ignore"):  # huge entries overflow to inf/nan, refused as "not a rotation"
+            det = float(np.linalg.det(R))
+        if not abs(det - 1.0) <= 1e-3:
+            raise CalibrationError(f"{source}: R is not a rotation (det={det:.4f})")
         T = _finite_matrix("T", T, (3,), source)
         for name, K in (("K1", K1), ("K2", K2)):
             _positive(f"{name} focal length", K[0, 0], source)
             _positive(f"{name} focal length fy", K[1, 1], source)
-        baseline = float(np.linalg.norm(T))
+        with np.errstate(over="ignore"):  # an overflowing |T| is inf, refused by _positive
+            baseline = float(np.linalg.norm(T))
         _positive("baseline |T|", baseline, source)
         if baseline > 5.0:
             log.warning("%s: baseline |T|=%.3f m is large; is T in millimetres? (set T_units: mm)", source, baseline)
-        w, h = (int(v) for v in image_size)
+        w, h = _image_size(image_size, source)
         P1, P2 = _rectify(K1, D1, K2, D2, R, T, (w, h), source)[2:4]
         return cls(fx=P1[0, 0], baseline=-P2[0, 3] / P2[0, 0], doffs=P2[0, 2] - P1[0, 2],
                    cx=P1[0, 2], cy=P1[1, 2], K1=K1, D1=D1, K2=K2, D2=D2, R=R, T=T,
@@ -228,8 +244,12 @@ class Rectifier:
             if self._maps is None:
                 c = self.calibration
                 R1, R2, P1, P2, _ = _rectify(c.K1, c.D1, c.K2, c.D2, c.R, c.T, c.image_size, c.source)
-                m1 = cv2.initUndistortRectifyMap(c.K1, c.D1, R1, P1, c.image_size, cv2.CV_16SC2)
-                m2 = cv2.initUndistortRectifyMap(c.K2, c.D2, R2, P2, c.image_size, cv2.CV_16SC2)
+                try:
+                    m1 = cv2.initUndistortRectifyMap(c.K1, c.D1, R1, P1, c.image_size, cv2.CV_16SC2)
+                    m2 = cv2.initUndistortRectifyMap(c.K2, c.D2, R2, P2, c.image_size, cv2.CV_16SC2)
+                except cv2.error as exc:
+                    raise CalibrationError(f"{c.source}: cannot build the rectification maps "
+                                           f"({str(exc).strip().splitlines()[-1]})") from None
                 self._maps = (*m1, *m2)
                 self.map_computations += 1
             return self._maps
@@ -291,7 +311,7 @@ def _from_opencv(text: str, source: str) -> StereoCalibration:
         raise CalibrationError(f"{source}: T_units={units!r}, expected one of {', '.join(_UNITS)}")
     T = _finite_matrix("T", T, (3,), source) * _UNITS[units]
     return StereoCalibration.from_rig(K1, pick("D1", "distCoeffs1"), K2, pick("D2", "distCoeffs2"), R, T,
-                                      (int(size_arr[0]), int(size_arr[1])), source=source)
+                                      _image_size(size_arr, source), source=source)
 
 
 def _numbers(text: str, source: str, key: str) -> list[float]:
@@ -299,6 +319,13 @@ def _numbers(text: str, source: str, key: str) -> list[float]:
         return [float(x) for x in text.replace(";", " ").replace("[", " ").replace("]", " ").split()]
     except ValueError:
         raise CalibrationError(f"{source}: {key} holds non-numeric values") from None
+
+
+def _one_number(text: str, source: str, key: str) -> float:
+    values = _numbers(text, source, key)
+    if len(values) != 1:
+        raise CalibrationError(f"{source}: {key} holds {len(values)} values, expected one number")
+    return values[0]
 
 
 def _key_values(text: str, sep: str) -> dict[str, str]:
@@ -313,6 +340,8 @@ def _key_values(text: str, sep: str) -> dict[str, str]:
 def _from_kitti(text: str, source: str) -> StereoCalibration:
     kv = _key_values(text, ":")
     name_l, name_r = ("P_rect_02", "P_rect_03") if "P_rect_02" in kv else ("P2", "P3")
+    if name_l not in kv:
+        raise CalibrationError(f"{source}: KITTI calibration lacks P_rect_02 (or P2)")
     if name_r not in kv:
         raise CalibrationError(f"{source}: KITTI calibration has {name_l} but no {name_r}")
     P2 = _finite_matrix(name_l, _numbers(kv[name_l], source, name_l), (3, 4), source)
@@ -325,7 +354,7 @@ def _from_kitti(text: str, source: str) -> StereoCalibration:
     if "S_rect_02" in kv:
         s = _numbers(kv["S_rect_02"], source, "S_rect_02")
         if len(s) == 2:
-            size = (int(s[0]), int(s[1]))
+            size = _image_size(s, source)
     return StereoCalibration(fx=fx, baseline=baseline, doffs=P3[0, 2] - P2[0, 2], cx=P2[0, 2], cy=P2[1, 2],
                              image_size=size, source=source)
 
@@ -337,11 +366,12 @@ def _from_middlebury(text: str, source: str) -> StereoCalibration:
             raise CalibrationError(f"{source}: Middlebury calib.txt lacks {key}")
     cam0 = _finite_matrix("cam0", _numbers(kv["cam0"], source, "cam0"), (3, 3), source)
     cam1 = _finite_matrix("cam1", _numbers(kv["cam1"], source, "cam1"), (3, 3), source)
-    baseline_mm = _positive("baseline", _numbers(kv["baseline"], source, "baseline")[0] if kv["baseline"] else "", source)
-    doffs = float(_numbers(kv["doffs"], source, "doffs")[0]) if kv.get("doffs") else cam1[0, 2] - cam0[0, 2]
+    baseline_mm = _positive("baseline", _one_number(kv["baseline"], source, "baseline"), source)
+    doffs = _one_number(kv["doffs"], source, "doffs") if kv.get("doffs") else cam1[0, 2] - cam0[0, 2]
     size = None
     if kv.get("width") and kv.get("height"):
-        size = (int(_numbers(kv["width"], source, "width")[0]), int(_numbers(kv["height"], source, "height")[0]))
+        size = _image_size((_one_number(kv["width"], source, "width"), _one_number(kv["height"], source, "height")),
+                           source)
     return StereoCalibration(fx=_positive("cam0 focal length", cam0[0, 0], source), baseline=baseline_mm / 1000.0,
                              doffs=doffs, cx=cam0[0, 2], cy=cam0[1, 2], image_size=size, source=source)
 
@@ -380,5 +410,6 @@ def _from_robotcar(path: Path, text: str, source: str) -> StereoCalibration:
     if abs(right[0][0] - fx) > 1e-3 * abs(fx):
         raise CalibrationError(f"{source}: left and right focal lengths differ ({fx} vs {right[0][0]}); "
                                "RobotCar stereo images are expected rectified")
-    baseline = float(np.linalg.norm(G_right[:3, 3] - G_left[:3, 3]))
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflowing baseline is inf, refused below
+        baseline = float(np.linalg.norm(G_right[:3, 3] - G_left[:3, 3]))
     return StereoCalibration(fx=fx, baseline=baseline, doffs=right[0][2] - cx, cx=cx, cy=cy, source=source)

@@ -79,8 +79,46 @@ class ModelContract:
     quantization_deviation: dict[str, Any] = field(default_factory=dict)
 
 
+#: largest network input side accepted from metadata, px
+MAX_INPUT_SIDE = 16384
+#: longest metadata JSON value parsed, characters
+MAX_JSON_CHARS = 1_000_000
+
+
 def _major(version: str) -> str:
     return version.split(".")[0]
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    """``repr(value)`` cut to ``limit`` characters, so an error stays one short line."""
+    try:
+        text = repr(value)
+    except ValueError:  # an int too long to print
+        return f"<{type(value).__name__} too long to print>"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _int_value(value: Any, key: str, source: str) -> int:
+    """A metadata integer: an int or a string of at most 18 decimal digits."""
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) < 10 ** 18:
+        return value
+    if isinstance(value, str) and len(value.strip()) <= 18 and value.isascii():
+        try:
+            return int(value)
+        except ValueError:
+            pass
+    raise ModelError(f"{source}: {key}={_short(value)} is not an integer")
+
+
+def _float_value(value: Any, key: str, source: str) -> float:
+    """A metadata number: an int, a float or a numeric string; non-finite values are returned as such."""
+    if isinstance(value, (int, float)) and not isinstance(value, bool) or \
+            isinstance(value, str) and len(value) <= 64 and value.isascii():
+        try:
+            return float(value)
+        except (ValueError, OverflowError):
+            pass
+    raise ModelError(f"{source}: {key}={_short(value)} is not a number")
 
 
 def build_metadata(
@@ -133,53 +171,52 @@ def parse_contract(meta: Mapping[str, str], *, source: str = "model",
             f"{source}: not a DTD model export (metadata lacks {', '.join(missing[:4])}"
             f"{'...' if len(missing) > 4 else ''}); export it with dtd-export"
         )
-    try:
-        version = int(meta[KEY_CONTRACT_VERSION])
-    except (TypeError, ValueError):
-        raise ModelError(f"{source}: {KEY_CONTRACT_VERSION}={meta[KEY_CONTRACT_VERSION]!r} is not an integer") from None
+    version = _int_value(meta[KEY_CONTRACT_VERSION], KEY_CONTRACT_VERSION, source)
     if version != CONTRACT_VERSION:
         raise ModelError(
             f"{source}: contract version {version} is not supported (this runtime reads version {CONTRACT_VERSION})"
         )
-    pkg = str(meta[KEY_PACKAGE_VERSION])
-    if _major(pkg) != _major(runtime_version):
+    pkg = meta[KEY_PACKAGE_VERSION]
+    if not isinstance(pkg, str) or not pkg.strip() or len(pkg) > 64:
+        raise ModelError(f"{source}: {KEY_PACKAGE_VERSION}={_short(pkg)} is not a version string")
+    if _major(pkg) != _major(str(runtime_version)):
         raise ModelError(
-            f"{source}: exported by dtd-runtime {pkg}, incompatible with this runtime {runtime_version} "
-            "(major versions differ); re-export the model"
+            f"{source}: exported by dtd-runtime {_short(pkg)[1:-1]}, incompatible with this runtime "
+            f"{_short(runtime_version)[1:-1]} (major versions differ); re-export the model"
         )
-    if meta[KEY_DISPARITY_UNITS] != DISPARITY_UNITS:
-        raise ModelError(f"{source}: disparity units {meta[KEY_DISPARITY_UNITS]!r}, expected {DISPARITY_UNITS!r}")
-    if meta[KEY_INPUT_LAYOUT] != INPUT_LAYOUT:
-        raise ModelError(f"{source}: input layout {meta[KEY_INPUT_LAYOUT]!r}, expected {INPUT_LAYOUT!r}")
+    if not (isinstance(meta[KEY_DISPARITY_UNITS], str) and meta[KEY_DISPARITY_UNITS] == DISPARITY_UNITS):
+        raise ModelError(f"{source}: disparity units {_short(meta[KEY_DISPARITY_UNITS])}, expected {DISPARITY_UNITS!r}")
+    if not (isinstance(meta[KEY_INPUT_LAYOUT], str) and meta[KEY_INPUT_LAYOUT] == INPUT_LAYOUT):
+        raise ModelError(f"{source}: input layout {_short(meta[KEY_INPUT_LAYOUT])}, expected {INPUT_LAYOUT!r}")
 
     def _json(key: str, default: Any) -> Any:
         raw = meta.get(key)
         if raw is None:
             return default
+        if not isinstance(raw, (str, bytes, bytearray)) or len(raw) > MAX_JSON_CHARS:
+            raise ModelError(f"{source}: {key} must be a JSON string of at most {MAX_JSON_CHARS} characters")
         try:
             value = json.loads(raw)
-        except (TypeError, ValueError):
+        except (ValueError, RecursionError):  # JSONDecodeError, bad UTF-8, or nesting too deep
             raise ModelError(f"{source}: {key} is not valid JSON") from None
         if not isinstance(value, dict):
             raise ModelError(f"{source}: {key} must be a JSON object, got {type(value).__name__}")
         return value
 
-    try:
-        height = int(meta[KEY_INPUT_HEIGHT])
-        width = int(meta[KEY_INPUT_WIDTH])
-        zeta = float(meta[KEY_ZETA])
-    except (TypeError, ValueError) as exc:
-        raise ModelError(f"{source}: malformed input size or zeta in metadata ({exc})") from None
-    if height <= 0 or width <= 0:
-        raise ModelError(f"{source}: input size {height}x{width} must be positive")
+    height = _int_value(meta[KEY_INPUT_HEIGHT], KEY_INPUT_HEIGHT, source)
+    width = _int_value(meta[KEY_INPUT_WIDTH], KEY_INPUT_WIDTH, source)
+    zeta = _float_value(meta[KEY_ZETA], KEY_ZETA, source)
+    if not (0 < height <= MAX_INPUT_SIDE and 0 < width <= MAX_INPUT_SIDE):
+        raise ModelError(f"{source}: input size {height}x{width} must be in [1, {MAX_INPUT_SIDE}] per side")
     if not (0.0 <= zeta <= 2.0):
         raise ModelError(f"{source}: zeta={zeta} outside [0, 2] (distance of unit vectors)")
-    weights = str(meta[KEY_WEIGHTS])
-    if weights not in ("trained", "random"):
-        raise ModelError(f"{source}: weights={weights!r}, expected 'trained' or 'random'")
-    precision = str(meta[KEY_PRECISION])
-    if precision not in ("fp32", "int8"):
-        raise ModelError(f"{source}: precision={precision!r}, expected 'fp32' or 'int8'")
+    weights = meta[KEY_WEIGHTS]
+    if not isinstance(weights, str) or weights not in ("trained", "random"):
+        raise ModelError(f"{source}: weights={_short(weights)}, expected 'trained' or 'random'")
+    precision = meta[KEY_PRECISION]
+    if not isinstance(precision, str) or precision not in ("fp32", "int8"):
+        raise ModelError(f"{source}: precision={_short(precision)}, expected 'fp32' or 'int8'")
+    export_date = meta.get(KEY_EXPORT_DATE, "")
     return ModelContract(
         contract_version=version,
         config=_json(KEY_CONFIG, {}),
@@ -189,7 +226,7 @@ def parse_contract(meta: Mapping[str, str], *, source: str = "model",
         weights=weights,
         package_version=pkg,
         precision=precision,
-        export_date=str(meta.get(KEY_EXPORT_DATE, "")),
+        export_date=export_date[:64] if isinstance(export_date, str) else _short(export_date),
         source_sha256={str(k): str(v) for k, v in _json(KEY_SOURCE_SHA256, {}).items()},
         quantization_deviation=_json(KEY_QUANT_DEVIATION, {}),
     )

@@ -125,8 +125,37 @@ def _decode_image(data: bytes, source: str) -> np.ndarray:
     return image
 
 
+_NPY_HEADER_READERS = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
+
+
+def _check_npy_header(fh, available: int, source: str) -> None:
+    """Check an .npy header (shape, dtype, data length) against :data:`MAX_GT_PIXELS` before loading."""
+    start = fh.tell()
+    version = np.lib.format.read_magic(fh)
+    reader = _NPY_HEADER_READERS.get(version)
+    if reader is None:
+        raise InputError(f"{source}: .npy format version {version[0]}.{version[1]} is not supported (expected 1.0 or 2.0)")
+    shape, _, dtype = reader(fh, max_header_size=10_000)
+    count = math.prod(shape)
+    if count > MAX_GT_PIXELS:
+        raise InputError(f"{source}: array of shape {shape} exceeds the limit of {MAX_GT_PIXELS} pixels")
+    needed = count * dtype.itemsize
+    if available - (fh.tell() - start) < needed:
+        raise InputError(f"{source}: .npy data truncated (shape {shape} of {dtype} needs {needed} bytes)")
+
+
 def _load_npy(data: bytes, source: str, npz: bool) -> np.ndarray:
     try:
+        if npz and data[:2] == b"PK":
+            import zipfile
+
+            with zipfile.ZipFile(io.BytesIO(data)) as archive:
+                info = next((i for i in archive.infolist() if i.filename == "arr_0.npy"), None)
+                if info is not None:
+                    with archive.open(info) as member:
+                        _check_npy_header(member, info.file_size, source)
+        elif data[:6] == b"\x93NUMPY":
+            _check_npy_header(io.BytesIO(data), len(data), source)
         loaded = np.load(io.BytesIO(data), allow_pickle=False)
         if npz:
             if not isinstance(loaded, np.lib.npyio.NpzFile):
@@ -152,8 +181,9 @@ def _as_map(values: np.ndarray, source: str) -> np.ndarray:
     if arr.dtype.kind not in "fiu":
         raise InputError(f"{source}: expected a numeric GT map, got dtype {arr.dtype}")
     _check_pixels(arr.shape[1], arr.shape[0], source)
-    out = arr.astype(np.float32)
-    out[~np.isfinite(out) | (out < 0)] = 0.0  # NaN, inf and negatives are invalid
+    with np.errstate(over="ignore", invalid="ignore"):  # values beyond float32 become inf, then invalid
+        out = arr.astype(np.float32)
+        out[~np.isfinite(out) | (out < 0)] = 0.0  # NaN, inf and negatives are invalid
     return out
 
 

@@ -1,11 +1,13 @@
 """Image reading with size limits, normalisation for the network, and output writers.
 
 Reading: the file is read with numpy (so paths with spaces or non-ASCII
-characters work everywhere) and decoded with ``cv2.imdecode``. For PNG, JPEG,
-BMP and PNM the image size is parsed from the header and checked against
-``max_pixels`` before any pixel is decoded; other formats cv2 reads are
-checked right after decoding. Truncated PNG (no ``IEND``) and JPEG (no
-``EOI`` marker) files are refused, since decoders fill their missing rows
+characters work everywhere) and decoded with ``cv2.imdecode``. Only PNG,
+JPEG, BMP, PNM (P1-P6), TIFF (classic and BigTIFF) and WebP are accepted;
+for each the image size is parsed from the header and checked against
+``max_pixels`` before any pixel is decoded. Any other content (JPEG 2000,
+OpenEXR, HDR, PAM, GIF, ...) is refused unread, so no decoder allocates from
+a header this module has not checked. Truncated PNG (no ``IEND``) and JPEG
+(no ``EOI`` marker) files are refused, since decoders fill their missing rows
 silently. Arrays come back as uint8 or uint16 of shape (H, W) gray,
 (H, W, 3) RGB or (H, W, 4) RGBA (channel order RGB, not OpenCV's BGR).
 
@@ -71,8 +73,60 @@ def _pnm_size(data: bytes) -> tuple[int, int] | None:
         return None
 
 
+def _tiff_size(data: bytes) -> tuple[int, int] | None:
+    """(ImageWidth, ImageLength) of the first IFD of a classic or Big TIFF, or None."""
+    order = "<" if data[:2] == b"II" else ">"
+    try:
+        (magic,) = struct.unpack(order + "H", data[2:4])
+        if magic == 42:
+            (ifd,) = struct.unpack(order + "I", data[4:8])
+            (count,) = struct.unpack(order + "H", data[ifd:ifd + 2])
+            entries, size, head = ifd + 2, 12, (order + "HHI", 8)
+        elif magic == 43:
+            (ifd,) = struct.unpack(order + "Q", data[8:16])
+            (count,) = struct.unpack(order + "Q", data[ifd:ifd + 8])
+            entries, size, head = ifd + 8, 20, (order + "HHQ", 12)
+        else:
+            return None
+        found: dict[int, int] = {}
+        for k in range(min(count, 4096)):
+            at = entries + k * size
+            tag, typ, n = struct.unpack(head[0], data[at:at + head[1]])
+            if tag in (256, 257) and n == 1 and typ in (3, 4, 16):
+                fmt = {3: "H", 4: "I", 16: "Q"}[typ]
+                (found[tag],) = struct.unpack(order + fmt, data[at + head[1]:at + head[1] + struct.calcsize(fmt)])
+            if 256 in found and 257 in found:
+                return found[256], found[257]
+    except struct.error:  # the header runs past the end of the data
+        return None
+    return None
+
+
+def _webp_size(data: bytes) -> tuple[int, int] | None:
+    """Canvas size of a WebP (VP8, VP8L or VP8X chunk), or None."""
+    if len(data) < 30:
+        return None
+    chunk, body = data[12:16], data[20:30]
+    if chunk == b"VP8X":
+        return 1 + int.from_bytes(body[4:7], "little"), 1 + int.from_bytes(body[7:10], "little")
+    if chunk == b"VP8L" and body[0] == 0x2F:
+        bits = int.from_bytes(body[1:5], "little")
+        return 1 + (bits & 0x3FFF), 1 + ((bits >> 14) & 0x3FFF)
+    if chunk == b"VP8 " and body[3:6] == b"\x9d\x01\x2a":
+        w, h = struct.unpack("<HH", body[6:10])
+        return w & 0x3FFF, h & 0x3FFF
+    return None
+
+
+#: formats :func:`decode_image` accepts; anything else is refused before decoding
+FORMATS = ("PNG", "JPEG", "BMP", "PNM", "TIFF", "WebP")
+
+
 def header_size(data: bytes) -> tuple[str, tuple[int, int] | None]:
-    """(format, (width, height) from the header or None) without decoding pixels."""
+    """(format, (width, height) from the header or None) without decoding pixels.
+
+    The format is one of :data:`FORMATS` or ``"other"``.
+    """
     if data[:8] == b"\x89PNG\r\n\x1a\n":
         if len(data) >= 24 and data[12:16] == b"IHDR":
             return "PNG", struct.unpack(">II", data[16:24])
@@ -84,6 +138,10 @@ def header_size(data: bytes) -> tuple[str, tuple[int, int] | None]:
         return "BMP", (abs(w), abs(h))
     if len(data) >= 2 and data[:1] == b"P" and data[1:2] in b"123456":
         return "PNM", _pnm_size(data)
+    if data[:4] in (b"II*\0", b"MM\0*", b"II+\0", b"MM\0+"):
+        return "TIFF", _tiff_size(data)
+    if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
+        return "WebP", _webp_size(data)
     return "other", None
 
 
@@ -98,11 +156,15 @@ def decode_image(data: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS, source: s
     """Decode image bytes to uint8/uint16 gray, RGB or RGBA; see the module docstring."""
     if not data:
         raise InputError(f"{source}: file is empty")
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise InputError(f"{source}: expected bytes, got {type(data).__name__}")
+    data = bytes(data)
     fmt, size = header_size(data)
-    if fmt in ("PNG", "JPEG", "BMP", "PNM"):
-        if size is None:
-            raise InputError(f"{source}: {fmt} header is truncated or malformed")
-        _check_pixels(size[0], size[1], max_pixels, source)
+    if fmt == "other":
+        raise InputError(f"{source}: not an image file in a supported format ({', '.join(FORMATS)})")
+    if size is None:
+        raise InputError(f"{source}: {fmt} header is truncated or malformed")
+    _check_pixels(size[0], size[1], max_pixels, source)
     if fmt == "PNG" and b"IEND" not in data[-32:]:
         raise InputError(f"{source}: PNG file is truncated (no IEND chunk)")
     if fmt == "JPEG" and b"\xff\xd9" not in data[-1024:]:
@@ -112,8 +174,7 @@ def decode_image(data: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS, source: s
     except cv2.error as exc:
         raise InputError(f"{source}: cannot decode image ({str(exc).strip().splitlines()[-1]})") from None
     if img is None or img.size == 0:
-        kind = f"{fmt} file is corrupt" if fmt != "other" else "not an image file OpenCV can decode"
-        raise InputError(f"{source}: {kind}")
+        raise InputError(f"{source}: {fmt} file is corrupt")
     _check_pixels(img.shape[1], img.shape[0], max_pixels, source)
     if img.dtype not in (np.uint8, np.uint16):
         raise InputError(f"{source}: {img.dtype} images are not supported (expected 8 or 16 bits per channel)")

@@ -8,10 +8,11 @@ Exit codes come from the error classes (:data:`dtd_runtime.errors.EXIT_CODES`):
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import sys
 import traceback
-from typing import Callable, Sequence
+from typing import Callable, Iterator, Sequence
 
 from dtd_runtime.errors import DTDError, UsageError
 
@@ -23,14 +24,41 @@ class ArgumentParser(argparse.ArgumentParser):
         raise UsageError(message)
 
 
+@contextlib.contextmanager
+def _package_log_handler(log_format: str | None, debug: bool) -> Iterator[None]:
+    """While the command runs, send ``dtd_runtime`` log records to stderr, one line each, in ``log_format``."""
+    if log_format is None:
+        yield
+        return
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter(log_format))
+    handler.setLevel(logging.DEBUG if debug else logging.WARNING)
+    package_log = logging.getLogger("dtd_runtime")
+    old_level = package_log.level
+    package_log.addHandler(handler)
+    package_log.setLevel(logging.DEBUG if debug else logging.INFO)
+    try:
+        yield
+    finally:
+        package_log.removeHandler(handler)
+        package_log.setLevel(old_level)
+
+
 def run_cli(prog: str, parser: argparse.ArgumentParser, run: Callable[[argparse.Namespace], int],
-            argv: Sequence[str] | None = None) -> int:
-    """Parse ``argv`` and call ``run``; map every failure to one stderr line and an exit code."""
+            argv: Sequence[str] | None = None, *, log_format: str | None = None) -> int:
+    """Parse ``argv`` and call ``run``; map every failure to one stderr line and an exit code.
+
+    ``log_format``: when given, records of the ``dtd_runtime`` loggers go to
+    stderr in that format for the duration of the call (e.g. a skipped case in
+    ``dtd-eval``); otherwise ``logging.basicConfig`` with ``"<prog>: message"``.
+    """
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
-    logging.basicConfig(level=logging.DEBUG if debug else logging.WARNING, format=f"{prog}: %(message)s")
+    if log_format is None:
+        logging.basicConfig(level=logging.DEBUG if debug else logging.WARNING, format=f"{prog}: %(message)s")
     try:
-        return run(parser.parse_args(argv))
+        with _package_log_handler(log_format, debug):
+            return run(parser.parse_args(argv))
     except DTDError as exc:
         if debug:
             traceback.print_exc()

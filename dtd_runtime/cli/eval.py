@@ -21,13 +21,13 @@ import json
 import logging
 import sys
 import time
-import traceback
 from pathlib import Path
 from typing import Sequence
 
 import cv2
 import numpy as np
 
+from dtd_runtime.cli.common import ArgumentParser, run_cli
 from dtd_runtime.errors import DTDError, InputError, ModelError, OutputError, UsageError
 from dtd_runtime.geometry import disparity_to_depth
 from dtd_runtime.gt import Case, case_focal_baseline, discover, load_gt_depth
@@ -47,13 +47,8 @@ LOG = logging.getLogger("dtd_runtime.cli.eval")
 METRIC_LABELS = ("AbsRel", "SqRel", "RMSE", "RMSElog", "d<1.25", "d<1.25^2", "d<1.25^3")
 
 
-class _ArgumentParser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line, typed, instead of usage + exit(2)
-        raise UsageError(message)
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = _ArgumentParser(prog="dtd-eval", description=__doc__.split("\n\n")[0])
+    p = ArgumentParser(prog="dtd-eval", description=__doc__.split("\n\n")[0])
     p.add_argument("--model", action="append", default=[], metavar="M.onnx", help="ONNX model to run (repeatable)")
     p.add_argument("--backend", choices=["sgm"], action="append", default=[], help="classical backend to run")
     p.add_argument("--pred", action="append", default=[], metavar="PATH",
@@ -447,32 +442,15 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    debug = "--debug" in (sys.argv[1:] if argv is None else list(argv))
-    handler = logging.StreamHandler(sys.stderr)  # one line per warning, e.g. a skipped case
-    handler.setFormatter(logging.Formatter("dtd-eval: %(levelname)s: %(message)s"))
-    package_log = logging.getLogger("dtd_runtime")
-    old_level = package_log.level
-    package_log.addHandler(handler)
-    package_log.setLevel(logging.DEBUG if debug else logging.INFO)
-    handler.setLevel(logging.DEBUG if debug else logging.WARNING)
+def _run_timed(args: argparse.Namespace) -> int:
     started = time.perf_counter()
-    try:
-        args = build_parser().parse_args(argv)
-        code = run(args)
-        LOG.debug("done in %.1f s", time.perf_counter() - started)
-        return code
-    except DTDError as exc:
-        if debug:
-            traceback.print_exc()
-        print(f"dtd-eval: error: {exc}", file=sys.stderr)
-        return exc.exit_code
-    except KeyboardInterrupt:
-        print("dtd-eval: interrupted", file=sys.stderr)
-        return 130
-    finally:
-        package_log.removeHandler(handler)
-        package_log.setLevel(old_level)
+    code = run(args)
+    LOG.debug("done in %.1f s", time.perf_counter() - started)
+    return code
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_cli("dtd-eval", build_parser(), _run_timed, argv, log_format="dtd-eval: %(levelname)s: %(message)s")
 
 
 if __name__ == "__main__":
