@@ -1,0 +1,139 @@
+"""Exact graph rewrites that make an exported DTD model faster in onnxruntime.
+
+``fuse_encoder_attention`` replaces each ViT block's unfused attention
+
+    qkv [B, N, 3C] -> Reshape [B, N, 3, h, d] -> Transpose [3, B, h, N, d] -> Gather q, k, v
+    -> MatMul(q, k^T) -> Mul(scale) -> Softmax -> MatMul(., v) -> Transpose -> Reshape [B, N, C]
+
+by ``Split(qkv) -> com.microsoft.MultiHeadAttention(q, k, v)``, which computes the same
+softmax(q k^T * scale) v per head without materialising the transposed copies (same
+maths; float rounding differs at the 1e-6 level). Only patterns that match exactly are
+rewritten; everything else is left alone.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import defaultdict
+
+import numpy as np
+import onnx
+from onnx import helper, numpy_helper
+
+log = logging.getLogger(__name__)
+
+MS_DOMAIN = "com.microsoft"
+
+
+class _Graph:
+    def __init__(self, graph: onnx.GraphProto) -> None:
+        self.graph = graph
+        self.producer = {o: n for n in graph.node for o in n.output}
+        self.consumers: dict[str, list[onnx.NodeProto]] = defaultdict(list)
+        for n in graph.node:
+            for i in n.input:
+                self.consumers[i].append(n)
+        self.consts = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
+        for n in graph.node:
+            if n.op_type == "Constant" and n.attribute and n.attribute[0].name == "value":
+                self.consts[n.output[0]] = numpy_helper.to_array(n.attribute[0].t)
+
+    def only_consumer(self, name: str, op: str) -> onnx.NodeProto | None:
+        users = self.consumers.get(name, [])
+        return users[0] if len(users) == 1 and users[0].op_type == op else None
+
+    def attr(self, node: onnx.NodeProto, name: str, default=None):
+        for a in node.attribute:
+            if a.name == name:
+                return helper.get_attribute_value(a)
+        return default
+
+
+def _match_block(g: _Graph, transpose: onnx.NodeProto):
+    """Return (qkv name, heads, scale, output name, nodes to remove) for one attention, or None."""
+    if g.attr(transpose, "perm") != [2, 0, 3, 1, 4]:
+        return None
+    reshape = g.producer.get(transpose.input[0])
+    if reshape is None or reshape.op_type != "Reshape" or reshape.input[1] not in g.consts:
+        return None
+    shape = [int(s) for s in g.consts[reshape.input[1]]]
+    if len(shape) != 5 or shape[2] != 3:
+        return None
+    heads, head_dim = shape[3], shape[4]
+    gathers = g.consumers.get(transpose.output[0], [])
+    if len(gathers) != 3 or any(n.op_type != "Gather" or g.attr(n, "axis", 0) != 0 for n in gathers):
+        return None
+    by_index = {}
+    for n in gathers:
+        idx = g.consts.get(n.input[1])
+        if idx is None or idx.size != 1:
+            return None
+        by_index[int(idx)] = n
+    if set(by_index) != {0, 1, 2}:
+        return None
+    q, k, v = by_index[0], by_index[1], by_index[2]
+    k_t = g.only_consumer(k.output[0], "Transpose")
+    if k_t is None or g.attr(k_t, "perm") != [0, 1, 3, 2]:
+        return None
+    qk = g.only_consumer(q.output[0], "MatMul")
+    if qk is None or list(qk.input) != [q.output[0], k_t.output[0]]:
+        return None
+    scale_node = g.consumers.get(qk.output[0], [None])[0]
+    if scale_node is None or len(g.consumers[qk.output[0]]) != 1 or scale_node.op_type not in ("Mul", "Div"):
+        return None
+    scale_const = g.consts.get(scale_node.input[1])
+    if scale_const is None or scale_const.size != 1:
+        return None
+    scale = float(scale_const) if scale_node.op_type == "Mul" else 1.0 / float(scale_const)
+    softmax = g.only_consumer(scale_node.output[0], "Softmax")
+    if softmax is None or g.attr(softmax, "axis", -1) not in (-1, 3):
+        return None
+    av = g.only_consumer(softmax.output[0], "MatMul")
+    if av is None or list(av.input) != [softmax.output[0], v.output[0]]:
+        return None
+    out_t = g.only_consumer(av.output[0], "Transpose")
+    if out_t is None or g.attr(out_t, "perm") != [0, 2, 1, 3]:
+        return None
+    out_r = g.only_consumer(out_t.output[0], "Reshape")
+    if out_r is None:
+        return None
+    remove = [reshape, transpose, q, k, v, k_t, qk, scale_node, softmax, av, out_t, out_r]
+    if len(g.consumers.get(reshape.output[0], [])) != 1:
+        return None
+    return reshape.input[0], heads, head_dim, scale, out_r.output[0], remove
+
+
+def fuse_encoder_attention(model: onnx.ModelProto) -> tuple[onnx.ModelProto, int]:
+    """Rewrite every matching ViT attention into MultiHeadAttention; returns (model, count)."""
+    g = _Graph(model.graph)
+    rewrites = []
+    for node in model.graph.node:
+        if node.op_type == "Transpose":
+            found = _match_block(g, node)
+            if found:
+                rewrites.append(found)
+    if not rewrites:
+        return model, 0
+    removed = {id(n) for r in rewrites for n in r[5]}
+    inserted_before = {id(r[5][0]): r for r in rewrites}
+    new_nodes = []
+    for node in model.graph.node:
+        r = inserted_before.get(id(node))
+        if r is not None:
+            qkv, heads, head_dim, scale, out, _ = r
+            c = heads * head_dim
+            split_name = out + "_qkv_split"
+            sizes = split_name + "_sizes"
+            model.graph.initializer.append(numpy_helper.from_array(np.array([c, c, c], np.int64), sizes))
+            q, k, v = (f"{out}_{t}" for t in "qkv")
+            new_nodes.append(helper.make_node("Split", [qkv, sizes], [q, k, v], name=split_name, axis=-1))
+            new_nodes.append(helper.make_node("MultiHeadAttention", [q, k, v], [out], name=out + "_mha",
+                                              domain=MS_DOMAIN, num_heads=heads, scale=scale))
+        if id(node) not in removed:
+            new_nodes.append(node)
+    del model.graph.node[:]
+    model.graph.node.extend(new_nodes)
+    if not any(op.domain == MS_DOMAIN for op in model.opset_import):
+        model.opset_import.append(helper.make_opsetid(MS_DOMAIN, 1))
+    log.info("fused %d encoder attention blocks into MultiHeadAttention", len(rewrites))
+    return model, len(rewrites)
