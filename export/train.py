@@ -1,0 +1,615 @@
+"""Self-supervised training of the DTD head: one process, or many under torchrun / DDP.
+
+Per step: the model's training forward on a batch of rectified pairs, the authors' losses
+(:mod:`export.losses`), backward, an Adam step on the trainable parameters (the head; the
+encoder too only when ``DTDConfig.freeze_encoder`` is False). Checkpoints are package
+checkpoints (:func:`export.checkpoints.save_checkpoint`): head weights, the model config (whose
+``disparity_units`` says what the output means), the optimizer, the step, and in ``extra`` what an
+exact resume needs (epoch, position in the epoch, RNG states, best validation loss, and the
+encoder weights when they do not come from a file or are trained).
+
+Distributed: when ``WORLD_SIZE`` > 1 in the environment (torchrun sets it, with ``RANK``,
+``LOCAL_RANK``, ``MASTER_ADDR``, ``MASTER_PORT``), :func:`train` joins the process group
+(nccl on CUDA, gloo on CPU) unless the caller already did, wraps the model in
+DistributedDataParallel and shards every epoch with a DistributedSampler. ``batch_size`` is per
+process. Only rank 0 validates and writes checkpoints and logs.
+
+Disparity units (``TrainConfig.units``, recorded as ``DTDConfig.disparity_units``):
+``"pixels"`` (default) trains the output to be the disparity in input pixels (positive,
+left-referenced) with an exact warp; ``"reference"`` is the authors' convention (depth =
+100 / disp with a unit baseline, warp shift ``fx * disp / 100`` with ``fx =
+reference_focal_px`` at ``input_width``, half-pixel quirk kept).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import os
+import random
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator, Mapping, Sequence
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader, Dataset, Subset
+from torch.utils.data.distributed import DistributedSampler
+
+from dtd_runtime.errors import ModelError, OutputError, UsageError
+from dtd_runtime.progress import Progress
+from export.checkpoints import (head_state_from, load_encoder_weights, load_head_weights, load_into,
+                                read_package_checkpoint, read_weights_file, save_checkpoint)
+from export.config import DTDConfig
+from export.losses import DEFAULT_SMOOTH_WEIGHTS, UNITS, compute_losses, reference_intrinsics
+from export.model import DTDNet
+
+log = logging.getLogger(__name__)
+
+LAST = "last.pth"
+BEST = "best.pth"
+LOG_NAME = "train_log.jsonl"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Every training choice; defaults follow the authors' train.py where they have one."""
+
+    lr: float = 1e-4  # Adam learning rate, constant (authors)
+    batch_size: int = 8  # pairs per step and per process (paper: 8)
+    epochs: int = 20  # passes over the training pairs
+    max_steps: int | None = None  # stop after this many optimizer steps in all (None: epochs decide)
+    time_limit_s: float | None = None  # also stop once this run has trained this long (wall clock)
+    seed: int = 0  # head init, train/val split and the sampler's shuffling
+    num_workers: int = 0  # DataLoader worker processes
+    units: str = "pixels"  # "pixels" (exact warp, runtime units) or "reference" (authors)
+    beta1: float = 1.0  # weight of the distance regulariser (authors)
+    beta2: float = 0.1  # weight of the smoothness sum (authors)
+    smooth_weights: tuple[float, ...] = DEFAULT_SMOOTH_WEIGHTS  # per prediction (authors)
+    out_dir: str = "runs/dtd-train"  # last.pth, best.pth and the JSON-lines log go here
+    val_fraction: float = 0.05  # held out of the training set when no val_dataset is given
+    val_every: int = 0  # validate every this many steps; 0: at the end of each epoch
+    val_at_start: bool = True  # also validate the initial model (step 0 of a fresh run)
+    save_every: int = 0  # write last.pth every this many steps; 0: at each epoch end (and the end)
+    log_every: int = 1  # one JSON line per this many steps
+    deterministic: bool = False  # torch.use_deterministic_algorithms(True) for the run
+    device: str | None = None  # None: cuda:LOCAL_RANK when CUDA is available, else cpu
+    progress: bool | None = None  # progress bar on stderr; None: when stderr is a terminal
+
+    def __post_init__(self) -> None:
+        if self.units not in UNITS:
+            raise UsageError(f"units={self.units!r}, expected one of {UNITS}")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise UsageError(f"lr must be a positive number, got {self.lr}")
+        for name in ("batch_size", "epochs", "log_every"):
+            if getattr(self, name) < 1:
+                raise UsageError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("num_workers", "val_every", "save_every"):
+            if getattr(self, name) < 0:
+                raise UsageError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.time_limit_s is not None and not self.time_limit_s > 0:
+            raise UsageError(f"time_limit_s must be > 0 or None, got {self.time_limit_s}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise UsageError(f"max_steps must be >= 1 or None, got {self.max_steps}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise UsageError(f"val_fraction must lie in [0, 1), got {self.val_fraction}")
+        if len(self.smooth_weights) != 4:
+            raise UsageError(f"smooth_weights needs one weight per prediction (4), got {self.smooth_weights}")
+        object.__setattr__(self, "smooth_weights", tuple(float(w) for w in self.smooth_weights))
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["smooth_weights"] = list(self.smooth_weights)
+        return out
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What a run ends with. ``model`` is the trained network (unwrapped, in train mode)."""
+
+    model: DTDNet
+    config: DTDConfig
+    step: int  # optimizer steps taken in all (resumed runs included)
+    epoch: int  # completed epochs
+    last_checkpoint: Path | None  # None on ranks other than 0
+    best_checkpoint: Path | None
+    best_val_loss: float | None
+    last_train_loss: float | None  # total loss of the last step (mean over processes)
+    log_path: Path | None
+
+
+# ---------------------------------------------------------------------------------------------
+# losses of one batch
+
+
+def training_intrinsics(cfg: DTDConfig, height: int, width: int, batch: int = 1, *,
+                        dtype=torch.float32, device=None) -> torch.Tensor:
+    """K (B, 3, 3) for the reference-unit warp: the authors' RobotCar K at ``height`` x ``width``
+    with fx = fy = ``cfg.reference_focal_px * width / cfg.input_width``.
+
+    With the unit-baseline pose the warp shifts a pixel by ``fx * disp / 100`` =
+    ``cfg.px_per_unit(width) * disp``, so the loss and the exported units agree for every
+    config (at the default 192x320 this is the authors' training K exactly).
+    """
+    k = reference_intrinsics(height, width, batch, dtype=torch.float64)  # [B, 3, 3]
+    fx = cfg.reference_focal_px * width / cfg.input_width
+    k[:, 0, 0] = fx
+    k[:, 1, 1] = fx
+    return k.to(dtype=dtype, device=device)
+
+
+def step_losses(model: torch.nn.Module, cfg: DTDConfig, left: torch.Tensor, right: torch.Tensor, *,
+                units: str, beta1: float = 1.0, beta2: float = 0.1,
+                smooth_weights: Sequence[float] = DEFAULT_SMOOTH_WEIGHTS, K: torch.Tensor | None = None,
+                pose: torch.Tensor | None = None) -> tuple[dict[str, torch.Tensor], dict]:
+    """Training forward and every loss term for one batch.
+
+    Args:
+        model: a DTDNet (or DDP around one) in train mode.
+        cfg: its config (reference units take fx from it, see :func:`training_intrinsics`).
+        left, right: [0, 1] RGB of shape (B, 3, H, W).
+        units: "pixels" or "reference" (the predictions are read in these units).
+        K, pose: reference units only; default ``training_intrinsics`` and the unit-baseline pose.
+
+    Returns (losses of :func:`export.losses.compute_losses`, the model's output dict).
+    """
+    out = model(left, right)
+    if units == "reference" and K is None:
+        b, _, h, w = left.shape
+        K = training_intrinsics(cfg, h, w, b, dtype=left.dtype, device=left.device)
+    losses = compute_losses(out["preds"], left, right, out["nn_distance_fine"], units=units, K=K, pose=pose,
+                            beta1=beta1, beta2=beta2, smooth_weights=smooth_weights)
+    return losses, out
+
+
+def loss_record(losses: Mapping[str, torch.Tensor], prefix: str = "") -> dict[str, float]:
+    """Flat floats for a log line: photo_0..3, smooth_0..3, distance, photo_sum, smooth_sum, total."""
+    rec: dict[str, float] = {}
+    for key, value in losses.items():
+        v = value.detach().double().cpu()
+        if v.dim() == 0:
+            rec[prefix + key] = float(v)
+        else:
+            rec.update({f"{prefix}{key}_{i}": float(x) for i, x in enumerate(v.tolist())})
+    return rec
+
+
+# ---------------------------------------------------------------------------------------------
+# data
+
+
+def collate_pairs(items: Sequence[Mapping[str, Any]]) -> dict[str, torch.Tensor]:
+    """Stack ``left``/``right`` (B, 3, H, W) and, where every item has them, ``disp``/``valid`` (B, 1, H, W)."""
+    batch = {k: torch.stack([it[k] for it in items]) for k in ("left", "right")}  # [B, 3, H, W]
+    for k in ("disp", "valid"):
+        if all(k in it for it in items):
+            batch[k] = torch.stack([it[k] for it in items])  # [B, 1, H, W]
+    return batch
+
+
+class ResumableSampler(DistributedSampler):
+    """DistributedSampler (also for one process) that can start ``start`` samples into an epoch.
+
+    Epoch ``e`` is the permutation of ``torch.Generator().manual_seed(seed + e)``, padded to a
+    multiple of the number of processes and dealt out by rank, so where a run stopped fixes
+    exactly what comes next.
+    """
+
+    def __init__(self, dataset: Dataset, num_replicas: int, rank: int, seed: int, shuffle: bool = True) -> None:
+        super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=shuffle, seed=seed, drop_last=False)
+        self.start = 0
+
+    def __iter__(self) -> Iterator[int]:
+        indices = list(super().__iter__())
+        return iter(indices[self.start:])
+
+    def __len__(self) -> int:
+        return max(self.num_samples - self.start, 0)
+
+
+def split_dataset(dataset: Dataset, val_fraction: float, seed: int) -> tuple[Dataset, Dataset | None]:
+    """A seeded split into (train, val); no val when the fraction is 0 or the set has one pair."""
+    n = len(dataset)
+    if val_fraction <= 0 or n < 2:
+        return dataset, None
+    n_val = min(max(1, int(round(val_fraction * n))), n - 1)
+    perm = torch.randperm(n, generator=torch.Generator().manual_seed(seed)).tolist()
+    return Subset(dataset, sorted(perm[n_val:])), Subset(dataset, sorted(perm[:n_val]))
+
+
+# ---------------------------------------------------------------------------------------------
+# distributed set-up
+
+
+@dataclass(frozen=True)
+class _Dist:
+    rank: int
+    world: int
+    device: torch.device
+    owns_group: bool  # this call initialised the process group and destroys it
+
+
+def _setup_distributed(device: str | None) -> _Dist:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    cuda = torch.cuda.is_available()
+    if device is not None:
+        dev = torch.device(device)
+    else:
+        dev = torch.device(f"cuda:{local_rank}") if cuda else torch.device("cpu")
+    if dev.type == "cuda":
+        torch.cuda.set_device(dev)
+    owns = False
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if dev.type == "cuda" else "gloo")
+        owns = True
+    if dist.is_initialized():
+        return _Dist(dist.get_rank(), dist.get_world_size(), dev, owns)
+    return _Dist(0, 1, dev, False)
+
+
+# ---------------------------------------------------------------------------------------------
+# model construction, checkpoint state
+
+
+def _rng_state() -> dict[str, Any]:
+    np_state = np.random.get_state()
+    state: dict[str, Any] = {
+        "torch": torch.get_rng_state(),
+        "numpy": torch.from_numpy(np.asarray(np_state[1], dtype=np.int64)),
+        "numpy_pos": int(np_state[2]),
+        "python": list(random.getstate()[1]),
+    }
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def _set_rng_state(state: Mapping[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(("MT19937", state["numpy"].numpy().astype(np.uint32), state["numpy_pos"], 0, 0.0))
+    random.setstate((3, tuple(state["python"]), None))
+    if "cuda" in state and torch.cuda.is_available() and len(state["cuda"]) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _load_encoder(model: DTDNet, dino_weights: str | os.PathLike | None, extra: Mapping[str, Any],
+                  path: str | os.PathLike | None) -> str | None:
+    """Encoder weights from the checkpoint's ``extra`` when it carries them, else from ``dino_weights``.
+
+    Returns the sha256 of the DINO file used (None when the weights are random or the checkpoint's).
+    """
+    if "encoder_state" in extra:
+        if dino_weights is not None:
+            raise UsageError(f"{str(path)!r} carries its own encoder weights; do not pass dino weights with it")
+        load_into(model.encoder, extra["encoder_state"], path, "encoder")
+        return None
+    if dino_weights is None:
+        if "encoder_sha256" in extra:
+            raise UsageError(f"{str(path)!r} was trained on the DINO weights with sha256 {extra['encoder_sha256']}; "
+                             "pass that file as dino weights")
+        log.warning("no DINO weights: the encoder is randomly initialised (seeded)")
+        return None
+    digest = load_encoder_weights(model.encoder, dino_weights)
+    if "encoder_sha256" in extra and extra["encoder_sha256"] != digest:
+        raise ModelError(f"{str(path)!r} was trained on DINO weights with sha256 {extra['encoder_sha256']}, "
+                         f"but {str(dino_weights)!r} has sha256 {digest}")
+    return digest
+
+
+def _same_architecture(a: DTDConfig, b: DTDConfig) -> bool:
+    return a.replace(disparity_units="pixels", extra={}) == b.replace(disparity_units="pixels", extra={})
+
+
+def build_model(model_cfg: DTDConfig | None, train_cfg: TrainConfig, dino_weights=None, init_checkpoint=None,
+                resume_payload: Mapping[str, Any] | None = None, resume_path=None) -> tuple[DTDNet, str | None]:
+    """The network to train, its head and encoder loaded; returns (model, DINO sha256 or None).
+
+    The architecture comes from the resumed or initialising package checkpoint when there is one
+    (``model_cfg`` must then be None or the same architecture), else from ``model_cfg``. The
+    disparity units become ``train_cfg.units`` (a resumed run must keep its units).
+    """
+    head_state, extra, source = None, {}, None
+    cfg = model_cfg
+    if resume_payload is not None:
+        ckpt_cfg = DTDConfig.from_dict(resume_payload["config"])
+        if model_cfg is not None and not _same_architecture(model_cfg, ckpt_cfg):
+            raise UsageError(f"the architecture given differs from the one in {str(resume_path)!r}; "
+                             "a resumed run takes its architecture from the checkpoint")
+        if ckpt_cfg.disparity_units != train_cfg.units:
+            raise UsageError(f"{str(resume_path)!r} trains in {ckpt_cfg.disparity_units!r} units, "
+                             f"not {train_cfg.units!r}; resume with the same units")
+        cfg, head_state, extra, source = ckpt_cfg, resume_payload["model"], dict(resume_payload.get("extra", {})), resume_path
+    elif init_checkpoint is not None:
+        obj, _ = read_weights_file(init_checkpoint)
+        head_state, ckpt_cfg, layout = head_state_from(obj, init_checkpoint)
+        source = init_checkpoint
+        if ckpt_cfg is not None:
+            if model_cfg is not None and not _same_architecture(model_cfg, ckpt_cfg):
+                raise UsageError(f"the architecture given differs from the one in {str(init_checkpoint)!r}; "
+                                 "the checkpoint's is used, so give none")
+            cfg = ckpt_cfg
+            extra = dict(obj.get("extra", {}))
+            extra.pop("encoder_sha256", None)  # a fine-tune may use any DINO file
+        if cfg is not None and cfg.disparity_units != train_cfg.units:
+            log.warning("%s was trained in %r units; fine-tuning in %r units rescales its output by %g",
+                        init_checkpoint, cfg.disparity_units, train_cfg.units,
+                        cfg.px_per_unit() / cfg.replace(disparity_units=train_cfg.units).px_per_unit())
+    cfg = (cfg or DTDConfig()).replace(disparity_units=train_cfg.units)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(train_cfg.seed)
+        model = DTDNet(cfg)
+    digest = _load_encoder(model, dino_weights, extra, source)
+    if head_state is not None:
+        load_head_weights(model, head_state, source)
+    return model, digest
+
+
+# ---------------------------------------------------------------------------------------------
+# validation
+
+
+@torch.no_grad()
+def evaluate(model: DTDNet, dataset: Dataset, train_cfg: TrainConfig, device: torch.device | str = "cpu",
+             batch_size: int | None = None) -> dict[str, float]:
+    """Mean loss terms over ``dataset`` (``val_<term>``) and, where items carry ground truth
+    ``disp`` (pixels) and ``valid``, ``val_epe_px``: mean |disparity - gt| in pixels over valid pixels.
+
+    Runs the training forward (the model stays in train mode) without gradients.
+    """
+    loader = DataLoader(dataset, batch_size=batch_size or train_cfg.batch_size, shuffle=False,
+                        num_workers=train_cfg.num_workers, collate_fn=collate_pairs)
+    sums: dict[str, float] = {}
+    n_pairs, err_sum, err_count = 0, 0.0, 0
+    for batch in loader:
+        left, right = batch["left"].to(device), batch["right"].to(device)
+        losses, out = step_losses(model, model.config, left, right, units=train_cfg.units, beta1=train_cfg.beta1,
+                                  beta2=train_cfg.beta2, smooth_weights=train_cfg.smooth_weights)
+        b = left.shape[0]
+        for k, v in loss_record(losses, "val_").items():
+            sums[k] = sums.get(k, 0.0) + v * b
+        n_pairs += b
+        if "disp" in batch:
+            gt = batch["disp"].to(device)  # [B, 1, H, W] pixels
+            valid = batch["valid"].to(device) if "valid" in batch else torch.ones_like(gt, dtype=torch.bool)
+            err = (out["disparity"] - gt).abs()[valid]
+            err_sum += float(err.double().sum())
+            err_count += int(err.numel())
+    rec = {k: v / n_pairs for k, v in sums.items()}
+    if err_count:
+        rec["val_epe_px"] = err_sum / err_count
+    return rec
+
+
+# ---------------------------------------------------------------------------------------------
+# the loop
+
+
+def _reduce_mean(values: torch.Tensor, world: int) -> torch.Tensor:
+    if world > 1:
+        values = values.clone()
+        dist.all_reduce(values)
+        values /= world
+    return values
+
+
+class _RunLog:
+    """JSON-lines log on rank 0 (appended, flushed per line); a no-op elsewhere."""
+
+    def __init__(self, path: Path | None) -> None:
+        self.path = path
+        self._fh = open(path, "a", encoding="utf-8") if path is not None else None
+
+    def write(self, record: Mapping[str, Any]) -> None:
+        if self._fh is not None:
+            self._fh.write(json.dumps(record, sort_keys=True) + "\n")
+            self._fh.flush()
+
+    def close(self) -> None:
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+
+
+def train(model_cfg: DTDConfig | None, train_cfg: TrainConfig, dataset: Dataset, val_dataset: Dataset | None = None,
+          dino_weights: str | os.PathLike | None = None, resume: str | os.PathLike | None = None, *,
+          init_checkpoint: str | os.PathLike | None = None) -> TrainResult:
+    """Train the DTD head on ``dataset`` (items with ``left``/``right`` (3, H, W) in [0, 1]).
+
+    Args:
+        model_cfg: architecture of a new model; None to take it from ``resume``/``init_checkpoint``.
+            Its ``disparity_units`` is replaced by ``train_cfg.units``.
+        train_cfg: see :class:`TrainConfig`.
+        dataset: training pairs at the model's input size.
+        val_dataset: validation pairs; None holds out ``train_cfg.val_fraction`` of ``dataset``.
+        dino_weights: the official DINO file for the encoder; None gives a seeded random encoder
+            (tests, reduced-encoder runs), whose weights then go into every checkpoint.
+        resume: a ``last.pth`` (or ``best.pth``) of this trainer: continues exactly where it stopped.
+        init_checkpoint: initial head weights (the authors' checkpoint or one of ours).
+
+    Returns a :class:`TrainResult`. Writes ``last.pth``, ``best.pth`` (lowest validation total
+    loss; lowest training total loss over the interval when there is no validation set) and
+    ``train_log.jsonl`` into ``train_cfg.out_dir`` (rank 0 only).
+    """
+    if resume is not None and init_checkpoint is not None:
+        raise UsageError("give either resume or init_checkpoint, not both")
+    ctx = _setup_distributed(train_cfg.device)
+    deterministic = torch.are_deterministic_algorithms_enabled()
+    try:
+        if train_cfg.deterministic:
+            torch.use_deterministic_algorithms(True)
+        return _train(model_cfg, train_cfg, dataset, val_dataset, dino_weights, resume, init_checkpoint, ctx)
+    finally:
+        torch.use_deterministic_algorithms(deterministic)
+        if ctx.owns_group:
+            dist.destroy_process_group()
+
+
+def _train(model_cfg, train_cfg: TrainConfig, dataset, val_dataset, dino_weights, resume, init_checkpoint,
+           ctx: _Dist) -> TrainResult:
+    rank0 = ctx.rank == 0
+    payload = read_package_checkpoint(resume) if resume is not None else None
+    model, digest = build_model(model_cfg, train_cfg, dino_weights, init_checkpoint, payload, resume)
+    cfg = model.config
+    model.to(ctx.device)
+    model.train()
+    params = model.trainable_parameters()
+    if not params:
+        raise UsageError("the model has no trainable parameters")
+    optimizer = torch.optim.Adam(params, lr=train_cfg.lr, weight_decay=0.0)
+    net: torch.nn.Module = model
+    if ctx.world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None)
+
+    if val_dataset is None:
+        train_set, val_set = split_dataset(dataset, train_cfg.val_fraction, train_cfg.seed)
+    else:
+        train_set, val_set = dataset, val_dataset
+    sampler = ResumableSampler(train_set, ctx.world, ctx.rank, train_cfg.seed)
+    steps_per_epoch = math.ceil(sampler.num_samples / train_cfg.batch_size)
+    total_steps = train_cfg.epochs * steps_per_epoch
+    if train_cfg.max_steps is not None:
+        total_steps = min(total_steps, train_cfg.max_steps)
+
+    step, epoch, start_sample, best = 0, 0, 0, None
+    if payload is not None:
+        optimizer.load_state_dict(payload["optimizer"])
+        for group in optimizer.param_groups:  # the lr of this run (constant), not the stored one
+            group["lr"] = train_cfg.lr
+        extra = payload.get("extra", {})
+        step, epoch = int(payload["step"]), int(extra.get("epoch", 0))
+        start_sample = int(extra.get("samples_in_epoch", 0))
+        best = extra.get("best_loss")
+        if int(extra.get("world_size", ctx.world)) != ctx.world:
+            log.warning("resuming a %s-process run on %d processes: the data order is not the original one",
+                        extra.get("world_size"), ctx.world)
+        if "rng" in extra:
+            _set_rng_state(extra["rng"])
+    out_dir = Path(train_cfg.out_dir)
+    if rank0:
+        try:
+            out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise OutputError(f"cannot create the output folder {out_dir}: {e}") from None
+    runlog = _RunLog(out_dir / LOG_NAME if rank0 else None)
+    keep_encoder = digest is None or not cfg.freeze_encoder
+    state = {"best": best, "saved_step": -1, "val_step": -1, "interval": []}
+
+    def save(name: str) -> Path:
+        extra = {"train_config": train_cfg.to_dict(), "epoch": epoch, "samples_in_epoch": start_sample,
+                 "best_loss": state["best"], "world_size": ctx.world, "rng": _rng_state()}
+        if keep_encoder:
+            extra["encoder_state"] = {k: v.detach().cpu() for k, v in model.encoder.state_dict().items()}
+        else:
+            extra["encoder_sha256"] = digest
+        path = out_dir / name
+        save_checkpoint(path, model, cfg, optimizer=optimizer, step=step, extra=extra)
+        return path
+
+    def validate() -> None:
+        """Rank 0 only: log the validation losses; keep best.pth."""
+        if val_set is not None:
+            rec = evaluate(model, val_set, train_cfg, ctx.device)
+            score = rec["val_total"]
+        elif state["interval"]:
+            rec, score = {}, float(np.mean(state["interval"]))
+        else:
+            return
+        state["interval"] = []
+        state["val_step"] = step
+        runlog.write({"kind": "val", "step": step, "epoch": epoch, "time": time.time(), **rec})
+        if state["best"] is None or score < state["best"]:
+            state["best"] = score
+            save(BEST)
+            log.info("step %d: best loss %.6g, saved %s", step, score, out_dir / BEST)
+
+    loader_gen = torch.Generator()
+    loader = DataLoader(train_set, batch_size=train_cfg.batch_size, sampler=sampler, collate_fn=collate_pairs,
+                        num_workers=train_cfg.num_workers, generator=loader_gen,
+                        pin_memory=ctx.device.type == "cuda")
+    if rank0 and step == 0 and train_cfg.val_at_start and val_set is not None:
+        validate()
+    bar = Progress(total_steps, "train", enabled=train_cfg.progress if rank0 else False)
+    bar.update(min(step, total_steps))
+    last_loss = None
+    t_run = time.perf_counter()
+
+    def out_of_time() -> bool:
+        if train_cfg.time_limit_s is None:
+            return False
+        late = torch.tensor([time.perf_counter() - t_run >= train_cfg.time_limit_s], device=ctx.device)
+        return bool(_reduce_mean(late.float(), ctx.world) > 0)  # every process stops at the same step
+    try:
+        while step < total_steps and not out_of_time():
+            sampler.set_epoch(epoch)
+            sampler.start = start_sample
+            loader_gen.manual_seed(train_cfg.seed + epoch)
+            t0 = time.perf_counter()
+            for batch in loader:
+                left = batch["left"].to(ctx.device, non_blocking=True)
+                right = batch["right"].to(ctx.device, non_blocking=True)
+                optimizer.zero_grad(set_to_none=True)
+                losses, _ = step_losses(net, cfg, left, right, units=train_cfg.units, beta1=train_cfg.beta1,
+                                        beta2=train_cfg.beta2, smooth_weights=train_cfg.smooth_weights)
+                losses["total"].backward()
+                optimizer.step()
+                step += 1
+                start_sample += left.shape[0]
+                keys = list(losses)
+                flat = torch.cat([losses[k].detach().reshape(-1) for k in keys])  # [n_terms], e.g. photo -> 4
+                flat = _reduce_mean(flat, ctx.world)
+                t1 = time.perf_counter()
+                pairs_per_s = left.shape[0] * ctx.world / max(t1 - t0, 1e-9)
+                t0 = t1
+                rec, i = {}, 0
+                for k in keys:
+                    n = losses[k].numel()
+                    rec.update({k: float(flat[i])} if losses[k].dim() == 0 else
+                               {f"{k}_{j}": float(flat[i + j]) for j in range(n)})
+                    i += n
+                last_loss = rec["total"]
+                state["interval"].append(last_loss)
+                if rank0:
+                    if step % train_cfg.log_every == 0 or step == total_steps:
+                        runlog.write({"kind": "train", "step": step, "epoch": epoch, "lr": train_cfg.lr,
+                                      "pairs_per_s": pairs_per_s, "time": time.time(),
+                                      "elapsed_s": time.perf_counter() - t_run, **rec})
+                    bar.label = (f"loss {rec['total']:.4f} (photo {rec['photo_sum']:.4f} dist {rec['distance']:.4f} "
+                                 f"smooth {rec['smooth_sum']:.4f}) {pairs_per_s:.1f} pairs/s")
+                    bar.update()
+                    if train_cfg.val_every and step % train_cfg.val_every == 0:
+                        validate()
+                    if train_cfg.save_every and step % train_cfg.save_every == 0:
+                        save(LAST)
+                        state["saved_step"] = step
+                if step >= total_steps or out_of_time():
+                    break
+            if start_sample >= sampler.num_samples:
+                epoch += 1
+                start_sample = 0
+                if rank0:
+                    if not train_cfg.val_every:
+                        validate()
+                    if not train_cfg.save_every:
+                        save(LAST)
+                        state["saved_step"] = step
+        if rank0:
+            if state["val_step"] != step:
+                validate()
+            if state["saved_step"] != step:
+                save(LAST)
+    finally:
+        bar.close()
+        runlog.close()
+    if ctx.world > 1:
+        dist.barrier()
+    return TrainResult(model=model, config=cfg, step=step, epoch=epoch,
+                       last_checkpoint=out_dir / LAST if rank0 else None,
+                       best_checkpoint=out_dir / BEST if rank0 else None,
+                       best_val_loss=state["best"], last_train_loss=last_loss,
+                       log_path=runlog.path)
