@@ -1,0 +1,226 @@
+"""``dtd-export``: export a DTD checkpoint to one self-contained ONNX file (optionally int8 too).
+
+    dtd-export --dino-weights PATH [--checkpoint PATH] [--encoder dino_vits8|dinov2_vits14]
+               [--height H --width W] [--zeta Z] [--normalization none|imagenet]
+               [--quantize int8 [--calibration-images DIR] [--eval-pairs DIR]]
+               [--random-init] [--check] [--debug] -o model.onnx
+
+The architecture comes from the checkpoint when it carries a config (package checkpoints);
+a flag that contradicts it is a usage error. For the authors' checkpoint (no config) or
+``--random-init`` without a checkpoint, the config is ``DTDConfig`` defaults (or
+``DTDConfig.dinov2_vits14()``) with ``--zeta`` / ``--normalization`` applied. ``--height`` /
+``--width`` set the exported input size (default: the config's).
+
+``--random-init`` keeps the head untrained (a checkpoint, if given, supplies only the
+architecture) and the metadata says ``weights=random``; without ``--dino-weights`` the
+encoder is random too. With ``--quantize int8`` the int8 model is written next to the fp32
+one as ``<name>.int8.onnx``; both appear or neither does.
+
+Progress goes to stderr; the written paths are printed on stdout. Errors: one line on stderr,
+exit code from :mod:`dtd_runtime.errors` (usage 2, input 3, model 5, output 6).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import traceback
+from pathlib import Path
+from typing import Sequence
+
+from dtd_runtime.errors import DTDError, ModelError, UsageError
+
+log = logging.getLogger("export.cli")
+PROG = "dtd-export"
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # argparse would sys.exit(2); raise ours instead
+        raise UsageError(message)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog=PROG, description="Export the DTD network to ONNX (see the module docstring).")
+    p.add_argument("--dino-weights", type=Path, help="official DINO ViT-S/8 (or DINOv2 ViT-S/14) weights file")
+    p.add_argument("--checkpoint", type=Path, help="the authors' DTD checkpoint or a dtd-runtime checkpoint")
+    p.add_argument("--encoder", choices=("dino_vits8", "dinov2_vits14"), help="encoder (must match the checkpoint)")
+    p.add_argument("--height", type=int, help="input height baked into the graph (default: the config's)")
+    p.add_argument("--width", type=int, help="input width baked into the graph (default: the config's)")
+    p.add_argument("--zeta", type=float, help="feature-distance mask threshold (default: the config's, 0.2)")
+    p.add_argument("--normalization", choices=("none", "imagenet"),
+                   help="input normalisation inside the graph (default 'none', the authors' test.py)")
+    p.add_argument("--quantize", choices=("int8",), help="also write an int8 model <name>.int8.onnx")
+    p.add_argument("--calibration-images", type=Path,
+                   help="folder of pair folders (left.*, right.*): static int8 calibrated on them (default: dynamic)")
+    p.add_argument("--eval-pairs", type=Path,
+                   help="folder of pair folders for the int8 deviation (default: synthetic pairs)")
+    p.add_argument("--random-init", action="store_true", help="untrained head (explicit; metadata says random)")
+    p.add_argument("--check", action="store_true",
+                   help="compare onnxruntime with torch on a synthetic pair; fail beyond 1e-3 px / 0.1%% mask")
+    p.add_argument("--opset", type=int, default=18, help="ONNX opset (>= 18)")
+    p.add_argument("-o", "--output", type=Path, required=True, help="output .onnx path")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    return p
+
+
+def _config_for(args: argparse.Namespace):
+    """(config to build, checkpoint config or None); UsageError on contradicting flags."""
+    from export.checkpoints import head_state_from, read_weights_file
+    from export.config import DTDConfig
+
+    ckpt_cfg = None
+    if args.checkpoint is not None:
+        obj, _ = read_weights_file(args.checkpoint)
+        _, ckpt_cfg, layout = head_state_from(obj, args.checkpoint)
+        if ckpt_cfg is None and args.random_init:
+            raise UsageError(f"--random-init with {str(args.checkpoint)!r}: the authors' checkpoint carries no "
+                             "config to take the architecture from; drop --checkpoint or --random-init")
+    if ckpt_cfg is not None:
+        for flag, value in (("encoder", args.encoder), ("zeta", args.zeta), ("normalization", args.normalization)):
+            if value is not None and value != getattr(ckpt_cfg, flag):
+                raise UsageError(f"--{flag} {value} contradicts the checkpoint {str(args.checkpoint)!r}, whose "
+                                 f"config has {flag}={getattr(ckpt_cfg, flag)!r}; omit the flag")
+        return ckpt_cfg, ckpt_cfg
+    overrides = {k: v for k, v in (("zeta", args.zeta), ("normalization", args.normalization)) if v is not None}
+    if args.encoder == "dinov2_vits14":
+        return DTDConfig.dinov2_vits14(**overrides), None
+    return DTDConfig(**overrides), None
+
+
+def run(args: argparse.Namespace) -> list[Path]:
+    """Do the export; return the written paths."""
+    import export
+    from dtd_runtime.io import atomic_output
+    from export.checkpoints import sha256_file
+    from export.onnx_export import PARITY_MAX_DISPARITY_PX, PARITY_MAX_MASK_SHARE, check_output_path, export_onnx
+    from export.quantize import quantize_int8, synthetic_pairs
+
+    if args.checkpoint is None and not args.random_init:
+        raise UsageError("--checkpoint is required (or pass --random-init for an untrained head, explicitly)")
+    if args.dino_weights is None and not args.random_init:
+        raise UsageError("--dino-weights is required (the official DINO checkpoint file)")
+    if args.quantize is None and (args.calibration_images is not None or args.eval_pairs is not None):
+        raise UsageError("--calibration-images / --eval-pairs only make sense with --quantize int8")
+    for flag in ("height", "width"):
+        value = getattr(args, flag)
+        if value is not None and value <= 0:
+            raise UsageError(f"--{flag} {value} must be a positive integer")
+    out = check_output_path(args.output)
+    int8_out = out.with_name(out.stem + ".int8" + (out.suffix or ".onnx")) if args.quantize else None
+    if int8_out is not None:
+        check_output_path(int8_out)
+    for flag in ("dino_weights", "checkpoint"):
+        path = getattr(args, flag)
+        if path is not None and not path.is_file():
+            raise ModelError(f"--{flag.replace('_', '-')} {str(path)!r} does not exist or is not a file")
+    for flag in ("calibration_images", "eval_pairs"):
+        path = getattr(args, flag)
+        if path is not None and not path.is_dir():
+            raise UsageError(f"--{flag.replace('_', '-')} {str(path)!r} is not a folder")
+
+    config, ckpt_cfg = _config_for(args)
+    height = args.height if args.height is not None else config.input_height
+    width = args.width if args.width is not None else config.input_width
+    config.check_input_size(height, width)  # before loading any weights
+    if args.random_init:
+        loaded = export.load_model(args.dino_weights, None, config=config, random_encoder=args.dino_weights is None,
+                                   details=True)
+        sources = dict(loaded.sources)
+        if args.checkpoint is not None:  # the architecture came from it
+            sources[args.checkpoint.name] = sha256_file(args.checkpoint)
+        log.info("random-init: head untrained%s", "" if args.dino_weights else ", encoder untrained")
+    else:
+        loaded = export.load_model(args.dino_weights, args.checkpoint, config=None if ckpt_cfg else config,
+                                   details=True)
+        sources = dict(loaded.sources)
+    parity_pairs = None
+    if args.check:
+        _, left, right = synthetic_pairs(height, width, 1)[0]
+        parity_pairs = [(left, right)]
+    written = []
+    with atomic_output(out) as tmp:  # the fp32 model appears only once everything succeeded
+        report = export_onnx(loaded, tmp, height=height, width=width, opset=args.opset,
+                             sources=sources, parity_pairs=parity_pairs)
+        if report.parity is not None and not report.parity.ok():
+            raise ModelError(f"--check failed: onnxruntime vs torch max |disparity diff| "
+                             f"{report.parity.max_abs_disparity_px:.3g} px (limit {PARITY_MAX_DISPARITY_PX}), mask "
+                             f"disagreement {100 * report.parity.mask_disagreement:.3g}% "
+                             f"(limit {100 * PARITY_MAX_MASK_SHARE}%)")
+        if args.check:
+            _check_runtime_loads(tmp)
+        if int8_out is not None:
+            q = quantize_int8(tmp, int8_out, calibration_images=args.calibration_images, eval_pairs=args.eval_pairs)
+            written.append(q.path)
+    written.insert(0, out)
+    log.info("exported %s (%.1f MB, %dx%d, %s weights) in %.1f s", out, report.size_bytes / 1e6, height, width,
+             report.weights, report.seconds)
+    return written
+
+
+def _check_runtime_loads(path: Path) -> None:
+    """The written file loads in onnxruntime and its metadata passes the runtime's contract parser."""
+    from dtd_runtime.contract import parse_contract
+    from export.onnx_export import ort_session
+
+    session = ort_session(path)
+    parse_contract(session.get_modelmeta().custom_metadata_map, source=str(path))
+    log.info("check: onnxruntime loads the model and its metadata contract parses")
+
+
+class _StderrHandler(logging.StreamHandler):
+    """Writes to whatever ``sys.stderr`` is at emit time (main() may run many times in one process)."""
+
+    @property
+    def stream(self):  # type: ignore[override]
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value) -> None:
+        pass
+
+
+def _setup_logging(debug: bool) -> None:
+    handler = _StderrHandler()
+    handler.setFormatter(logging.Formatter(f"{PROG}: %(message)s"))
+    for name in ("export", "dtd_runtime"):
+        logger = logging.getLogger(name)
+        logger.setLevel(logging.DEBUG if debug else logging.INFO)
+        for old in [h for h in logger.handlers if isinstance(h, _StderrHandler)]:
+            logger.removeHandler(old)
+        logger.addHandler(handler)
+        logger.propagate = False
+    # their INFO chatter (and torch's "torchvision is not installed") is not progress
+    for noisy, level in (("onnxscript", logging.WARNING), ("onnx_ir", logging.WARNING), ("torch.onnx", logging.ERROR)):
+        logging.getLogger(noisy).setLevel(level)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    try:
+        try:
+            args = build_parser().parse_args(argv)
+        except SystemExit as exc:  # --help
+            return int(exc.code or 0)
+        _setup_logging(args.debug)
+        for path in run(args):
+            print(path)
+        return 0
+    except DTDError as exc:
+        if debug:
+            traceback.print_exc()
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # a bug, not a user error: still one line unless --debug
+        if debug:
+            traceback.print_exc()
+        print(f"{PROG}: internal error: {type(exc).__name__}: {exc} (rerun with --debug)", file=sys.stderr)
+        return DTDError.exit_code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
