@@ -40,6 +40,7 @@ import cv2
 import numpy as np
 
 from dtd_runtime.errors import CalibrationError, InputError
+from dtd_runtime.io import checked_path
 
 log = logging.getLogger(__name__)
 
@@ -174,7 +175,7 @@ class StereoCalibration:
     @classmethod
     def from_file(cls, path: str | os.PathLike) -> "StereoCalibration":
         """Load a calibration file, detecting its format (see the module docstring)."""
-        p = Path(path)
+        p = checked_path(path, "calibration", CalibrationError)
         source = str(path)
         try:
             if p.stat().st_size > MAX_CALIB_BYTES:
@@ -267,13 +268,38 @@ class Rectifier:
 
 
 # ---- format readers -------------------------------------------------------
-def _fs_value(node) -> Any:
+#: most values an OpenCV FileStorage sequence or matrix may hold here (calibration matrices are tiny)
+_FS_MAX_VALUES = 64
+
+
+def _fs_matrix(node, source: str) -> np.ndarray:
+    """An ``!!opencv-matrix`` map read entry by entry.
+
+    ``FileNode.mat()`` is not used: in OpenCV 5.1 it corrupts the heap on a
+    matrix lacking ``cols`` (found by tests/runtime/test_fuzz.py), so rows,
+    cols and data are checked here first and the array is built in numpy.
+    """
+    rows, cols, data = node.getNode("rows"), node.getNode("cols"), node.getNode("data")
+    if not (rows.isInt() and cols.isInt() and data.isSeq()):
+        raise CalibrationError(f"{source}: malformed opencv-matrix (needs integer rows, cols and a data list)")
+    r, c, n = int(rows.real()), int(cols.real()), data.size()
+    if not (1 <= r <= _FS_MAX_VALUES and 1 <= c <= _FS_MAX_VALUES and r * c == n <= _FS_MAX_VALUES):
+        raise CalibrationError(f"{source}: opencv-matrix of {r}x{c} with {n} values (expected a small full matrix)")
+    items = [data.at(i) for i in range(n)]
+    if not all(item.isInt() or item.isReal() for item in items):
+        raise CalibrationError(f"{source}: opencv-matrix data holds non-numeric values")
+    return np.array([item.real() for item in items], np.float64).reshape(r, c)
+
+
+def _fs_value(node, source: str, depth: int = 0) -> Any:
     if node.empty() or node.isNone():
         return None
     if node.isMap():
-        return node.mat()
+        return _fs_matrix(node, source)
     if node.isSeq():
-        return [_fs_value(node.at(i)) for i in range(node.size())]
+        if depth > 2 or node.size() > _FS_MAX_VALUES:
+            raise CalibrationError(f"{source}: sequence nested too deeply or too long for a calibration value")
+        return [_fs_value(node.at(i), source, depth + 1) for i in range(node.size())]
     if node.isString():
         return node.string()
     return node.real()
@@ -282,7 +308,7 @@ def _fs_value(node) -> Any:
 def _from_opencv(text: str, source: str) -> StereoCalibration:
     try:
         fs = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
-        values = {k: _fs_value(fs.getNode(k)) for k in fs.root().keys()} if fs.isOpened() else None
+        values = {k: _fs_value(fs.getNode(k), source) for k in fs.root().keys()} if fs.isOpened() else None
     except (cv2.error, SystemError) as exc:
         msg = str(exc.__cause__ or exc).strip().splitlines()
         raise CalibrationError(f"{source}: malformed OpenCV YAML/XML ({msg[0] if msg else 'parse error'})") from None

@@ -20,14 +20,28 @@ import numpy as np
 from dtd_runtime.errors import CalibrationError, InputError
 
 
+def _number(name: str, value: object) -> float:
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise CalibrationError(f"{name}={value!r} is not a number") from None
+
+
+def _array(name: str, value: object) -> np.ndarray:
+    try:
+        return np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{name}: expected a numeric array, got {type(value).__name__}") from None
+
+
 def _check_rig(focal_px: float, baseline_m: float, doffs: float) -> tuple[float, float, float]:
     values = []
     for name, v in (("focal length", focal_px), ("baseline", baseline_m)):
-        v = float(v)
+        v = _number(name, v)
         if not math.isfinite(v) or v <= 0:
             raise CalibrationError(f"{name}={v} must be positive and finite")
         values.append(v)
-    doffs = float(doffs)
+    doffs = _number("doffs", doffs)
     if not math.isfinite(doffs):
         raise CalibrationError(f"doffs={doffs} must be finite")
     return values[0], values[1], doffs
@@ -41,7 +55,7 @@ def disparity_to_depth(disp: np.ndarray, focal_px: float, baseline_m: float, dof
     ``disp + doffs <= eps``; never divides by zero.
     """
     f, b, doffs = _check_rig(focal_px, baseline_m, doffs)
-    d = np.asarray(disp, dtype=np.float64)
+    d = _array("disparity", disp)
     valid = np.isfinite(d) & (d > eps) & (d + doffs > eps)
     depth = np.zeros(d.shape, np.float32)
     depth[valid] = (f * b / (d[valid] + doffs)).astype(np.float32)
@@ -52,7 +66,7 @@ def depth_to_disparity(depth: np.ndarray, focal_px: float, baseline_m: float, do
                        eps: float = 1e-6) -> np.ndarray:
     """Disparity in pixels (float32) from depth in metres; 0 where depth is invalid (<= eps, non-finite)."""
     f, b, doffs = _check_rig(focal_px, baseline_m, doffs)
-    z = np.asarray(depth, dtype=np.float64)
+    z = _array("depth", depth)
     valid = np.isfinite(z) & (z > eps)
     disp = np.zeros(z.shape, np.float32)
     disp[valid] = np.maximum(f * b / z[valid] - doffs, 0.0).astype(np.float32)
@@ -65,7 +79,8 @@ def disparity_scale(from_width: int, to_width: int) -> float:
     A disparity computed on an image resized from width W0 to W1 is
     multiplied by W0 / W1 (``disparity_scale(W1, W0)``) to refer to the original.
     """
-    if from_width <= 0 or to_width <= 0:
+    if not all(isinstance(v, (int, float, np.integer, np.floating)) for v in (from_width, to_width)) \
+            or not from_width > 0 or not to_width > 0:
         raise InputError(f"image widths must be positive, got {from_width} and {to_width}")
     return float(to_width) / float(from_width)
 
@@ -78,9 +93,16 @@ def resize_disparity(disp: np.ndarray, valid: np.ndarray, size: tuple[int, int])
     pixel is valid where more than half of its interpolation weight is.
     Returns (float32 disparity with 0 where invalid, bool mask).
     """
-    d = np.asarray(disp, np.float32)
+    d = _array("disparity", disp).astype(np.float32)
+    if d.ndim != 2 or np.shape(valid) != d.shape:
+        raise InputError(f"disparity {d.shape} and mask {np.shape(valid)} must be (H, W) arrays of the same shape")
+    try:
+        w, h = (int(v) for v in size)
+    except (TypeError, ValueError):
+        raise InputError(f"size={size!r}, expected (width, height)") from None
+    if w <= 0 or h <= 0 or d.size == 0:
+        raise InputError(f"cannot resize a {d.shape[1]}x{d.shape[0]} disparity to {w}x{h}")
     m = np.asarray(valid, bool) & np.isfinite(d)
-    w, h = size
     if (d.shape[1], d.shape[0]) == (w, h):
         return np.where(m, d, 0).astype(np.float32), m
     interp = cv2.INTER_LINEAR

@@ -45,12 +45,14 @@ import numpy as np
 from dtd_runtime.errors import CalibrationError, InputError
 from dtd_runtime.geometry import disparity_to_depth
 from dtd_runtime.image import decode_image
-from dtd_runtime.io import decode_pfm
+from dtd_runtime.io import checked_path, decode_pfm
 
 LOG = logging.getLogger(__name__)
 
 #: largest GT map accepted (pixels), checked from the file header before decoding where possible
 MAX_GT_PIXELS = 100_000_000
+#: GT files larger than this are refused unread (a float32 map at the pixel limit, plus headers)
+MAX_GT_FILE_BYTES = 4 * MAX_GT_PIXELS + (1 << 20)
 #: the encodings :func:`decode_gt` understands (``png_u8_div<N>`` for any integer N >= 1)
 ENCODINGS = ("png_u16_div256", "png_u8_div<N>", "pfm_float32", "npz_skimage", "npy_depth")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff")
@@ -214,7 +216,7 @@ def decode_gt(data: bytes, encoding: str, *, source: str = "GT") -> GroundTruth:
 
 def guess_encoding(path: str | Path) -> str:
     """The encoding implied by a GT file name; 8-bit PNGs need an explicit ``png_u8_div<N>``."""
-    name = Path(path).name.lower()
+    name = checked_path(path, "GT", InputError).name.lower()
     if name.endswith(".pfm"):
         return "pfm_float32"
     if name.endswith(".npz"):
@@ -228,9 +230,12 @@ def guess_encoding(path: str | Path) -> str:
 
 def read_gt(path: str | Path, encoding: str | None = None) -> GroundTruth:
     """Read a GT file; ``encoding`` defaults to :func:`guess_encoding`. Raises :class:`InputError`."""
-    encoding = encoding or guess_encoding(path)
+    p = checked_path(path, "GT", InputError)
+    encoding = encoding or guess_encoding(p)
     try:
-        data = Path(path).read_bytes()
+        if p.stat().st_size > MAX_GT_FILE_BYTES:
+            raise InputError(f"{str(path)!r}: {p.stat().st_size} bytes, larger than the GT file limit of {MAX_GT_FILE_BYTES}")
+        data = p.read_bytes()
     except OSError as exc:
         raise InputError(f"cannot read GT {str(path)!r}: {exc.strerror or exc}") from None
     return decode_gt(data, encoding, source=str(path))
@@ -430,7 +435,7 @@ def discover(root: str | Path, *, gt_file: str | Path | None = None, split_file:
     ``gt_file`` / ``split_file`` are for the RobotCar layout. Raises :class:`InputError` when
     ``root`` is not a folder or holds no usable case; bad single cases are skipped, not raised.
     """
-    root = Path(root)
+    root = checked_path(root, "dataset", InputError)
     if not root.is_dir():
         raise InputError(f"dataset {str(root)!r} is not a folder")
     for left_dir, right_dir in KITTI_IMAGE_DIRS:

@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 
 from dtd_runtime.errors import InputError, OutputError
-from dtd_runtime.io import write_bytes_atomic
+from dtd_runtime.io import checked_path, write_bytes_atomic
 
 #: default limit on decoded image size (pixels), checked before decoding
 DEFAULT_MAX_PIXELS = 50_000_000
@@ -192,7 +192,7 @@ def decode_image(data: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS, source: s
 
 def read_image(path: str | os.PathLike, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
     """Read an image file; raises :class:`InputError` naming the file and the problem."""
-    p = Path(path)
+    p = checked_path(path, "image", InputError)
     try:
         if not p.is_file():
             raise InputError(f"{str(path)!r}: no such file" if not p.exists() else f"{str(path)!r}: not a file")
@@ -235,7 +235,8 @@ def to_float_rgb(image: np.ndarray, *, bits: int | None = None, color_order: str
         b = bits if bits is not None else uint16_bits(image)
         out = image.astype(np.float32) / float((1 << b) - 1)
     else:
-        out = image.astype(np.float32)
+        with np.errstate(over="ignore"):  # beyond float32 becomes +-inf, clipped to [0, 1] below
+            out = image.astype(np.float32)
     out = np.clip(out, 0.0, 1.0)
     channels = out.shape[2]
     if channels == 1:
@@ -247,8 +248,24 @@ def to_float_rgb(image: np.ndarray, *, bits: int | None = None, color_order: str
 
 
 # ---- encoders and writers ---------------------------------------------------
+def _float_map(array: object, what: str) -> np.ndarray:
+    """A numeric (H, W) array as float64; :class:`OutputError` otherwise (these are outputs being written)."""
+    try:
+        arr = np.asarray(array, np.float64)
+    except (TypeError, ValueError):
+        raise OutputError(f"{what}: expected a numeric (H, W) array, got {type(array).__name__}") from None
+    if arr.ndim != 2:
+        raise OutputError(f"{what}: expected shape (H, W), got {arr.shape}")
+    return arr
+
+
 def _encode(ext: str, image: np.ndarray) -> bytes:
-    ok, buf = cv2.imencode(ext, image)
+    if image.ndim not in (2, 3) or image.size == 0:
+        raise OutputError(f"cannot encode an image of shape {image.shape} as {ext} (expected (H, W) or (H, W, C))")
+    try:
+        ok, buf = cv2.imencode(ext, image)
+    except cv2.error:
+        ok = False
     if not ok:
         raise OutputError(f"cannot encode a {image.dtype} image of shape {image.shape} as {ext}")
     return buf.tobytes()
@@ -256,7 +273,7 @@ def _encode(ext: str, image: np.ndarray) -> bytes:
 
 def encode_disparity_png16(disp: np.ndarray, mask: np.ndarray | None = None) -> bytes:
     """KITTI convention: uint16 = round(px * 256), clipped to [1, 65535] where valid, 0 where invalid."""
-    d = np.asarray(disp, np.float64)
+    d = _float_map(disp, "disparity")
     valid = np.isfinite(d) & (d > 0)
     if mask is not None:
         valid &= np.asarray(mask, bool)
@@ -276,7 +293,9 @@ def colorize_disparity(disp: np.ndarray, mask: np.ndarray) -> np.ndarray:
     Scaled between the 2nd and 98th percentiles of the valid disparities;
     invalid pixels are black.
     """
-    d = np.asarray(disp, np.float32)
+    d = _float_map(disp, "disparity").astype(np.float32)
+    if np.shape(mask) != d.shape:
+        raise OutputError(f"mask of shape {np.shape(mask)} does not match the disparity's {d.shape}")
     m = np.asarray(mask, bool) & np.isfinite(d)
     lo, hi = np.percentile(d[m], [2, 98]) if m.any() else (0.0, 1.0)
     scaled = np.clip((np.where(m, d, lo) - lo) / max(hi - lo, 1e-6), 0, 1)
@@ -312,7 +331,11 @@ def point_cloud(depth: np.ndarray, fx: float, cx: float, cy: float,
 
 def encode_ply(points: np.ndarray, colors: np.ndarray | None = None, *, binary: bool = True) -> bytes:
     """PLY bytes (binary little-endian or ASCII) with float x, y, z and optional uchar red, green, blue."""
+    points = np.asarray(points, np.float32)
     n = len(points)
+    if points.ndim != 2 or points.shape[1] != 3 or (colors is not None and np.shape(colors) != (n, 3)):
+        raise OutputError(f"PLY needs points (N, 3) and colours (N, 3), got {points.shape} and "
+                          f"{None if colors is None else np.shape(colors)}")
     props = ["property float x", "property float y", "property float z"]
     if colors is not None:
         props += ["property uchar red", "property uchar green", "property uchar blue"]

@@ -16,11 +16,21 @@ from typing import Iterator
 
 import numpy as np
 
-from dtd_runtime.errors import InputError, OutputError
+from dtd_runtime.errors import DTDError, InputError, OutputError
 
 _PFM_HEADER = re.compile(rb"^(PF|Pf)\s+(\d+)\s+(\d+)\s+([-+0-9.eE]+)\s", re.ASCII)
 #: largest PFM accepted (pixels), checked from the header before allocating
 MAX_PFM_PIXELS = 100_000_000
+
+
+def checked_path(path: object, what: str, error: type[DTDError]) -> Path:
+    """``path`` as a :class:`Path`; ``error`` if it is not a str/PathLike or holds a NUL byte."""
+    if not isinstance(path, (str, os.PathLike)):
+        raise error(f"{what}: expected a file path, got {type(path).__name__}")
+    p = Path(path)
+    if "\0" in str(p):
+        raise error(f"{what} {str(path)!r}: path contains a NUL byte")
+    return p
 
 
 def _temp_path(target: Path) -> Path:
@@ -44,11 +54,14 @@ def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
     On any exception the temporary file is removed and nothing appears under
     ``path``. Raises :class:`OutputError` when the folder is not writable.
     """
-    target = Path(path)
+    target = checked_path(path, "output", OutputError)
     tmp_path = _temp_path(target)
     try:
         yield tmp_path
-        os.replace(tmp_path, target)
+        try:
+            os.replace(tmp_path, target)
+        except OSError as exc:
+            raise OutputError(f"cannot write {str(path)!r}: {exc.strerror or exc}") from None
     except BaseException:
         with contextlib.suppress(OSError):
             tmp_path.unlink()
@@ -100,8 +113,12 @@ def decode_pfm(data: bytes, *, source: str = "PFM") -> np.ndarray:
 
 def read_pfm(path: str | os.PathLike) -> np.ndarray:
     """Read a PFM file; see :func:`decode_pfm`. Raises :class:`InputError`."""
+    p = checked_path(path, "PFM", InputError)
     try:
-        data = Path(path).read_bytes()
+        size = p.stat().st_size
+        if size > 16 + 12 * MAX_PFM_PIXELS:
+            raise InputError(f"{str(path)!r}: {size} bytes, more than a PFM within the limit of {MAX_PFM_PIXELS} pixels")
+        data = p.read_bytes()
     except OSError as exc:
         raise InputError(f"cannot read {str(path)!r}: {exc.strerror or exc}") from None
     return decode_pfm(data, source=str(path))
@@ -135,7 +152,7 @@ def write_files_atomic(files: "dict[Path, bytes]") -> None:
     renamed: list[Path] = []
     try:
         for path, data in files.items():
-            tmps.append(_temp_path(Path(path)))
+            tmps.append(_temp_path(checked_path(path, "output", OutputError)))
             tmps[-1].write_bytes(data)
         for tmp, path in zip(tmps, files):
             os.replace(tmp, path)

@@ -23,7 +23,8 @@ import numpy as np
 import onnxruntime as ort
 
 from dtd_runtime.contract import INPUT_NAMES, OUTPUT_NAMES, ModelContract, parse_contract
-from dtd_runtime.errors import ModelError
+from dtd_runtime.errors import ModelError, UsageError
+from dtd_runtime.io import checked_path
 
 # ---- minimal protobuf walker (ModelProto -> graph -> tensors' external_data) --
 _MODEL_GRAPH = 7
@@ -157,12 +158,12 @@ class OnnxBackend:
     """An exported DTD model; see the module docstring for what loading checks."""
 
     def __init__(self, path: str | os.PathLike, *, threads: int = 2) -> None:
-        p = Path(path)
+        p = checked_path(path, "model", ModelError)
         self.path = p
         if not p.is_file():
             raise ModelError(f"model {str(path)!r}: no such file" if not p.exists() else f"model {str(path)!r}: not a file")
-        if int(threads) < 1:
-            raise ModelError(f"threads={threads} must be >= 1")
+        if not isinstance(threads, int) or isinstance(threads, bool) or threads < 1:
+            raise UsageError(f"threads={threads!r} must be an integer >= 1")
         try:
             data = p.read_bytes()
         except OSError as exc:

@@ -50,6 +50,11 @@ class SGMParams:
     mode: int = cv2.STEREO_SGBM_MODE_HH
 
     def __post_init__(self) -> None:
+        for name in ("min_disparity", "num_disparities", "block_size", "disp12_max_diff", "uniqueness_ratio",
+                     "speckle_window_size", "speckle_range", "prefilter_cap", "mode"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, np.integer)) or isinstance(value, bool):
+                raise InputError(f"SGMParams.{name}={value!r} must be an integer")
         if self.num_disparities <= 0 or self.num_disparities % 16:
             raise InputError(f"num_disparities={self.num_disparities} must be a positive multiple of 16")
         if self.block_size < 1 or self.block_size % 2 == 0:
@@ -83,6 +88,8 @@ def sgm_disparity(left: np.ndarray, right: np.ndarray, params: SGMParams = SGMPa
     Returns (disparity float32 px of shape (H, W), positive, left-referenced,
     0 where invalid; mask bool (H, W), True where a match passed the checks).
     """
+    if np.shape(left) != np.shape(right) or np.ndim(left) != 3 or np.shape(left)[2] != 3:
+        raise InputError(f"SGM needs two float RGB images (H, W, 3) of the same shape, got {np.shape(left)} and {np.shape(right)}")
     if left.shape[1] < params.min_width:
         raise InputError(f"image width {left.shape[1]} too small for SGM with {params.num_disparities} "
                          f"disparities (needs >= {params.min_width} px)")

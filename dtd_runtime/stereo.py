@@ -90,12 +90,22 @@ class StereoDepth:
             raise UsageError("no model: pass model=PATH (an exported DTD .onnx) or backend='sgm'")
         if color_order not in ("rgb", "bgr"):
             raise UsageError(f"color_order={color_order!r}, expected 'rgb' or 'bgr'")
-        if not 0.0 <= float(crop_bottom) < 0.9:
-            raise UsageError(f"crop_bottom={crop_bottom} must be in [0, 0.9)")
-        if bits is not None and bits not in (8, 10, 12, 14, 16):
-            raise UsageError(f"bits={bits}, expected 8, 10, 12, 14 or 16")
+        if not isinstance(crop_bottom, (int, float)) or isinstance(crop_bottom, bool) or not 0.0 <= crop_bottom < 0.9:
+            raise UsageError(f"crop_bottom={crop_bottom!r} must be a number in [0, 0.9)")
+        if bits is not None and (not isinstance(bits, int) or bits not in (8, 10, 12, 14, 16)):
+            raise UsageError(f"bits={bits!r}, expected 8, 10, 12, 14 or 16")
+        for name, value in (("threads", threads), ("max_pixels", max_pixels)):
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise UsageError(f"{name}={value!r} must be an integer >= 1")
+        if sgm_params is not None and not isinstance(sgm_params, SGMParams):
+            raise UsageError(f"sgm_params must be a dtd_runtime.sgm.SGMParams, got {type(sgm_params).__name__}")
+        if model is not None and not isinstance(model, (str, os.PathLike)):
+            raise UsageError(f"model must be a path to an exported DTD .onnx, got {type(model).__name__}")
         if isinstance(calibration, (str, os.PathLike)):
             calibration = StereoCalibration.from_file(calibration)
+        elif calibration is not None and not isinstance(calibration, StereoCalibration):
+            raise UsageError(f"calibration must be a StereoCalibration or a calibration file path, "
+                             f"got {type(calibration).__name__}")
         self.calibration = calibration
         self.rectifier = calibration.rectifier() if calibration is not None and calibration.needs_rectification else None
         self.color_order = color_order

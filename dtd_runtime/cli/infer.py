@@ -284,6 +284,25 @@ def _remove_if_empty(out: Path, created: bool) -> None:
             pass
 
 
+def _run_batch(engine: StereoDepth, pairs: Sequence[Pair], out: Path, save: Sequence[str], args: argparse.Namespace,
+               errors: list[tuple[str, DTDError]]) -> None:
+    """Run every pair; a failed pair of a batch is appended to ``errors`` and the batch goes on."""
+    with Progress(len(pairs), "dtd-infer", enabled=False if args.no_progress or len(pairs) == 1 else None) as bar:
+        for pair in pairs:
+            try:
+                line = _run_pair(engine, pair, out, save, args)
+            except DTDError as exc:
+                if len(pairs) == 1:
+                    raise
+                if args.debug:
+                    traceback.print_exc()
+                errors.append((str(pair.left), exc))
+                bar.write(f"dtd-infer: {pair.left}: {exc}", sys.stderr)
+            else:
+                bar.write(line, sys.stdout)
+            bar.update()
+
+
 def run(args: argparse.Namespace) -> int:
     if args.demo:
         return run_demo(args, _parse_save(args.save, True))
@@ -297,21 +316,11 @@ def run(args: argparse.Namespace) -> int:
     engine = _engine(args, calibration)
     out, created = _out_dir(args.out_dir or ".")
     errors: list[tuple[str, DTDError]] = []
-    with Progress(len(pairs), "dtd-infer", enabled=False if args.no_progress or len(pairs) == 1 else None) as bar:
-        for pair in pairs:
-            try:
-                line = _run_pair(engine, pair, out, save, args)
-            except DTDError as exc:
-                if len(pairs) == 1:
-                    _remove_if_empty(out, created)
-                    raise
-                if args.debug:
-                    traceback.print_exc()
-                errors.append((str(pair.left), exc))
-                bar.write(f"dtd-infer: {pair.left}: {exc}", sys.stderr)
-            else:
-                bar.write(line, sys.stdout)
-            bar.update()
+    try:
+        _run_batch(engine, pairs, out, save, args, errors)
+    except BaseException:  # a single pair's error, or an interrupt: leave no empty folder we created
+        _remove_if_empty(out, created)
+        raise
     errors += [(name, InputError(reason)) for name, reason in failures]
     if not errors:
         return 0

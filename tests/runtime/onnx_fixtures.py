@@ -76,3 +76,17 @@ def write_model(path: str | Path, height: int = 48, width: int = 96, **kwargs: A
     path = Path(path)
     onnx.save(build_model(height, width, **kwargs), str(path))
     return path
+
+
+def with_external_data(location: str) -> bytes:
+    """A serialized :func:`build_model` whose first initializer lives in external data at ``location``."""
+    model = build_model()
+    tensor = model.graph.initializer[0]
+    tensor.ClearField("raw_data")
+    tensor.ClearField("float_data")
+    tensor.data_location = TensorProto.EXTERNAL
+    for k, v in (("location", location), ("offset", "0"), ("length", "4")):
+        entry = tensor.external_data.add()
+        entry.key, entry.value = k, v
+    return model.SerializeToString()
+

@@ -387,3 +387,12 @@ def test_contract_nasty_values_each_key(key):
         meta[key] = value
         _outcome("contract.parse_contract[nasty value per key]", lambda: parse_contract(meta))
 
+
+
+def test_opencv_matrix_without_cols_does_not_corrupt_the_heap():
+    """Regression (found by this fuzzer): cv2's FileNode.mat() on a matrix lacking ``cols`` corrupted the heap,
+    aborting the process after a few thousand parses; the reader now checks the entries itself."""
+    text = OPENCV_YAML.replace("cols: 3", "colr: 3", 1)
+    for _ in range(3000):
+        with pytest.raises(DTDError):
+            cal._from_opencv(text, "fuzz")

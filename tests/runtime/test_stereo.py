@@ -7,7 +7,7 @@ import threading
 import numpy as np
 import pytest
 
-from onnx_fixtures import build_model, contract_metadata, write_model
+from onnx_fixtures import build_model, contract_metadata, with_external_data, write_model
 from dtd_runtime.calibration import StereoCalibration
 from dtd_runtime.errors import InputError, ModelError, UsageError
 from dtd_runtime.onnx_backend import OnnxBackend, external_data_locations, find_model, user_cache_model_path
@@ -161,25 +161,10 @@ def test_bad_models(tmp_path, kind, match):
     assert "\n" not in str(info.value)
 
 
-def _with_external_data(location: str) -> bytes:
-    import onnx
-    from onnx import TensorProto
-
-    model = build_model()
-    t = model.graph.initializer[0]
-    t.ClearField("raw_data")
-    t.ClearField("float_data")
-    t.data_location = TensorProto.EXTERNAL
-    for k, v in (("location", location), ("offset", "0"), ("length", "4")):
-        e = t.external_data.add()
-        e.key, e.value = k, v
-    return model.SerializeToString()
-
-
 @pytest.mark.parametrize("location, ok", [("../outside.bin", False), ("/etc/passwd", False),
                                           ("sub/../../x.bin", False), ("weights.bin", True)])
 def test_external_data_must_stay_in_model_folder(tmp_path, location, ok):
-    data = _with_external_data(location)
+    data = with_external_data(location)
     assert external_data_locations(data) == [location]
     folder = tmp_path / "m"
     folder.mkdir()
