@@ -130,8 +130,9 @@ def _decode_image(data: bytes, source: str) -> np.ndarray:
 _NPY_HEADER_READERS = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
 
 
-def _check_npy_header(fh, available: int, source: str) -> None:
-    """Check an .npy header (shape, dtype, data length) against :data:`MAX_GT_PIXELS` before loading."""
+def check_npy_header(fh, available: int, source: str, max_values: int | None = MAX_GT_PIXELS) -> None:
+    """Check an .npy header before loading: at most ``max_values`` values, and no more data announced
+    than the ``available`` bytes (so loading never allocates beyond the file's size)."""
     start = fh.tell()
     version = np.lib.format.read_magic(fh)
     reader = _NPY_HEADER_READERS.get(version)
@@ -139,8 +140,8 @@ def _check_npy_header(fh, available: int, source: str) -> None:
         raise InputError(f"{source}: .npy format version {version[0]}.{version[1]} is not supported (expected 1.0 or 2.0)")
     shape, _, dtype = reader(fh, max_header_size=10_000)
     count = math.prod(shape)
-    if count > MAX_GT_PIXELS:
-        raise InputError(f"{source}: array of shape {shape} exceeds the limit of {MAX_GT_PIXELS} pixels")
+    if max_values is not None and count > max_values:
+        raise InputError(f"{source}: array of shape {shape} exceeds the limit of {max_values} pixels")
     needed = count * dtype.itemsize
     if available - (fh.tell() - start) < needed:
         raise InputError(f"{source}: .npy data truncated (shape {shape} of {dtype} needs {needed} bytes)")
@@ -155,9 +156,9 @@ def _load_npy(data: bytes, source: str, npz: bool) -> np.ndarray:
                 info = next((i for i in archive.infolist() if i.filename == "arr_0.npy"), None)
                 if info is not None:
                     with archive.open(info) as member:
-                        _check_npy_header(member, info.file_size, source)
+                        check_npy_header(member, info.file_size, source)
         elif data[:6] == b"\x93NUMPY":
-            _check_npy_header(io.BytesIO(data), len(data), source)
+            check_npy_header(io.BytesIO(data), len(data), source)
         loaded = np.load(io.BytesIO(data), allow_pickle=False)
         if npz:
             if not isinstance(loaded, np.lib.npyio.NpzFile):

@@ -19,6 +19,7 @@ import csv
 import io
 import json
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -30,7 +31,7 @@ import numpy as np
 from dtd_runtime.cli.common import ArgumentParser, run_cli
 from dtd_runtime.errors import DTDError, InputError, ModelError, OutputError, UsageError
 from dtd_runtime.geometry import disparity_to_depth
-from dtd_runtime.gt import Case, case_focal_baseline, discover, load_gt_depth
+from dtd_runtime.gt import Case, case_focal_baseline, check_npy_header, discover, load_gt_depth
 from dtd_runtime.io import write_bytes_atomic
 from dtd_runtime.metrics import (
     AGGREGATIONS,
@@ -116,7 +117,14 @@ def _unique_names(names: Sequence[str]) -> list[str]:
 
 def _load_array(path: Path, what: str, mmap: bool = False) -> np.ndarray:
     try:
+        if not mmap:  # mmap checks the file size itself; a plain load would allocate what the header says
+            with open(path, "rb") as fh:
+                if fh.read(6) == b"\x93NUMPY":
+                    fh.seek(0)
+                    check_npy_header(fh, os.fstat(fh.fileno()).st_size, f"{what} {str(path)!r}", max_values=None)
         arr = np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
+    except InputError:
+        raise
     except Exception as exc:  # noqa: BLE001 - numpy's header parser raises many types on corrupt files
         raise InputError(f"cannot read {what} {str(path)!r}: {exc}") from None
     if not isinstance(arr, np.ndarray) or arr.dtype.kind not in "fiu":

@@ -128,6 +128,19 @@ def test_npz_member_header_checked_before_allocating():
         decode_gt(buf.getvalue(), "npz_skimage")
 
 
+@pytest.mark.parametrize("which", ["--pred", "--gt"])
+def test_eval_npy_header_announcing_more_than_the_file_holds(which, tmp_path, capsys):
+    from dtd_runtime.cli.eval import main as eval_main
+
+    files = {"--pred": tmp_path / "p.npy", "--gt": tmp_path / "g.npy"}
+    np.save(files["--pred"], np.ones((2, 8, 8), np.float32))
+    np.save(files["--gt"], np.ones((2, 8, 8), np.float32))
+    files[which].write_bytes(_npy_header((30_000, 30_000)))  # 3.6 GB announced in 128 bytes
+    code = eval_main(["--pred", str(files["--pred"]), "--gt", str(files["--gt"])])
+    line = _one_error_line(capsys.readouterr().err, "dtd-eval")
+    assert code == EXIT_CODES["input"] and ("truncated" in line or "mmap length" in line), line
+
+
 @pytest.mark.parametrize("reader, error", [
     (read_image, InputError), (read_pfm, InputError), (read_gt, InputError),
     (StereoCalibration.from_file, CalibrationError), (OnnxBackend, ModelError),
