@@ -1,0 +1,149 @@
+"""int8 vs fp32 disparity deviation of the exported DTD model on the real pairs in ../shared/data/stereo.
+
+Exports (or takes) the fp32 model with the reference fixture weights at 192x320, quantizes it
+(``--variants``: dynamic and static QDQ calibrated on every other case, encoder or all MatMuls), runs each
+on all real pairs (resized to 192x320) and reports the mean abs disparity difference (input
+pixels) and the share of pixels off by more than 1 px, per case and overall, plus the median
+onnxruntime time per pair (2 threads; times drift on shared machines, compare within one run).
+
+Run from the repository root:
+
+    python -m benchmarks.int8_deviation [--fp32 model.onnx] [--variants dynamic:encoder,static:all]
+
+Results: benchmarks/results/int8_deviation_<machine>_<date>.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import platform
+import re
+import statistics
+import sys
+import tempfile
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("DTD_SHARED", REPO.parent / "shared"))
+
+log = logging.getLogger("benchmarks.int8_deviation")
+
+
+def machine_name() -> str:
+    model = platform.processor() or "cpu"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1]
+                break
+    except OSError:
+        pass
+    slug = re.sub(r"[^a-z0-9]+", "-", re.sub(r"\(r\)|\(tm\)|processor|cpu", "", model.lower())).strip("-")
+    return f"{slug or 'cpu'}-{os.cpu_count()}c"
+
+
+def time_session(session, left, right, runs: int) -> float:
+    from export.onnx_export import run_session
+
+    run_session(session, left, right)  # warm-up
+    times = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        run_session(session, left, right)
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--fp32", type=Path, help="exported fp32 model (default: export the fixture weights)")
+    parser.add_argument("--variants", default="dynamic:encoder,dynamic:all,static:encoder",
+                        help="comma-separated mode:scope list (mode dynamic|static, scope encoder|all)")
+    parser.add_argument("--stereo", type=Path, default=SHARED / "data" / "stereo")
+    parser.add_argument("--reference", type=Path, default=SHARED / "reference")
+    parser.add_argument("--timing-runs", type=int, default=3, help="timed runs per model (0: skip timing)")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--out", type=Path, help="JSON path (default benchmarks/results/...)")
+    parser.add_argument("--keep", type=Path, help="folder to keep the models in (default: temporary)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="%(name)s: %(message)s")
+    for name in ("export", "benchmarks"):
+        logging.getLogger(name).setLevel(logging.INFO)
+
+    import onnxruntime
+    import torch
+
+    import export
+    from dtd_runtime import __version__
+    from export.config import DTDConfig
+    from export.onnx_export import export_onnx, ort_session
+    from export.quantize import load_pairs, measure_deviation, quantize_int8
+
+    torch.set_num_threads(args.threads)
+    work_ctx = tempfile.TemporaryDirectory(prefix="dtd-int8-")
+    work = args.keep or Path(work_ctx.name)
+    work.mkdir(parents=True, exist_ok=True)
+    result: dict = {"machine": machine_name(), "cpu_count": os.cpu_count(), "threads": args.threads,
+                    "onnxruntime": onnxruntime.__version__, "torch": torch.__version__, "package": __version__,
+                    "date": datetime.now(timezone.utc).replace(microsecond=0).isoformat(),
+                    "input": "192x320", "weights": "reference fixtures (random, ../shared/reference)"}
+    fp32 = args.fp32
+    if fp32 is None:
+        loaded = export.load_model(args.reference / "dino_vits8_random_fp16.pth",
+                                   args.reference / "dtd_head_random.pth", config=DTDConfig(), details=True)
+        fp32 = work / "dtd_fp32.onnx"
+        rep = export_onnx(loaded, fp32, height=192, width=320)
+        result["fp32_export"] = {"seconds": rep.seconds, "size_bytes": rep.size_bytes, "opset": rep.opset}
+    pairs = load_pairs(args.stereo, 192, 320)
+    names = [n for n, _, _ in pairs]
+    calibration = [p for i, p in enumerate(pairs) if i % 2 == 1]
+    held_out = {n for i, n in enumerate(names) if i % 2 == 0}
+    result["cases"] = names
+    variants = [tuple(v.split(":")) for v in args.variants.split(",")]
+    sessions = {"fp32": ort_session(fp32, args.threads)}
+    result["models"] = {"fp32": {"size_bytes": fp32.stat().st_size}}
+    for mode, scope in variants:
+        key = f"int8_{mode}_{scope}"
+        path = work / f"dtd_{key}.onnx"
+        rep = quantize_int8(fp32, path, eval_pairs=pairs, calibration_images=calibration if mode == "static" else None,
+                            calibration_limit=None, scope=scope)
+        dev = rep.deviation
+        dev["held_out_mean_abs_px"] = float(np.mean([dev["per_case"][n]["mean_abs_px"] for n in held_out]))
+        result["models"][key] = {"size_bytes": rep.size_bytes, "quantize_seconds": rep.seconds,
+                                            "deviation": dev}
+        sessions[key] = ort_session(path, args.threads)
+        print(f"{key}: mean abs diff {dev['mean_abs_px']:.4f} px, share > 1 px {100 * dev['share_gt_1px']:.3f}%, "
+              f"max {dev['max_abs_px']:.3f} px over {dev['pairs']} pairs")
+    if args.timing_runs > 0:
+        _, left, right = pairs[0]
+        # interleave the models so drift on a shared machine hits them alike
+        times: dict[str, list[float]] = {k: [] for k in sessions}
+        for _ in range(args.timing_runs):
+            for key, sess in sessions.items():
+                times[key].append(time_session(sess, left, right, 1))
+        for key, ts in times.items():
+            result["models"][key]["seconds_per_pair_median"] = statistics.median(ts)
+            result["models"][key]["seconds_per_pair_all"] = ts
+            print(f"{key}: {statistics.median(ts):.2f} s per pair (median of {len(ts)}, {args.threads} threads)")
+    # a check of measure_deviation itself: fp32 against itself is exactly 0
+    assert measure_deviation(sessions["fp32"], sessions["fp32"], pairs[:1])["mean_abs_px"] == 0.0
+    out = args.out or REPO / "benchmarks" / "results" / (
+        f"int8_deviation_{result['machine']}_{datetime.now(timezone.utc):%Y%m%d}.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    from dtd_runtime.io import write_bytes_atomic
+
+    write_bytes_atomic(out, (json.dumps(result, indent=2, sort_keys=True) + "\n").encode())
+    print(f"wrote {out}")
+    work_ctx.cleanup()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
