@@ -332,3 +332,35 @@ def test_interrupt_exits_130(tmp_path, capsys, monkeypatch):
     code, _, err = _infer(capsys, png, png, "--out-dir", tmp_path / "out")
     assert code == 130 and err.strip().splitlines()[-1] == "dtd-infer: interrupted"
     assert not (tmp_path / "out").exists()
+
+
+# ---------------------------------------------------------------- library boundaries (each raised a stray error before)
+def _stray_cases(tmp: Path) -> dict:
+    from dtd_runtime import geometry, image, io as dio, sgm
+
+    rgb = np.zeros((64, 200, 3), np.float32)
+    return {
+        "disparity_to_depth of a string": (lambda: geometry.disparity_to_depth("x", 500, 0.1), InputError),
+        "disparity_to_depth with focal 'a'": (lambda: geometry.disparity_to_depth(np.ones(3), "a", 0.1), CalibrationError),
+        "resize_disparity to 0x0": (lambda: geometry.resize_disparity(np.ones((4, 4)), np.ones((4, 4), bool), (0, 0)), InputError),
+        "resize_disparity with a mask of another shape": (
+            lambda: geometry.resize_disparity(np.ones((4, 4)), np.ones((3, 4), bool), (8, 8)), InputError),
+        "SGMParams(num_disparities='x')": (lambda: SGMParams(num_disparities="x"), InputError),
+        "sgm_disparity of different sizes": (lambda: sgm.sgm_disparity(rgb, rgb[:, :150]), InputError),
+        "encode_disparity_png16 of a string": (lambda: image.encode_disparity_png16("x"), OutputError),
+        "encode_preview_png of an empty map": (lambda: image.encode_preview_png(np.ones((0, 0)), np.ones((0, 0))), OutputError),
+        "encode_ply of (N, 2) points": (lambda: image.encode_ply(np.ones((3, 2))), OutputError),
+        "write_bytes_atomic onto a folder": (lambda: dio.write_bytes_atomic(tmp, b"x"), OutputError),
+        "OnnxBackend(threads='x')": (lambda: OnnxBackend(write_model(tmp / "m.onnx"), threads="x"), UsageError),
+        "StereoCalibration(doffs=None)": (lambda: StereoCalibration.from_focal_baseline(500, 0.1, None), CalibrationError),
+        "StereoCalibration(image_size=(inf, 1))": (
+            lambda: StereoCalibration(fx=500, baseline=0.1, image_size=(float("inf"), 1)), CalibrationError),
+    }
+
+
+@pytest.mark.parametrize("case", sorted(_stray_cases(Path("."))))
+def test_public_functions_raise_only_package_errors(case, tmp_path):
+    fn, error = _stray_cases(tmp_path)[case]
+    with pytest.raises(error) as info:
+        fn()
+    assert "\n" not in str(info.value)
