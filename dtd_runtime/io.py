@@ -116,7 +116,7 @@ def read_pfm(path: str | os.PathLike) -> np.ndarray:
     p = checked_path(path, "PFM", InputError)
     try:
         size = p.stat().st_size
-        if size > 16 + 12 * MAX_PFM_PIXELS:
+        if size > 256 + 12 * MAX_PFM_PIXELS:  # header + 3 float32 channels
             raise InputError(f"{str(path)!r}: {size} bytes, more than a PFM within the limit of {MAX_PFM_PIXELS} pixels")
         data = p.read_bytes()
     except OSError as exc:

@@ -16,6 +16,7 @@ explicitly, ``inter_op_num_threads = 1``; ``run`` is thread-safe.
 
 from __future__ import annotations
 
+import numbers
 import os
 from pathlib import Path, PurePosixPath, PureWindowsPath
 
@@ -162,7 +163,7 @@ class OnnxBackend:
         self.path = p
         if not p.is_file():
             raise ModelError(f"model {str(path)!r}: no such file" if not p.exists() else f"model {str(path)!r}: not a file")
-        if not isinstance(threads, int) or isinstance(threads, bool) or threads < 1:
+        if not isinstance(threads, numbers.Integral) or isinstance(threads, bool) or threads < 1:
             raise UsageError(f"threads={threads!r} must be an integer >= 1")
         try:
             data = p.read_bytes()

@@ -21,6 +21,7 @@ lock), so ``predict`` may be called from several threads at once.
 
 from __future__ import annotations
 
+import numbers
 import os
 import time
 from dataclasses import dataclass, field
@@ -90,12 +91,12 @@ class StereoDepth:
             raise UsageError("no model: pass model=PATH (an exported DTD .onnx) or backend='sgm'")
         if color_order not in ("rgb", "bgr"):
             raise UsageError(f"color_order={color_order!r}, expected 'rgb' or 'bgr'")
-        if not isinstance(crop_bottom, (int, float)) or isinstance(crop_bottom, bool) or not 0.0 <= crop_bottom < 0.9:
+        if not isinstance(crop_bottom, numbers.Real) or isinstance(crop_bottom, bool) or not 0.0 <= crop_bottom < 0.9:
             raise UsageError(f"crop_bottom={crop_bottom!r} must be a number in [0, 0.9)")
-        if bits is not None and (not isinstance(bits, int) or bits not in (8, 10, 12, 14, 16)):
+        if bits is not None and (not isinstance(bits, numbers.Integral) or bits not in (8, 10, 12, 14, 16)):
             raise UsageError(f"bits={bits!r}, expected 8, 10, 12, 14 or 16")
         for name, value in (("threads", threads), ("max_pixels", max_pixels)):
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            if not isinstance(value, numbers.Integral) or isinstance(value, bool) or value < 1:
                 raise UsageError(f"{name}={value!r} must be an integer >= 1")
         if sgm_params is not None and not isinstance(sgm_params, SGMParams):
             raise UsageError(f"sgm_params must be a dtd_runtime.sgm.SGMParams, got {type(sgm_params).__name__}")
@@ -111,7 +112,7 @@ class StereoDepth:
         self.color_order = color_order
         self.crop_bottom = float(crop_bottom)
         self.max_pixels = int(max_pixels)
-        self.bits = bits
+        self.bits = None if bits is None else int(bits)
         self.sgm_params = sgm_params or SGMParams()
         if model is not None:
             from dtd_runtime.onnx_backend import OnnxBackend
