@@ -74,7 +74,7 @@ def _shape(vi) -> list[int] | None:
 
 
 def node_flops(node, shapes: dict[str, list[int]]) -> float:
-    """Multiply-add FLOPs of a MatMul / Gemm / Conv node from its inferred shapes (else 0)."""
+    """Multiply-add FLOPs of a MatMul / Gemm / Conv / MultiHeadAttention node from its inferred shapes (else 0)."""
     if node.op_type in ("MatMul", "Gemm", "FusedMatMul", "MatMulInteger"):
         a, b = shapes.get(node.input[0]), shapes.get(node.input[1])
         out = shapes.get(node.output[0])
@@ -82,6 +82,11 @@ def node_flops(node, shapes: dict[str, list[int]]) -> float:
             return 0.0
         k = a[-1] if not (node.op_type == "Gemm" and any(at.name == "transA" and at.i for at in node.attribute)) else a[-2]
         return 2.0 * float(np.prod(out)) * k
+    if node.op_type == "MultiHeadAttention":  # q k^T and attention . v: 2 * 2 * B * S * S_kv * C
+        q, k = shapes.get(node.input[0]), shapes.get(node.input[1])
+        if q is None or k is None or len(q) != 3:
+            return 0.0
+        return 4.0 * q[0] * q[1] * k[1] * q[2]
     if node.op_type in ("Conv", "ConvInteger"):
         w, out = shapes.get(node.input[1]), shapes.get(node.output[0])
         if w is None or out is None:
@@ -102,9 +107,14 @@ def graph_stages(model: onnx.ModelProto) -> tuple[dict[str, str], dict[str, floa
     cfg = {p.key: p.value for p in model.metadata_props}.get("dtd.config")
     if cfg:
         split = int(json.loads(cfg).get("split_block", 6))
+    producer_stage: dict[str, str] = {}
     for node in model.graph.node:
         st = node_stage(node, split)
+        if st == "other" and not _meta(node):  # a node added by a rewrite: the stage of its input
+            st = next((producer_stage[i] for i in node.input if i in producer_stage), "other")
         stage_of[node.name] = st
+        for o in node.output:
+            producer_stage[o] = st
         flops[st] += node_flops(node, shapes)
     return stage_of, dict(flops)
 

@@ -82,6 +82,15 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def machine_slug() -> str:
+    """Short machine name for result files, e.g. ``intel-xeon-processor-2c``."""
+    import re
+
+    name = re.sub(r"\((r|tm)\)", "", cpu_model().lower())
+    name = re.sub(r"[^a-z0-9]+", "-", name).strip("-")[:40] or "cpu"
+    return f"{name}-{os.cpu_count()}c"
+
+
 def machine_info() -> dict[str, Any]:
     import onnxruntime
 

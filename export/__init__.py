@@ -37,7 +37,8 @@ def load_model(dino_weights: str | os.PathLike | None = None, checkpoint: str | 
         dino_weights: official ``dino_deitsmall8_pretrain.pth`` (or ``dinov2_vits14_pretrain.pth``
             with ``config=DTDConfig.dinov2_vits14()``). Required unless ``random_encoder``.
         checkpoint: the authors' DTD checkpoint (keys ``model.*``) or one of ours (weights +
-            config). Without it the head is randomly initialised.
+            config; with the encoder's weights too when training changed or drew them, and then
+            ``dino_weights`` must be omitted). Without it the head is randomly initialised.
         config: architecture; taken from the checkpoint when it carries one (ours), else
             :class:`DTDConfig` defaults, which match the authors' test.py (no input normalisation).
         random_encoder: allow a randomly initialised encoder (tests, latency work).
@@ -47,12 +48,16 @@ def load_model(dino_weights: str | os.PathLike | None = None, checkpoint: str | 
     (B, 3, H, W) and returns ``disparity`` (B, 1, H, W) in input pixels (positive,
     left-referenced) and ``mask``; see :meth:`DTDNet.forward`.
     """
-    from export.checkpoints import head_state_from, load_encoder_weights, load_head_weights, read_weights_file
+    from export.checkpoints import (head_state_from, is_package_checkpoint, load_encoder_for_checkpoint,
+                                    load_encoder_weights, load_head_weights, read_weights_file)
 
     sources: dict[str, str] = {}
     head_state = None
+    extra: dict = {}
     if checkpoint is not None:
         obj, digest = read_weights_file(checkpoint)
+        if is_package_checkpoint(obj) and isinstance(obj.get("extra"), dict):
+            extra = obj["extra"]
         head_state, ckpt_config, layout = head_state_from(obj, checkpoint)
         sources[os.path.basename(str(checkpoint))] = digest
         if ckpt_config is not None:
@@ -63,7 +68,11 @@ def load_model(dino_weights: str | os.PathLike | None = None, checkpoint: str | 
         log.info("DTD checkpoint %s: %s layout", checkpoint, layout)
     config = config or DTDConfig()
     model = DTDNet(config)
-    if dino_weights is not None:
+    if "encoder_state" in extra or "encoder_sha256" in extra:  # trained encoder, or the DINO file it needs
+        digest = load_encoder_for_checkpoint(model, dino_weights, extra, checkpoint)
+        if digest is not None:
+            sources[os.path.basename(str(dino_weights))] = digest
+    elif dino_weights is not None:
         sources[os.path.basename(str(dino_weights))] = load_encoder_weights(model.encoder, dino_weights)
     elif not random_encoder:
         raise UsageError("dino_weights is required (the official DINO checkpoint file); "

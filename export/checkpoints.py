@@ -19,7 +19,7 @@ from typing import Any, Mapping
 
 import torch
 
-from dtd_runtime.errors import ModelError
+from dtd_runtime.errors import ModelError, UsageError
 from dtd_runtime.io import atomic_output
 from export.config import DTDConfig
 
@@ -166,3 +166,27 @@ def read_package_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     out = dict(obj)
     out["sha256"] = digest
     return out
+
+
+def load_encoder_for_checkpoint(model: torch.nn.Module, dino_weights: str | os.PathLike | None, extra: Mapping[str, Any],
+                  path: str | os.PathLike | None) -> str | None:
+    """Encoder weights from the checkpoint's ``extra`` when it carries them, else from ``dino_weights``.
+
+    Returns the sha256 of the DINO file used (None when the weights are random or the checkpoint's).
+    """
+    if "encoder_state" in extra:
+        if dino_weights is not None:
+            raise UsageError(f"{str(path)!r} carries its own encoder weights; do not pass dino weights with it")
+        load_into(model.encoder, extra["encoder_state"], path, "encoder")
+        return None
+    if dino_weights is None:
+        if "encoder_sha256" in extra:
+            raise UsageError(f"{str(path)!r} was trained on the DINO weights with sha256 {extra['encoder_sha256']}; "
+                             "pass that file as dino weights")
+        log.warning("no DINO weights: the encoder is randomly initialised (seeded)")
+        return None
+    digest = load_encoder_weights(model.encoder, dino_weights)
+    if "encoder_sha256" in extra and extra["encoder_sha256"] != digest:
+        raise ModelError(f"{str(path)!r} was trained on DINO weights with sha256 {extra['encoder_sha256']}, "
+                         f"but {str(dino_weights)!r} has sha256 {digest}")
+    return digest

@@ -23,25 +23,21 @@ exit code from :mod:`dtd_runtime.errors` (usage 2, input 3, model 5, output 6).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import sys
-import traceback
 from pathlib import Path
 from typing import Sequence
 
-from dtd_runtime.errors import DTDError, ModelError, UsageError
+from dtd_runtime.cli.common import ArgumentParser, run_cli
+from dtd_runtime.errors import ModelError, UsageError
 
 log = logging.getLogger("export.cli")
 PROG = "dtd-export"
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # argparse would sys.exit(2); raise ours instead
-        raise UsageError(message)
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=PROG, description="Export the DTD network to ONNX (see the module docstring).")
+    p = ArgumentParser(prog=PROG, description="Export the DTD network to ONNX (see the module docstring).")
     p.add_argument("--dino-weights", type=Path, help="official DINO ViT-S/8 (or DINOv2 ViT-S/14) weights file")
     p.add_argument("--checkpoint", type=Path, help="the authors' DTD checkpoint or a dtd-runtime checkpoint")
     p.add_argument("--encoder", choices=("dino_vits8", "dinov2_vits14"), help="encoder (must match the checkpoint)")
@@ -59,6 +55,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--check", action="store_true",
                    help="compare onnxruntime with torch on a synthetic pair; fail beyond 1e-3 px / 0.1%% mask")
     p.add_argument("--opset", type=int, default=18, help="ONNX opset (>= 18)")
+    p.add_argument("--no-fuse-attention", action="store_true",
+                   help="keep the ViT attention unfused (default: com.microsoft.MultiHeadAttention, same maths)")
     p.add_argument("-o", "--output", type=Path, required=True, help="output .onnx path")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     return p
@@ -141,7 +139,7 @@ def run(args: argparse.Namespace) -> list[Path]:
     written = []
     with atomic_output(out) as tmp:  # the fp32 model appears only once everything succeeded
         report = export_onnx(loaded, tmp, height=height, width=width, opset=args.opset,
-                             sources=sources, parity_pairs=parity_pairs)
+                             sources=sources, parity_pairs=parity_pairs, fuse_attention=not args.no_fuse_attention)
         if report.parity is not None and not report.parity.ok():
             raise ModelError(f"--check failed: onnxruntime vs torch max |disparity diff| "
                              f"{report.parity.max_abs_disparity_px:.3g} px (limit {PARITY_MAX_DISPARITY_PX}), mask "
@@ -180,46 +178,41 @@ class _StderrHandler(logging.StreamHandler):
         pass
 
 
-def _setup_logging(debug: bool) -> None:
+@contextlib.contextmanager
+def _progress_logging(debug: bool):
+    """INFO progress of ``export`` and ``dtd_runtime`` on stderr for one run; logger state restored after."""
     handler = _StderrHandler()
     handler.setFormatter(logging.Formatter(f"{PROG}: %(message)s"))
-    for name in ("export", "dtd_runtime"):
-        logger = logging.getLogger(name)
-        logger.setLevel(logging.DEBUG if debug else logging.INFO)
-        for old in [h for h in logger.handlers if isinstance(h, _StderrHandler)]:
-            logger.removeHandler(old)
-        logger.addHandler(handler)
-        logger.propagate = False
-    # their INFO chatter (and torch's "torchvision is not installed") is not progress
-    for noisy, level in (("onnxscript", logging.WARNING), ("onnx_ir", logging.WARNING), ("torch.onnx", logging.ERROR)):
-        logging.getLogger(noisy).setLevel(level)
+    names = ("export", "dtd_runtime", "onnxscript", "onnx_ir", "torch.onnx")
+    saved = {n: (logging.getLogger(n).level, logging.getLogger(n).propagate) for n in names}
+    try:
+        for name in ("export", "dtd_runtime"):
+            logger = logging.getLogger(name)
+            logger.setLevel(logging.DEBUG if debug else logging.INFO)
+            logger.addHandler(handler)
+            logger.propagate = False
+        # their INFO chatter (and torch's "torchvision is not installed") is not progress
+        for noisy, level in (("onnxscript", logging.WARNING), ("onnx_ir", logging.WARNING),
+                             ("torch.onnx", logging.ERROR)):
+            logging.getLogger(noisy).setLevel(level)
+        yield
+    finally:
+        for name in ("export", "dtd_runtime"):
+            logging.getLogger(name).removeHandler(handler)
+        for name, (level, propagate) in saved.items():
+            logging.getLogger(name).setLevel(level)
+            logging.getLogger(name).propagate = propagate
+
+
+def _run_and_print(args: argparse.Namespace) -> int:
+    with _progress_logging(args.debug):
+        for path in run(args):
+            print(path)
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    debug = "--debug" in argv
-    try:
-        try:
-            args = build_parser().parse_args(argv)
-        except SystemExit as exc:  # --help
-            return int(exc.code or 0)
-        _setup_logging(args.debug)
-        for path in run(args):
-            print(path)
-        return 0
-    except DTDError as exc:
-        if debug:
-            traceback.print_exc()
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return exc.exit_code
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
-    except Exception as exc:  # a bug, not a user error: still one line unless --debug
-        if debug:
-            traceback.print_exc()
-        print(f"{PROG}: internal error: {type(exc).__name__}: {exc} (rerun with --debug)", file=sys.stderr)
-        return DTDError.exit_code
+    return run_cli(PROG, build_parser(), _run_and_print, argv)
 
 
 if __name__ == "__main__":

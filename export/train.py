@@ -42,8 +42,9 @@ from torch.utils.data.distributed import DistributedSampler
 
 from dtd_runtime.errors import ModelError, OutputError, UsageError
 from dtd_runtime.progress import Progress
-from export.checkpoints import (head_state_from, load_encoder_weights, load_head_weights, load_into,
-                                read_package_checkpoint, read_weights_file, save_checkpoint)
+from export.checkpoints import (head_state_from, load_encoder_for_checkpoint, load_encoder_weights,
+                                load_head_weights, load_into, read_package_checkpoint, read_weights_file,
+                                save_checkpoint)
 from export.config import DTDConfig
 from export.losses import DEFAULT_SMOOTH_WEIGHTS, UNITS, compute_losses, reference_intrinsics
 from export.model import DTDNet
@@ -277,30 +278,6 @@ def _set_rng_state(state: Mapping[str, Any]) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def _load_encoder(model: DTDNet, dino_weights: str | os.PathLike | None, extra: Mapping[str, Any],
-                  path: str | os.PathLike | None) -> str | None:
-    """Encoder weights from the checkpoint's ``extra`` when it carries them, else from ``dino_weights``.
-
-    Returns the sha256 of the DINO file used (None when the weights are random or the checkpoint's).
-    """
-    if "encoder_state" in extra:
-        if dino_weights is not None:
-            raise UsageError(f"{str(path)!r} carries its own encoder weights; do not pass dino weights with it")
-        load_into(model.encoder, extra["encoder_state"], path, "encoder")
-        return None
-    if dino_weights is None:
-        if "encoder_sha256" in extra:
-            raise UsageError(f"{str(path)!r} was trained on the DINO weights with sha256 {extra['encoder_sha256']}; "
-                             "pass that file as dino weights")
-        log.warning("no DINO weights: the encoder is randomly initialised (seeded)")
-        return None
-    digest = load_encoder_weights(model.encoder, dino_weights)
-    if "encoder_sha256" in extra and extra["encoder_sha256"] != digest:
-        raise ModelError(f"{str(path)!r} was trained on DINO weights with sha256 {extra['encoder_sha256']}, "
-                         f"but {str(dino_weights)!r} has sha256 {digest}")
-    return digest
-
-
 def _same_architecture(a: DTDConfig, b: DTDConfig) -> bool:
     return a.replace(disparity_units="pixels", extra={}) == b.replace(disparity_units="pixels", extra={})
 
@@ -343,7 +320,7 @@ def build_model(model_cfg: DTDConfig | None, train_cfg: TrainConfig, dino_weight
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(train_cfg.seed)
         model = DTDNet(cfg)
-    digest = _load_encoder(model, dino_weights, extra, source)
+    digest = load_encoder_for_checkpoint(model, dino_weights, extra, source)
     if head_state is not None:
         load_head_weights(model, head_state, source)
     return model, digest

@@ -34,7 +34,8 @@ def tiny_model(seed: int = 0, **overrides) -> DTDNet:
 
 
 def export_tiny_model(folder: str | Path, *, name: str = "dtd_tiny.onnx", height: int | None = None,
-                      width: int | None = None, seed: int = 0, quantize: bool = False, **overrides) -> Path:
+                      width: int | None = None, seed: int = 0, quantize: bool = False, fuse_attention: bool = True,
+                      **overrides) -> Path:
     """Export a tiny random DTD model to ``folder/name``; with ``quantize`` also ``<stem>.int8.onnx``.
 
     Returns the fp32 path. Inputs (1, 3, H, W) RGB in [0, 1]; outputs disparity (input px) and mask.
@@ -43,7 +44,7 @@ def export_tiny_model(folder: str | Path, *, name: str = "dtd_tiny.onnx", height
 
     path = Path(folder) / name
     export_onnx(tiny_model(seed, **overrides), path, height=height, width=width, weights="random",
-                sources={"tiny-random": f"torch.manual_seed({seed})"})
+                sources={"tiny-random": f"torch.manual_seed({seed})"}, fuse_attention=fuse_attention)
     if quantize:
         from export.quantize import quantize_int8
 

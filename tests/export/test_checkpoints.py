@@ -138,3 +138,24 @@ def test_reference_files_load_strictly(reference_dir):
                                details=True)
     assert loaded.trained and len(loaded.sources) == 2
     assert all(len(v) == 64 for v in loaded.sources.values())
+
+
+def test_package_checkpoint_with_its_own_encoder(tiny_files):
+    """Runs that train (or draw) the encoder save it; load_model then uses it, not a DINO file."""
+    model, _, _, d = tiny_files
+    cfg = DTDConfig.tiny()
+    save_checkpoint(d / "own.pth", model, cfg, extra={"encoder_state": model.encoder.state_dict()})
+    loaded = export.load_model(checkpoint=d / "own.pth")
+    for k, v in model.state_dict().items():
+        torch.testing.assert_close(loaded.state_dict()[k], v, rtol=0, atol=0)
+    with pytest.raises(UsageError, match="carries its own encoder"):
+        export.load_model(d / "dino.pth", d / "own.pth")
+
+
+def test_package_checkpoint_names_its_dino_file(tiny_files):
+    model, _, _, d = tiny_files
+    save_checkpoint(d / "sha.pth", model, DTDConfig.tiny(), extra={"encoder_sha256": "0" * 64})
+    with pytest.raises(ModelError, match="sha256"):
+        export.load_model(d / "dino.pth", d / "sha.pth")
+    with pytest.raises(UsageError, match="pass that file"):
+        export.load_model(checkpoint=d / "sha.pth")

@@ -13,7 +13,7 @@ from onnx_tiny import export_tiny_model
 
 @pytest.fixture(scope="module")
 def tiny_path(tmp_path_factory):
-    return export_tiny_model(tmp_path_factory.mktemp("opt"))
+    return export_tiny_model(tmp_path_factory.mktemp("opt"), fuse_attention=False)
 
 
 def _run(model: onnx.ModelProto, feeds):
@@ -34,6 +34,11 @@ def test_fused_attention_matches(tiny_path):
     (d0, m0), (d1, m1) = _run(plain, feeds), _run(fused, feeds)
     assert np.abs(d0 - d1).max() <= 1e-3
     assert (m0 != m1).mean() <= 1e-3
+
+
+def test_export_fuses_by_default(tmp_path):
+    fused = onnx.load(export_tiny_model(tmp_path))
+    assert [n.op_type for n in fused.graph.node].count("MultiHeadAttention") == 4
 
 
 def test_no_match_leaves_graph_alone(tiny_path):
