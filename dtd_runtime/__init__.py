@@ -20,8 +20,27 @@ __version__ = "0.1.0"
 
 logging.getLogger(__name__).addHandler(logging.NullHandler())
 
+_LAZY = {
+    "StereoDepth": "dtd_runtime.stereo",
+    "StereoResult": "dtd_runtime.stereo",
+    "StereoCalibration": "dtd_runtime.calibration",
+}
+
+
+def __getattr__(name: str):
+    """``from dtd_runtime import StereoDepth`` without importing OpenCV at ``import dtd_runtime``."""
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'dtd_runtime' has no attribute {name!r}")
+
+
 __all__ = [
     "__version__",
+    "StereoDepth",
+    "StereoResult",
+    "StereoCalibration",
     "DTDError",
     "UsageError",
     "InputError",

@@ -45,3 +45,14 @@ def test_demo_without_torch(tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert "EPE" in proc.stdout
+
+
+def test_top_level_exports_are_lazy():
+    import dtd_runtime
+
+    assert dtd_runtime.StereoDepth.__name__ == "StereoDepth"
+    assert dtd_runtime.StereoCalibration.__module__ == "dtd_runtime.calibration"
+    import pytest
+
+    with pytest.raises(AttributeError):
+        dtd_runtime.NoSuchThing  # noqa: B018
