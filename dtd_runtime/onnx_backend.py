@@ -205,12 +205,14 @@ class OnnxBackend:
         """(width, height) of the network input."""
         return self.contract.input_width, self.contract.input_height
 
-    def run(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def run(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Run on float32 RGB [0, 1] images of shape (H, W, 3) at the network input size.
 
-        Returns (disparity float32 (H, W) in pixels of the network input,
-        positive, left-referenced; mask bool (H, W)); non-finite or
-        non-positive disparities are marked invalid.
+        Returns (disparity float32 (H, W) in pixels of the network input, positive,
+        left-referenced, 0 where invalid; valid bool (H, W): finite and positive;
+        feature_mask bool (H, W): the network's feature-distance mask). The DTD disparity
+        is dense: propagation fills the positions the feature mask rejects, so the
+        feature mask does not invalidate pixels.
         """
         feeds = {"left": np.ascontiguousarray(left.transpose(2, 0, 1)[None], np.float32),  # [1, 3, H, W]
                  "right": np.ascontiguousarray(right.transpose(2, 0, 1)[None], np.float32)}  # [1, 3, H, W]
@@ -222,5 +224,5 @@ class OnnxBackend:
         if disp.size != h * w or mask.size != h * w:
             raise ModelError(f"{self.path}: outputs of shape {disp.shape} / {mask.shape}, expected (1, 1, {h}, {w})")
         disp = disp.reshape(h, w).astype(np.float32)  # [H, W]
-        valid = (mask.reshape(h, w) > 0.5) & np.isfinite(disp) & (disp > 0)  # [H, W]
-        return np.where(valid, disp, 0).astype(np.float32), valid
+        valid = np.isfinite(disp) & (disp > 0)  # [H, W]
+        return np.where(valid, disp, 0).astype(np.float32), valid, mask.reshape(h, w) > 0.5

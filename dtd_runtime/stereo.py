@@ -52,7 +52,10 @@ class StereoResult:
     ``disparity``: float32 px, positive, left-referenced, 0 where invalid;
     ``depth``: float32 metres, 0 where invalid, None without calibration;
     ``mask``: bool, True where the disparity is valid;
-    ``timings``: seconds per stage (rectify, preprocess, inference, postprocess, depth, total).
+    ``timings``: seconds per stage (rectify, preprocess, inference, postprocess, depth, total);
+    ``feature_mask``: bool, the DTD network's feature-distance mask (True where the feature is
+    distinctive enough to be matched directly, False where the disparity comes from
+    propagation); None for SGM.
     """
 
     disparity: np.ndarray
@@ -60,6 +63,7 @@ class StereoResult:
     mask: np.ndarray
     timings: Mapping[str, float] = field(default_factory=dict)
     backend: str = ""
+    feature_mask: np.ndarray | None = None
 
 
 def _readonly(a: np.ndarray | None) -> np.ndarray | None:
@@ -164,14 +168,17 @@ class StereoDepth:
             right_n = cv2.resize(right_f, (net_w, net_h), interpolation=interp)  # [h, w, 3]
             t2 = time.perf_counter()
             timings["preprocess"] = t2 - t1
-            disp_n, mask_n = self.onnx.run(left_n, right_n)
+            disp_n, mask_n, feat_n = self.onnx.run(left_n, right_n)
             t3 = time.perf_counter()
             timings["inference"] = t3 - t2
             disp_c, mask_c = resize_disparity(disp_n, mask_n, (w, keep))  # scales values by w / net_w
+            feature_mask = np.zeros((h, w), bool)
+            feature_mask[:keep] = cv2.resize(feat_n.astype(np.uint8), (w, keep), interpolation=cv2.INTER_NEAREST) > 0
         else:
             t2 = time.perf_counter()
             timings["preprocess"] = t2 - t1
             disp_c, mask_c = sgm_disparity(left_f, right_f, self.sgm_params)
+            feature_mask = None
             t3 = time.perf_counter()
             timings["inference"] = t3 - t2
         disp = np.zeros((h, w), np.float32)
@@ -189,4 +196,5 @@ class StereoDepth:
         timings["depth"] = t5 - t4
         timings["total"] = t5 - t0
         return StereoResult(disparity=_readonly(disp), depth=_readonly(depth), mask=_readonly(mask),
-                            timings=MappingProxyType(timings), backend=self.backend)
+                            timings=MappingProxyType(timings), backend=self.backend,
+                            feature_mask=_readonly(feature_mask))

@@ -6,7 +6,8 @@
 * ``kind="constant"``: disparity = ``scale`` everywhere (the input size is
   still checked by the graph's shapes);
 
-and ``mask`` = 1 everywhere. ``metadata=True`` attaches
+and ``mask`` = 1 everywhere (with ``mask_above=t``: 1 where the mean |left - right| > t,
+so a test controls the feature mask). ``metadata=True`` attaches
 :func:`dtd_runtime.contract.build_metadata`, a dict overrides/extends it,
 ``None`` writes a model without the contract.
 """
@@ -36,12 +37,13 @@ def contract_metadata(height: int, width: int, **overrides: Any) -> dict[str, st
 
 def build_model(height: int = 48, width: int = 96, *, kind: str = "absdiff", scale: float = 10.0,
                 metadata: bool | Mapping[str, str] | None = True, input_names=("left", "right"),
-                output_names=("disparity", "mask")) -> "onnx.ModelProto":
+                output_names=("disparity", "mask"), mask_above: float | None = None) -> "onnx.ModelProto":
     shape = [1, 3, height, width]
     lname, rname = input_names
     dname, mname = output_names
     scale_t = numpy_helper.from_array(np.array(scale, np.float32), "scale")
     zero_t = numpy_helper.from_array(np.array(0.0, np.float32), "zero")
+    thr_t = numpy_helper.from_array(np.array(0.0 if mask_above is None else mask_above, np.float32), "thr")
     nodes = [
         helper.make_node("Sub", [lname, rname], ["diff"]),
         helper.make_node("Abs", ["diff"], ["absdiff"]),
@@ -54,7 +56,7 @@ def build_model(height: int = 48, width: int = 96, *, kind: str = "absdiff", sca
                   helper.make_node("Add", ["zeros", "scale"], [dname])]
     else:
         raise ValueError(kind)
-    nodes += [helper.make_node("GreaterOrEqual", ["mean", "zero"], ["ge"]),
+    nodes += [helper.make_node("GreaterOrEqual" if mask_above is None else "Greater", ["mean", "thr"], ["ge"]),
               helper.make_node("Cast", ["ge"], [mname], to=TensorProto.FLOAT)]
     graph = helper.make_graph(
         nodes, "dtd_test",
@@ -62,7 +64,7 @@ def build_model(height: int = 48, width: int = 96, *, kind: str = "absdiff", sca
          helper.make_tensor_value_info(rname, TensorProto.FLOAT, shape)],
         [helper.make_tensor_value_info(dname, TensorProto.FLOAT, [1, 1, height, width]),
          helper.make_tensor_value_info(mname, TensorProto.FLOAT, [1, 1, height, width])],
-        [scale_t, zero_t])
+        [scale_t, zero_t, thr_t])
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
     if metadata is not None and metadata is not False:

@@ -232,3 +232,20 @@ def test_four_threads_match_serial(model_dir, textured_pair, backend):
         np.testing.assert_array_equal(res.disparity, serial[i].disparity)
         np.testing.assert_array_equal(res.mask, serial[i].mask)
         np.testing.assert_array_equal(res.depth, serial[i].depth)
+
+
+def test_feature_mask_does_not_invalidate_the_dense_disparity(tmp_path):
+    """DTD's disparity is dense (propagation fills masked features): mask = valid, feature_mask = the network's."""
+    from onnx_fixtures import write_model
+
+    path = write_model(tmp_path / "m.onnx", 48, 96, kind="constant", scale=6.0, mask_above=0.01)
+    rng = np.random.default_rng(0)
+    left = rng.integers(0, 256, (48, 96, 3), dtype=np.uint8)
+    right = left.copy()
+    right[:, 48:] = 255 - right[:, 48:]  # differs on the right half only
+    res = StereoDepth(model=path).predict(left, right)
+    np.testing.assert_allclose(res.disparity, 6.0, rtol=1e-6)
+    assert res.mask.all()
+    assert res.feature_mask is not None and not res.feature_mask[:, :48].any() and res.feature_mask[:, 48:].all()
+    wide = np.tile(left, (1, 3, 1))
+    assert StereoDepth(backend="sgm").predict(wide, wide).feature_mask is None
