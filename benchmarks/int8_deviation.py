@@ -19,16 +19,15 @@ import argparse
 import json
 import logging
 import os
-import platform
-import re
 import statistics
 import sys
 import tempfile
-import time
 from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
+
+from dtd_runtime.bench import machine_slug
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("DTD_SHARED", REPO.parent / "shared"))
@@ -36,29 +35,12 @@ SHARED = Path(os.environ.get("DTD_SHARED", REPO.parent / "shared"))
 log = logging.getLogger("benchmarks.int8_deviation")
 
 
-def machine_name() -> str:
-    model = platform.processor() or "cpu"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1]
-                break
-    except OSError:
-        pass
-    slug = re.sub(r"[^a-z0-9]+", "-", re.sub(r"\(r\)|\(tm\)|processor|cpu", "", model.lower())).strip("-")
-    return f"{slug or 'cpu'}-{os.cpu_count()}c"
-
-
 def time_session(session, left, right, runs: int) -> float:
+    """Median seconds of ``runs`` onnxruntime calls after one warm-up."""
+    from dtd_runtime.bench import time_calls
     from export.onnx_export import run_session
 
-    run_session(session, left, right)  # warm-up
-    times = []
-    for _ in range(runs):
-        t = time.perf_counter()
-        run_session(session, left, right)
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
+    return time_calls(lambda: run_session(session, left, right), runs=runs, warmup=1).p50
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -90,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     work_ctx = tempfile.TemporaryDirectory(prefix="dtd-int8-")
     work = args.keep or Path(work_ctx.name)
     work.mkdir(parents=True, exist_ok=True)
-    result: dict = {"machine": machine_name(), "cpu_count": os.cpu_count(), "threads": args.threads,
+    result: dict = {"machine": machine_slug(), "cpu_count": os.cpu_count(), "threads": args.threads,
                     "onnxruntime": onnxruntime.__version__, "torch": torch.__version__, "package": __version__,
                     "date": datetime.now(timezone.utc).replace(microsecond=0).isoformat(),
                     "input": "192x320", "weights": "reference fixtures (random, ../shared/reference)"}
@@ -135,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     # a check of measure_deviation itself: fp32 against itself is exactly 0
     assert measure_deviation(sessions["fp32"], sessions["fp32"], pairs[:1])["mean_abs_px"] == 0.0
     out = args.out or REPO / "benchmarks" / "results" / (
-        f"int8_deviation_{result['machine']}_{datetime.now(timezone.utc):%Y%m%d}.json")
+        f"int8_deviation_{result['machine']}_{datetime.now(timezone.utc):%Y-%m-%d}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     from dtd_runtime.io import write_bytes_atomic
 

@@ -21,6 +21,7 @@ import os
 import subprocess
 import sys
 import tempfile
+from dataclasses import asdict
 from datetime import date
 from pathlib import Path
 
@@ -37,12 +38,6 @@ def _pair(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
         return z["input_left_0"], z["input_right_0"]
     rng = np.random.default_rng(0)
     return (rng.random((1, 3, height, width), dtype=np.float32), rng.random((1, 3, height, width), dtype=np.float32))
-
-
-def _stats(samples: list[float]) -> dict:
-    s = np.array(samples)
-    return {"p50": float(np.median(s)), "p90": float(np.percentile(s, 90)), "mean": float(s.mean()),
-            "std": float(s.std()), "runs": len(samples)}
 
 
 def worker(kind: str, path: str, threads: int, runs: int, warmup: int, pair_file: str, out_file: str,
@@ -144,7 +139,7 @@ def main(argv=None) -> int:
 
     import onnx
 
-    from dtd_runtime.bench import machine_info, machine_slug
+    from dtd_runtime.bench import Timing, machine_info, machine_slug
     from export.optimize import fuse_encoder_attention
 
     left, right = _pair(192, 320)
@@ -173,7 +168,7 @@ def main(argv=None) -> int:
         print(f"running {kind} ...", file=sys.stderr, flush=True)
         subprocess.run(cmd, check=True, env={**os.environ, "OMP_NUM_THREADS": str(args.threads)})
         info = json.loads(Path(out + ".json").read_text())
-        results[kind] = {**_stats(info["times"]), "peak_rss_mb": info["peak_rss_mb"]}
+        results[kind] = {**asdict(Timing.of(info["times"])), "peak_rss_mb": info["peak_rss_mb"]}
         results[kind]["_disp"] = np.load(out + ".npy")
     base = results["ort-fp32"]
     ref_disp = base["_disp"]

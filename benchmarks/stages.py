@@ -76,8 +76,7 @@ def _shape(vi) -> list[int] | None:
 def node_flops(node, shapes: dict[str, list[int]]) -> float:
     """Multiply-add FLOPs of a MatMul / Gemm / Conv / MultiHeadAttention node from its inferred shapes (else 0)."""
     if node.op_type in ("MatMul", "Gemm", "FusedMatMul", "MatMulInteger"):
-        a, b = shapes.get(node.input[0]), shapes.get(node.input[1])
-        out = shapes.get(node.output[0])
+        a, out = shapes.get(node.input[0]), shapes.get(node.output[0])
         if a is None or out is None:
             return 0.0
         k = a[-1] if not (node.op_type == "Gemm" and any(at.name == "transA" and at.i for at in node.attribute)) else a[-2]

@@ -39,7 +39,6 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from dtd_runtime.errors import CalibrationError, InputError

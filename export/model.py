@@ -10,7 +10,6 @@ the input image.
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from export.config import IMAGENET_MEAN, IMAGENET_STD, DTDConfig
@@ -20,7 +19,7 @@ from export.mask import FeatureDistanceMask
 from export.matching import GlobalMatching, LocalMatching
 from export.position import sine_position_encoding, windowed_position_encoding
 from export.propagation import SelfAttnPropagation
-from export.refinement import Refinement
+from export.refinement import Refinement, upsample_disparity
 from export.transformer import FeatureTransformer
 from export.upsampler import convex_upsample, convex_upsampler
 
@@ -108,11 +107,11 @@ class DTDNet(nn.Module):
                  tr_out_coarse=(t0, t1), global_match_disp=disp_g, global_match_prob=prob_g,
                  disp_coarse_matched=disp)
         if with_train_preds:
-            train_preds.append(_bilinear_up(disp, 8))
+            train_preds.append(upsample_disparity(disp, 8))
         disp = self.feature_flow_attn(t0, disp.detach())
         s["disp_coarse_propagated"] = disp
         if with_train_preds:
-            train_preds.append(_bilinear_up(disp, 8))
+            train_preds.append(upsample_disparity(disp, 8))
 
         # --- 1/4: warp, local matching, residual, local propagation -----------------------
         proj_f = self.projector(fine)  # [2B, 128, h4, w4]
@@ -130,7 +129,7 @@ class DTDNet(nn.Module):
                  warped_right_proj_fine=q1w, tr_in_fine=(u_in0, u_in1), tr_out_fine=(u0, u1),
                  local_match_disp=residual, local_match_prob=prob_l, disp_fine_refined=disp)
         if with_train_preds:
-            train_preds.append(_bilinear_up(disp, cfg.upsample_factor))
+            train_preds.append(upsample_disparity(disp, cfg.upsample_factor))
         disp = self.feature_flow_attn(u0, disp.detach(), cfg.prop_radius_fine)
         s["disp_fine_propagated"] = disp
         final = convex_upsample(self.upsampler, disp, u0, cfg.upsample_factor)  # [B, 1, H, W]
@@ -142,7 +141,3 @@ class DTDNet(nn.Module):
             s["train_preds"] = train_preds
         return s
 
-
-def _bilinear_up(disparity: torch.Tensor, factor: int) -> torch.Tensor:
-    """(B, 1, h, w) in grid px -> (B, 1, f*h, f*w) in input px (bilinear, align_corners, values x f)."""
-    return F.interpolate(disparity, scale_factor=factor, mode="bilinear", align_corners=True) * factor

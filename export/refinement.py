@@ -11,9 +11,9 @@ import torch.nn.functional as F
 from torch import nn
 
 
-def upsample_disparity_x2(disparity: torch.Tensor) -> torch.Tensor:
-    """Coarse disparity (B, 1, h, w) in coarse px -> (B, 1, 2h, 2w) in fine px (bilinear, align_corners, x2)."""
-    return F.interpolate(disparity, scale_factor=2, mode="bilinear", align_corners=True) * 2
+def upsample_disparity(disparity: torch.Tensor, factor: int) -> torch.Tensor:
+    """Disparity (B, 1, h, w) in grid px -> (B, 1, f*h, f*w) in px of the finer grid (bilinear, align_corners, x f)."""
+    return F.interpolate(disparity, scale_factor=factor, mode="bilinear", align_corners=True) * factor
 
 
 def warp_by_disparity(feature: torch.Tensor, disparity: torch.Tensor) -> torch.Tensor:
@@ -37,5 +37,5 @@ class Refinement(nn.Module):
 
     def forward(self, disparity: torch.Tensor, right_feature: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Coarse disparity (B, 1, h, w) + right fine features (B, C, 2h, 2w) -> (detached x2 disparity, warped)."""
-        up = upsample_disparity_x2(disparity).detach()  # [B, 1, 2h, 2w] in fine px
+        up = upsample_disparity(disparity, 2).detach()  # [B, 1, 2h, 2w] in fine px
         return up, warp_by_disparity(right_feature, up)

@@ -30,7 +30,7 @@ import math
 import os
 import random
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator, Mapping, Sequence
 
@@ -40,11 +40,10 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset, Subset
 from torch.utils.data.distributed import DistributedSampler
 
-from dtd_runtime.errors import ModelError, OutputError, UsageError
+from dtd_runtime.errors import OutputError, UsageError
 from dtd_runtime.progress import Progress
-from export.checkpoints import (head_state_from, load_encoder_for_checkpoint, load_encoder_weights,
-                                load_head_weights, load_into, read_package_checkpoint, read_weights_file,
-                                save_checkpoint)
+from export.checkpoints import (head_state_from, load_encoder_for_checkpoint, load_head_weights,
+                                read_package_checkpoint, read_weights_file, save_checkpoint)
 from export.config import DTDConfig
 from export.losses import DEFAULT_SMOOTH_WEIGHTS, UNITS, compute_losses, reference_intrinsics
 from export.model import DTDNet
