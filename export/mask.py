@@ -21,8 +21,10 @@ def nearest_neighbour_distance(features: torch.Tensor) -> torch.Tensor:
     """
     b, c, h, w = features.shape
     unit = F.normalize(features, dim=1)  # [B, C, H, W]
-    flat = unit.permute(0, 2, 3, 1).reshape(b, h * w, c)  # [B, HW, C]
-    similarity = torch.bmm(flat, flat.transpose(1, 2))  # [B, HW, HW]
+    # contiguous copies, as the authors: for B = 1 reshape would return a strided view, and
+    # reductions and BLAS round strided operands differently (bit parity matters for training)
+    flat = unit.permute(0, 2, 3, 1).contiguous().view(b, h * w, c)  # [B, HW, C]
+    similarity = torch.bmm(flat, flat.transpose(1, 2).contiguous())  # [B, HW, HW]
     second = torch.topk(similarity, k=2, dim=-1, largest=True).indices[:, :, 1]  # [B, HW]
     neighbour = torch.gather(flat, 1, second.unsqueeze(-1).expand(-1, -1, c))  # [B, HW, C]
     return torch.linalg.vector_norm(flat - neighbour, dim=-1)  # [B, HW]

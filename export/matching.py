@@ -38,21 +38,32 @@ def local_match(feature0: torch.Tensor, feature1: torch.Tensor, radius: int) -> 
     Candidates are the right features at x + o for o in [-R, R] of the same row; candidates
     outside the image get a logit of -1e9. The residual is x - E[x + o] (positive = further
     left in the right image, i.e. more disparity).
+
+    The op sequence is UniMatch's ``local_correlation_softmax_stereo`` (grid_sample with
+    align_corners=True on normalised coordinates, matmul correlation, matmul expectation), so
+    float32 results are bit-identical to the authors'; training gradients need that, because
+    the photometric warp amplifies rounding differences.
     """
     b, c, h, w = feature0.shape
-    offsets = list(range(-radius, radius + 1))
-    padded = F.pad(feature1, (radius, radius))  # [B, C, H, W + 2R], zeros outside
-    candidates = torch.stack([padded[..., radius + o: radius + o + w] for o in offsets], dim=-1)  # [B, C, H, W, 2R+1]
-    corr = (feature0.unsqueeze(-1) * candidates).sum(1) / (c ** 0.5)  # [B, H, W, 2R+1]
-    x = torch.arange(w, dtype=feature0.dtype, device=feature0.device).view(w, 1)  # [W, 1]
-    off = torch.tensor(offsets, dtype=feature0.dtype, device=feature0.device).view(1, -1)  # [1, 2R+1]
-    coords = x + off  # [W, 2R+1] candidate x coordinates
-    outside = (coords < 0) | (coords > w - 1)  # [W, 2R+1]
-    corr = corr.masked_fill(outside, NEG)
-    prob = F.softmax(corr, dim=-1)  # [B, H, W, 2R+1]
-    correspondence = (prob * coords).sum(-1)  # [B, H, W]
-    residual = x.view(1, 1, w) - correspondence  # [B, H, W]
-    return residual.unsqueeze(1), prob.reshape(b, h * w, -1)
+    dtype, device = feature0.dtype, feature0.device
+    ys, xs = torch.meshgrid(torch.arange(h, device=device), torch.arange(w, device=device), indexing="ij")
+    base = torch.stack((xs, ys), dim=-1).to(dtype).reshape(1, h * w, 1, 2)  # [1, HW, 1, 2] (x, y) per position
+    offsets = torch.arange(-radius, radius + 1, device=device).to(dtype)  # [2R+1]
+    window = torch.stack((offsets, torch.zeros_like(offsets)), dim=-1)  # [2R+1, 2] horizontal window
+    coords = base + window  # [1, HW, 2R+1, 2] candidate (x, y) in grid pixels
+    valid = (coords[..., 0] >= 0) & (coords[..., 0] < w)  # [1, HW, 2R+1]; y is always inside
+    half = torch.tensor([(w - 1) / 2.0, (h - 1) / 2.0], dtype=dtype, device=device)  # [2]
+    grid = ((coords - half) / half).expand(b, -1, -1, -1)  # [B, HW, 2R+1, 2] in [-1, 1]
+    window_feature = F.grid_sample(feature1, grid, padding_mode="zeros", align_corners=True)  # [B, C, HW, 2R+1]
+    window_feature = window_feature.permute(0, 2, 1, 3)  # [B, HW, C, 2R+1]
+    query = feature0.permute(0, 2, 3, 1).contiguous().view(b, h * w, 1, c)  # [B, HW, 1, C]
+    corr = torch.matmul(query, window_feature).view(b, h * w, -1) / (c ** 0.5)  # [B, HW, 2R+1]
+    corr = corr.masked_fill(~valid, NEG)
+    prob = F.softmax(corr, dim=-1)  # [B, HW, 2R+1]
+    correspondence = torch.matmul(prob.unsqueeze(-2), coords).squeeze(-2)  # [B, HW, 2] expected (x, y)
+    x_match = correspondence[..., 0].reshape(b, 1, h, w)  # [B, 1, H, W]
+    residual = base[..., 0].reshape(1, 1, h, w) - x_match  # [B, 1, H, W]
+    return residual, prob
 
 
 class GlobalMatching(nn.Module):

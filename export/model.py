@@ -17,7 +17,7 @@ from export.encoder import ViTEncoder
 from export.head import projection_head
 from export.mask import FeatureDistanceMask
 from export.matching import GlobalMatching, LocalMatching
-from export.position import sine_position_encoding, windowed_position_encoding
+from export.position import settled, sine_position_encoding, windowed_position_encoding
 from export.propagation import SelfAttnPropagation
 from export.refinement import Refinement, upsample_disparity
 from export.transformer import FeatureTransformer
@@ -47,6 +47,14 @@ class DTDNet(nn.Module):
         self.global_matching = GlobalMatching()
         self.refinement = Refinement()
         self.local_matching = LocalMatching(cfg.local_radius)
+        # sine encodings of the config's coarse grid and fine windows, computed once (see settled);
+        # other input sizes compute theirs in forward
+        hf, wf = cfg.input_height // cfg.patch_stride, cfg.input_width // cfg.patch_stride  # fine grid
+        c, sp = cfg.feature_dim, cfg.attn_splits_fine
+        self.register_buffer("pos_coarse", settled(lambda: sine_position_encoding(hf // 2, wf // 2, c)),
+                             persistent=False)  # [1, C, h8, w8]
+        self.register_buffer("pos_fine", settled(lambda: windowed_position_encoding(hf, wf, c, sp)),
+                             persistent=False)  # [1, C, h4, w4]
         self.register_buffer("image_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("image_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
@@ -80,6 +88,10 @@ class DTDNet(nn.Module):
                 out[key] = s[key]
         return out
 
+    def _project(self, features: torch.Tensor, b: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Encoder features of shape (2B, C_enc, h, w) -> left and right projections (B, C, h, w)."""
+        return self.projector(features[:b].contiguous()), self.projector(features[b:].contiguous())
+
     def stages(self, left: torch.Tensor, right: torch.Tensor, with_train_preds: bool = False) -> dict:
         """Every intermediate tensor of one forward pass (used by forward and the parity tests)."""
         cfg = self.config
@@ -94,11 +106,16 @@ class DTDNet(nn.Module):
         train_preds = []
 
         # --- 1/8: global matching and propagation ---------------------------------------
-        proj = self.projector(coarse)  # [2B, 128, h8, w8]
-        p0, p1 = proj[:b], proj[b:]
+        # each view through the projector on its own, as the authors call it: a batched call
+        # is the same maths but rounds differently, and the photometric gradient amplifies that
+        p0, p1 = self._project(coarse, b)  # [B, 128, h8, w8] each
+        proj = torch.cat((p0, p1), dim=0)  # [2B, 128, h8, w8]
         mask_c, dist_c = self.distance_mask(p0)  # [B, 1, h8, w8], [B, h8*w8]
         h8, w8 = p0.shape[2:]
-        pos = sine_position_encoding(h8, w8, cfg.feature_dim, dtype=p0.dtype, device=p0.device)
+        pos = self.pos_coarse  # [1, C, h8, w8]
+        if pos.shape[2:] != (h8, w8):  # shape test: static when traced
+            pos = sine_position_encoding(h8, w8, cfg.feature_dim, device=p0.device)
+        pos = pos.to(p0.dtype)
         t_in0, t_in1 = p0 + pos, p1 + pos
         t0, t1 = self.transformer(t_in0, t_in1, splits=1)
         disp_g, prob_g = self.global_matching(t0, t1)  # [B, 1, h8, w8] in 1/8 px
@@ -114,13 +131,16 @@ class DTDNet(nn.Module):
             train_preds.append(upsample_disparity(disp, 8))
 
         # --- 1/4: warp, local matching, residual, local propagation -----------------------
-        proj_f = self.projector(fine)  # [2B, 128, h4, w4]
-        q0, q1 = proj_f[:b], proj_f[b:]
+        q0, q1 = self._project(fine, b)  # [B, 128, h4, w4] each
+        proj_f = torch.cat((q0, q1), dim=0)  # [2B, 128, h4, w4]
         mask_f, dist_f = self.distance_mask(q0)  # [B, 1, h4, w4], [B, h4*w4]
         up, q1w = self.refinement(disp, q1)  # x2 disparity in 1/4 px (detached), right warped by it
         h4, w4 = q0.shape[2:]
         splits = cfg.attn_splits_fine
-        pos_f = windowed_position_encoding(h4, w4, cfg.feature_dim, splits, dtype=q0.dtype, device=q0.device)
+        pos_f = self.pos_fine  # [1, C, h4, w4]
+        if pos_f.shape[2:] != (h4, w4):
+            pos_f = windowed_position_encoding(h4, w4, cfg.feature_dim, splits, device=q0.device)
+        pos_f = pos_f.to(q0.dtype)
         u_in0, u_in1 = q0 + pos_f, q1w + pos_f
         u0, u1 = self.transformer(u_in0, u_in1, splits=splits)
         residual, prob_l = self.local_matching(u0, u1)  # [B, 1, h4, w4] in 1/4 px

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Callable
 
 import torch
 
@@ -32,3 +33,20 @@ def windowed_position_encoding(height: int, width: int, channels: int, splits: i
     """Encoding of shape (1, C, H, W): one (H/splits, W/splits) window's encoding tiled splits x splits."""
     window = sine_position_encoding(height // splits, width // splits, channels, dtype=dtype, device=device)
     return window.repeat(1, 1, splits, splits)  # [1, C, H, W]
+
+
+def settled(compute: Callable[[], torch.Tensor], attempts: int = 4) -> torch.Tensor:
+    """Eager helper (never traced): ``compute()`` until two consecutive results agree bit for bit.
+
+    On our 2-vCPU CI machines, torch 2.13's float32 ``sin`` occasionally (about 1 process in 10)
+    returned values off by about 1e-4 relative for part of the tensor, on its first call after
+    the encoder had run; repeated calls agreed. The encodings are computed once at model
+    construction through this helper, so one bad call cannot reach the network.
+    """
+    previous = compute()
+    for _ in range(attempts - 1):
+        current = compute()
+        if torch.equal(current, previous):
+            return current
+        previous = current
+    raise RuntimeError(f"position encoding did not settle after {attempts} evaluations")

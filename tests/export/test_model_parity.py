@@ -122,6 +122,30 @@ def test_disparity_stages(reference, stages, variant, i):
         _check(reference, f"{name}{variant}_{i}", s[name], 5e-4)
 
 
+BIT_EXACT = [("proj_coarse_left_0", "proj_coarse", 0), ("proj_fine_right_0", "proj_fine", 1),
+             ("nn_distance_coarse_0", "nn_distance_coarse", None), ("nn_distance_fine_0", "nn_distance_fine", None),
+             ("tr_out_coarse_right_0", "tr_out_coarse", 1), ("tr_out_fine_left_0", "tr_out_fine", 0),
+             ("local_match_prob_0", "local_match_prob", None), ("disp_final_0", "disp_final", None)]
+
+
+def test_bit_identical_at_the_recorded_thread_count(reference, reference_dir):
+    """At 2 threads (as recorded) the forward is the authors' op for op: training-gradient parity
+    depends on it (see tests/export/test_train.py), so any reordering of the maths fails here."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        model = export.load_model(reference_dir / "dino_vits8_random_fp16.pth", reference_dir / "dtd_head_random.pth")
+        with torch.no_grad():
+            s = model.stages(torch.from_numpy(reference["input_left_0"]), torch.from_numpy(reference["input_right_0"]))
+    finally:
+        torch.set_num_threads(before)
+    for name, key, view in BIT_EXACT:
+        ref, idx = _ref(reference, name)
+        got = (s[key] if view is None else _view(s[key], view)).numpy()
+        got = (got if idx is None else got[:, idx]).reshape(ref.shape)
+        assert np.array_equal(got, ref), f"{name}: {np.mean(got != ref):.1%} differ, max {np.abs(got - ref).max():.3g}"
+
+
 @pytest.mark.parametrize("i", PAIRS)
 def test_match_probabilities(reference, stages, i):
     _check(reference, f"global_match_prob_{i}", stages["", i]["global_match_prob"], 1e-4)

@@ -21,13 +21,7 @@ from export.train import LAST, TrainConfig, step_losses, train, training_intrins
 from export.train_cli import main as train_main
 
 LOSS_RTOL = 1e-4  # issue 3: each term and the total
-# Gradient norms (see test_gradient_parity): well-conditioned parameters to the issue's 1e-3,
-# attention projections to the float32 noise measured on them (our own float32 norms move by up
-# to 1.3% between 1 and 2 threads), and the median over all 108 tensors.
-GRAD_RTOL_STRICT, GRAD_ATOL = 1e-3, 1e-7
-GRAD_RTOL_NOISY = 3e-2
-GRAD_MEDIAN_RTOL = 1e-2
-STRICT_PREFIXES = ("projector.", "upsampler.", "feature_flow_attn.k_proj.bias")
+GRAD_RTOL, GRAD_ATOL = 1e-3, 1e-9  # issue 3: every per-parameter gradient L2 norm
 
 
 def tiny_cfg() -> DTDConfig:
@@ -59,7 +53,16 @@ def test_training_intrinsics_are_the_authors_at_320(reference_dir):
     assert training_intrinsics(cfg, 64, 192)[0, 0, 0].item() / 100 == pytest.approx(cfg.px_per_unit(192))
 
 
-def test_loss_and_gradient_parity(reference_dir):
+@pytest.fixture
+def recorded_threads():
+    """The reference was recorded with 2 intra-op threads; float32 sums depend on the split."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_loss_and_gradient_parity(reference_dir, recorded_threads):
     cfg = DTDConfig(normalization="imagenet")  # train.py normalises
     model = export.load_model(reference_dir / "dino_vits8_random_fp16.pth", reference_dir / "dtd_head_random.pth",
                               config=cfg)
@@ -82,12 +85,9 @@ def test_loss_and_gradient_parity(reference_dir):
     assert all(p.grad is None for n, p in params.items() if n.startswith("encoder."))  # frozen
     norms = np.array([params[k].grad.norm().item() for k in keys])
     expected = ref["train_grad_l2norm"]
-    rel = np.abs(norms - expected) / np.maximum(np.abs(expected), GRAD_ATOL / GRAD_RTOL_STRICT)
-    strict = np.array([k.startswith(STRICT_PREFIXES) for k in keys])
+    rel = np.abs(norms - expected) / np.abs(expected)
     worst = {keys[i]: f"{rel[i]:.2e}" for i in np.argsort(-rel)[:5]}
-    assert np.all(np.abs(norms - expected)[strict] <= GRAD_ATOL + GRAD_RTOL_STRICT * np.abs(expected)[strict]), worst
-    assert rel.max() <= GRAD_RTOL_NOISY, worst
-    assert np.median(rel) <= GRAD_MEDIAN_RTOL, f"median {np.median(rel):.2e}"
+    np.testing.assert_allclose(norms, expected, rtol=GRAD_RTOL, atol=GRAD_ATOL, err_msg=str(worst))
 
 
 # ------------------------------------------------------------------------------------------
