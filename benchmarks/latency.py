@@ -4,8 +4,8 @@
                                  [--threads 2] [--runs 5] [--out benchmarks/results]
 
 Each backend runs in its own subprocess (so peak RSS is its own): onnxruntime fp32, fp32 with
-the encoder attention fused into com.microsoft.MultiHeadAttention (export/optimize.py), int8,
-int8 + fused attention, the same weights in torch eager fp32 and with bf16 autocast, and OpenCV
+the encoder attention fused into com.microsoft.MultiHeadAttention and the GELUs into BiasGelu
+(export/optimize.py, as the default export), int8, int8 + the same fusions, the same weights in torch eager fp32 and with bf16 autocast, and OpenCV
 SGBM. Input: the recorded Oxford night pair of ../shared/reference (or a synthetic pair).
 Every time is reported with its ratio to onnxruntime fp32 measured in the same run, since
 absolute times drift on shared machines; deviations are vs onnxruntime fp32 in input pixels.
@@ -92,8 +92,8 @@ def worker(kind: str, path: str, threads: int, runs: int, warmup: int, pair_file
 
 
 ORDER = ["ort-fp32", "ort-fp32-mha", "ort-int8", "ort-int8-mha", "torch-fp32", "torch-bf16", "sgbm"]
-LABELS = {"ort-fp32": "onnxruntime fp32 (attention unfused)", "ort-fp32-mha": "onnxruntime fp32, fused attention",
-          "ort-int8": "onnxruntime int8 (dynamic, encoder MatMuls)", "ort-int8-mha": "onnxruntime int8, fused attention",
+LABELS = {"ort-fp32": "onnxruntime fp32 (plain graph)", "ort-fp32-mha": "onnxruntime fp32, fused attention + GELU",
+          "ort-int8": "onnxruntime int8 (dynamic, encoder MatMuls)", "ort-int8-mha": "onnxruntime int8, fused attention + GELU",
           "torch-fp32": "torch eager fp32", "torch-bf16": "torch eager bf16 autocast", "sgbm": "OpenCV SGBM (8-path)"}
 
 
@@ -140,19 +140,19 @@ def main(argv=None) -> int:
     import onnx
 
     from dtd_runtime.bench import Timing, machine_info, machine_slug
-    from export.optimize import fuse_encoder_attention
+    from export.optimize import fuse_contrib_ops
 
     left, right = _pair(192, 320)
     tmp = Path(tempfile.mkdtemp(prefix="dtd-latency-"))
     pair_file = tmp / "pair.npz"
     np.savez(pair_file, left=left, right=right)
     models = {"ort-fp32": args.model}
-    fused, n = fuse_encoder_attention(onnx.load(args.model))
+    fused, n = fuse_contrib_ops(onnx.load(args.model))
     onnx.save(fused, tmp / "fp32_mha.onnx")
     models["ort-fp32-mha"] = str(tmp / "fp32_mha.onnx")
     if args.int8:
         models["ort-int8"] = args.int8
-        fused8, _ = fuse_encoder_attention(onnx.load(args.int8))
+        fused8, _ = fuse_contrib_ops(onnx.load(args.int8))
         onnx.save(fused8, tmp / "int8_mha.onnx")
         models["ort-int8-mha"] = str(tmp / "int8_mha.onnx")
     backends = list(models) + ["torch-fp32", "torch-bf16", "sgbm"]
@@ -183,7 +183,7 @@ def main(argv=None) -> int:
     common = {"machine": machine_info(), "threads": args.threads, "input": "1x3x192x320",
               "pair": "recorded oxford_night_00094 (dtd_reference.npz)"
               if (REFERENCE / "dtd_reference.npz").is_file() else "synthetic",
-              "fused_attention_blocks": n, "baseline": "ort-fp32", "baseline_p50": base["p50"],
+              "fused_ops": n, "baseline": "ort-fp32", "baseline_p50": base["p50"],
               "command": "python benchmarks/latency.py " + " ".join(sys.argv[1:])}
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -56,7 +56,19 @@ def time_calls(fn: Callable[[], Any], *, runs: int, warmup: int) -> Timing:
 
 
 def peak_rss_mb() -> float:
-    """High-water mark of this process's resident set, MiB (Linux reports KiB, macOS bytes)."""
+    """High-water mark of this process's resident set, MiB.
+
+    On Linux this is ``VmHWM`` of /proc/self/status, the peak of the current program image:
+    ``ru_maxrss`` survives ``exec``, so a child started by a large parent would report at
+    least the parent's size. Elsewhere ``ru_maxrss`` (macOS reports bytes, others KiB).
+    """
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024  # kB
+    except (OSError, ValueError, IndexError):
+        pass
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return peak / (1024 * 1024) if platform.system() == "Darwin" else peak / 1024
 

@@ -56,7 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="compare onnxruntime with torch on a synthetic pair; fail beyond 1e-3 px / 0.1%% mask")
     p.add_argument("--opset", type=int, default=18, help="ONNX opset (>= 18)")
     p.add_argument("--no-fuse-attention", action="store_true",
-                   help="keep the ViT attention unfused (default: com.microsoft.MultiHeadAttention, same maths)")
+                   help="keep the plain ONNX graph (default: ViT attention fused into com.microsoft."
+                        "MultiHeadAttention and GELUs into BiasGelu, same maths)")
     p.add_argument("-o", "--output", type=Path, required=True, help="output .onnx path")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     return p

@@ -218,9 +218,9 @@ def export_onnx(model_or_loaded: DTDNet | LoadedModel, path: str | os.PathLike, 
         sources: {file name: sha256} of the weight files, for the metadata.
         parity_pairs: optional (left, right) pairs of shape (1, 3, height, width) in [0, 1];
             each is run through torch and onnxruntime and the report carries the worst case.
-        fuse_attention: rewrite the ViT attention into com.microsoft.MultiHeadAttention
-            (:func:`export.optimize.fuse_encoder_attention`: same maths, 1.2x faster and half the
-            peak memory in onnxruntime at 192x320; see benchmarks/README.md).
+        fuse_attention: rewrite the ViT attention into com.microsoft.MultiHeadAttention and the
+            GELUs into com.microsoft.BiasGelu (:func:`export.optimize.fuse_contrib_ops`: same
+            maths; faster and half the peak memory in onnxruntime, see README "Latency").
 
     The network itself is left as it was (its baked embedding and train/eval mode restored).
     Raises UsageError (bad size, opset, weights), OutputError (unwritable path), ModelError.
@@ -239,10 +239,11 @@ def export_onnx(model_or_loaded: DTDNet | LoadedModel, path: str | os.PathLike, 
     log.info("folding constants (%d nodes)", len(proto.graph.node))
     proto = fold_constants(proto)
     if fuse_attention:
-        from export.optimize import fuse_encoder_attention
+        from export.optimize import fuse_contrib_ops
 
-        proto, fused = fuse_encoder_attention(proto)
-        log.info("fused %d ViT attention blocks into MultiHeadAttention", fused)
+        proto, fused = fuse_contrib_ops(proto)
+        log.info("fused %d ViT attention blocks into MultiHeadAttention and %d GELUs into BiasGelu",
+                 fused["attention"], fused["gelu"])
     check_graph_signature(proto, height, width)
     meta = build_metadata(config=cfg.to_dict(), zeta=cfg.zeta, input_height=height, input_width=width,
                           weights=weights, package_version=__version__, precision="fp32",

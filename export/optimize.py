@@ -7,13 +7,23 @@
 
 by ``Split(qkv) -> com.microsoft.MultiHeadAttention(q, k, v)``, which computes the same
 softmax(q k^T * scale) v per head without materialising the transposed copies (same
-maths; float rounding differs at the 1e-6 level). Only patterns that match exactly are
+maths; float rounding differs at the 1e-6 level).
+
+``fuse_gelu`` replaces the exporter's erf GELU
+
+    x = Add(MatMul(...), bias) -> Div(sqrt 2) -> Erf -> Add(1) -> Mul(0.5) -> Mul(x)
+
+by ``com.microsoft.BiasGelu(MatMul(...), bias)`` (or ``Gelu(x)`` when x has no 1-D bias
+Add in front): the same x * 0.5 * (1 + erf(x / sqrt 2)) in one pass instead of five.
+
+``fuse_contrib_ops`` applies both (the default export). Only patterns that match exactly are
 rewritten; everything else is left alone.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 from collections import defaultdict
 
 import numpy as np
@@ -47,6 +57,14 @@ class _Graph:
             if a.name == name:
                 return helper.get_attribute_value(a)
         return default
+
+
+def _set_nodes(model: onnx.ModelProto, nodes: list[onnx.NodeProto]) -> None:
+    """Replace the graph's node list (kept in topological order) and import com.microsoft."""
+    del model.graph.node[:]
+    model.graph.node.extend(nodes)
+    if not any(op.domain == MS_DOMAIN for op in model.opset_import):
+        model.opset_import.append(helper.make_opsetid(MS_DOMAIN, 1))
 
 
 def _match_block(g: _Graph, transpose: onnx.NodeProto):
@@ -131,9 +149,77 @@ def fuse_encoder_attention(model: onnx.ModelProto) -> tuple[onnx.ModelProto, int
                                               domain=MS_DOMAIN, num_heads=heads, scale=scale))
         if id(node) not in removed:
             new_nodes.append(node)
-    del model.graph.node[:]
-    model.graph.node.extend(new_nodes)
-    if not any(op.domain == MS_DOMAIN for op in model.opset_import):
-        model.opset_import.append(helper.make_opsetid(MS_DOMAIN, 1))
+    _set_nodes(model, new_nodes)
     log.info("fused %d encoder attention blocks into MultiHeadAttention", len(rewrites))
     return model, len(rewrites)
+
+
+def _scalar(g: _Graph, name: str) -> float | None:
+    c = g.consts.get(name)
+    return float(c) if c is not None and c.size == 1 else None
+
+
+def _other_input(node: onnx.NodeProto, name: str) -> str | None:
+    a, b = node.input
+    return b if a == name else a if b == name else None
+
+
+def _match_gelu(g: _Graph, erf: onnx.NodeProto):
+    """Return (x, output name, nodes to remove) for one erf GELU, or None."""
+    div = g.producer.get(erf.input[0])
+    if div is None or div.op_type not in ("Div", "Mul") or len(g.consumers[div.output[0]]) != 1:
+        return None
+    c = _scalar(g, div.input[1])
+    if c is None or c == 0 or not math.isclose(c if div.op_type == "Div" else 1 / c, math.sqrt(2), rel_tol=1e-6):
+        return None
+    x = div.input[0]
+    add = g.only_consumer(erf.output[0], "Add")
+    if add is None or _scalar(g, _other_input(add, erf.output[0])) != 1.0:
+        return None
+    half = g.only_consumer(add.output[0], "Mul")
+    if half is None:
+        return None
+    last = g.only_consumer(half.output[0], "Mul")
+    if last is None:
+        return None
+    a, b = _other_input(half, add.output[0]), _other_input(last, half.output[0])
+    if not ((_scalar(g, a) == 0.5 and b == x) or (a == x and _scalar(g, b) == 0.5)):
+        return None
+    if len(g.consumers[x]) != 2:  # x feeds exactly the Div and one Mul of the pattern
+        return None
+    return x, last.output[0], [div, erf, add, half, last]
+
+
+def fuse_gelu(model: onnx.ModelProto) -> tuple[onnx.ModelProto, int]:
+    """Rewrite every erf GELU into BiasGelu (bias Add absorbed) or Gelu; returns (model, count)."""
+    g = _Graph(model.graph)
+    found = [m for n in model.graph.node if n.op_type == "Erf" and (m := _match_gelu(g, n))]
+    if not found:
+        return model, 0
+    removed: set[int] = set()
+    replacement: dict[int, onnx.NodeProto] = {}
+    for x, out, nodes in found:
+        removed.update(id(n) for n in nodes)
+        bias_add = g.producer.get(x)
+        bias = None
+        if bias_add is not None and bias_add.op_type == "Add" and len(bias_add.input) == 2:
+            bias = next((i for i in bias_add.input if i in g.consts and g.consts[i].ndim == 1), None)
+        if bias is not None:
+            removed.add(id(bias_add))
+            fused = helper.make_node("BiasGelu", [_other_input(bias_add, bias), bias], [out],
+                                     name=out + "_biasgelu", domain=MS_DOMAIN)
+        else:
+            fused = helper.make_node("Gelu", [x], [out], name=out + "_gelu", domain=MS_DOMAIN)
+        replacement[id(nodes[-1])] = fused  # at the pattern's last node: inputs are all defined
+    new_nodes = [replacement.get(id(n), n) for n in model.graph.node
+                 if id(n) in replacement or id(n) not in removed]
+    _set_nodes(model, new_nodes)
+    log.info("fused %d GELUs into BiasGelu/Gelu", len(found))
+    return model, len(found)
+
+
+def fuse_contrib_ops(model: onnx.ModelProto) -> tuple[onnx.ModelProto, dict[str, int]]:
+    """Both rewrites of this module; returns (model, {"attention": n, "gelu": m})."""
+    model, attention = fuse_encoder_attention(model)
+    model, gelu = fuse_gelu(model)
+    return model, {"attention": attention, "gelu": gelu}

@@ -1,4 +1,4 @@
-"""Exact graph rewrites: fused encoder attention gives the same outputs."""
+"""Exact graph rewrites: fused encoder attention and fused GELU give the same outputs."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import onnx
 import onnxruntime as ort
 import pytest
 
-from export.optimize import MS_DOMAIN, fuse_encoder_attention
+from export.optimize import MS_DOMAIN, fuse_encoder_attention, fuse_gelu
 from onnx_tiny import export_tiny_model
 
 
@@ -21,6 +21,16 @@ def _run(model: onnx.ModelProto, feeds):
     return sess.run(["disparity", "mask"], feeds)
 
 
+def _assert_same_outputs(plain: onnx.ModelProto, fused: onnx.ModelProto, seed: int) -> None:
+    """The rewritten graph is valid and gives the plain graph's disparity (1e-3 px) and mask."""
+    onnx.checker.check_model(fused)
+    rng = np.random.default_rng(seed)
+    feeds = {k: rng.random((1, 3, 64, 96), dtype=np.float32) for k in ("left", "right")}
+    (d0, m0), (d1, m1) = _run(plain, feeds), _run(fused, feeds)
+    assert np.abs(d0 - d1).max() <= 1e-3
+    assert (m0 != m1).mean() <= 1e-3
+
+
 def test_fused_attention_matches(tiny_path):
     plain = onnx.load(tiny_path)
     fused, count = fuse_encoder_attention(onnx.load(tiny_path))
@@ -28,20 +38,52 @@ def test_fused_attention_matches(tiny_path):
     ops = [n.op_type for n in fused.graph.node]
     assert ops.count("MultiHeadAttention") == 4 and ops.count("Softmax") < [n.op_type for n in plain.graph.node].count("Softmax")
     assert any(o.domain == MS_DOMAIN for o in fused.opset_import)
-    onnx.checker.check_model(fused)
-    rng = np.random.default_rng(0)
-    feeds = {k: rng.random((1, 3, 64, 96), dtype=np.float32) for k in ("left", "right")}
-    (d0, m0), (d1, m1) = _run(plain, feeds), _run(fused, feeds)
-    assert np.abs(d0 - d1).max() <= 1e-3
-    assert (m0 != m1).mean() <= 1e-3
+    _assert_same_outputs(plain, fused, seed=0)
 
 
 def test_export_fuses_by_default(tmp_path):
-    fused = onnx.load(export_tiny_model(tmp_path))
-    assert [n.op_type for n in fused.graph.node].count("MultiHeadAttention") == 4
+    ops = [n.op_type for n in onnx.load(export_tiny_model(tmp_path)).graph.node]
+    assert ops.count("MultiHeadAttention") == 4 and ops.count("BiasGelu") + ops.count("Gelu") == 8 and "Erf" not in ops
 
 
 def test_no_match_leaves_graph_alone(tiny_path):
     fused, _ = fuse_encoder_attention(onnx.load(tiny_path))
     again, count = fuse_encoder_attention(fused)
     assert count == 0 and len(again.graph.node) == len(fused.graph.node)
+
+
+def test_fused_gelu_matches(tiny_path):
+    plain = onnx.load(tiny_path)
+    n_erf = [n.op_type for n in plain.graph.node].count("Erf")
+    fused, count = fuse_gelu(onnx.load(tiny_path))
+    assert count == n_erf == 8  # 4 ViT blocks + 2 head layers at 2 scales
+    ops = [n.op_type for n in fused.graph.node]
+    # the ViT MLPs have a bias Add in front (-> BiasGelu), the head's bias-free FFNs do not (-> Gelu)
+    assert "Erf" not in ops and ops.count("BiasGelu") == 4 and ops.count("Gelu") == 4
+    assert len(fused.graph.node) == len(plain.graph.node) - 4 * 5 - 4 * 4  # 6 nodes -> 1, 5 -> 1
+    _assert_same_outputs(plain, fused, seed=1)
+    again, count = fuse_gelu(fused)
+    assert count == 0 and len(again.graph.node) == len(fused.graph.node)
+
+
+def test_gelu_without_bias_add_becomes_gelu():
+    from onnx import TensorProto, helper, numpy_helper
+
+    consts = [numpy_helper.from_array(np.array(v, np.float32), name) for name, v in
+              (("sqrt2", 2 ** 0.5), ("one", 1.0), ("half", 0.5))]
+    nodes = [helper.make_node("Div", ["x", "sqrt2"], ["d"]), helper.make_node("Erf", ["d"], ["e"]),
+             helper.make_node("Add", ["e", "one"], ["a"]), helper.make_node("Mul", ["half", "a"], ["h"]),
+             helper.make_node("Mul", ["x", "h"], ["y"])]
+    graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [4, 5])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [4, 5])], consts)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    x = np.random.default_rng(2).normal(size=(4, 5)).astype(np.float32) * 3
+    y0 = _run_one(model, x)
+    fused, count = fuse_gelu(model)
+    assert count == 1 and [n.op_type for n in fused.graph.node] == ["Gelu"]
+    np.testing.assert_allclose(_run_one(fused, x), y0, rtol=1e-6, atol=1e-6)
+
+
+def _run_one(model: onnx.ModelProto, x):
+    sess = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    return sess.run(["y"], {"x": x})[0]
