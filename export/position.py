@@ -38,7 +38,7 @@ def windowed_position_encoding(height: int, width: int, channels: int, splits: i
 def settled(compute: Callable[[], torch.Tensor], attempts: int = 4) -> torch.Tensor:
     """Eager helper (never traced): ``compute()`` until two consecutive results agree bit for bit.
 
-    On our 2-vCPU CI machines, torch 2.13's float32 ``sin`` occasionally (about 1 process in 10)
+    On the 2-vCPU development VM, torch 2.13's float32 ``sin`` occasionally (about 1 process in 10)
     returned values off by about 1e-4 relative for part of the tensor, on its first call after
     the encoder had run; repeated calls agreed. The encodings are computed once at model
     construction through this helper, so one bad call cannot reach the network.
