@@ -5,8 +5,8 @@
 
 Each backend runs in its own subprocess (so peak RSS is its own): onnxruntime fp32, fp32 with
 the encoder attention fused into com.microsoft.MultiHeadAttention and the GELUs into BiasGelu
-(export/optimize.py, as the default export), int8, int8 + the same fusions, the same weights in torch eager fp32 and with bf16 autocast, and OpenCV
-SGBM. Input: the recorded Oxford night pair of ../shared/reference (or a synthetic pair).
+(export/optimize.py, as the default export), int8, int8 + the same fusions, the same weights in
+torch eager fp32 and with bf16 autocast, and OpenCV SGBM. Input: the recorded Oxford night pair of ../shared/reference (or a synthetic pair).
 Every time is reported with its ratio to onnxruntime fp32 measured in the same run, since
 absolute times drift on shared machines; deviations are vs onnxruntime fp32 in input pixels.
 Writes latency_<machine>_<backend>_<date>.json per backend and prints the markdown table

@@ -109,7 +109,6 @@ class DTDNet(nn.Module):
         # each view through the projector on its own, as the authors call it: a batched call
         # is the same maths but rounds differently, and the photometric gradient amplifies that
         p0, p1 = self._project(coarse, b)  # [B, 128, h8, w8] each
-        proj = torch.cat((p0, p1), dim=0)  # [2B, 128, h8, w8]
         mask_c, dist_c = self.distance_mask(p0)  # [B, 1, h8, w8], [B, h8*w8]
         h8, w8 = p0.shape[2:]
         pos = self.pos_coarse  # [1, C, h8, w8]
@@ -120,7 +119,7 @@ class DTDNet(nn.Module):
         t0, t1 = self.transformer(t_in0, t_in1, splits=1)
         disp_g, prob_g = self.global_matching(t0, t1)  # [B, 1, h8, w8] in 1/8 px
         disp = (disp_g * mask_c).clamp(min=0)
-        s.update(proj_coarse=proj, mask_coarse=mask_c, nn_distance_coarse=dist_c, tr_in_coarse=(t_in0, t_in1),
+        s.update(proj_coarse=(p0, p1), mask_coarse=mask_c, nn_distance_coarse=dist_c, tr_in_coarse=(t_in0, t_in1),
                  tr_out_coarse=(t0, t1), global_match_disp=disp_g, global_match_prob=prob_g,
                  disp_coarse_matched=disp)
         if with_train_preds:
@@ -132,7 +131,6 @@ class DTDNet(nn.Module):
 
         # --- 1/4: warp, local matching, residual, local propagation -----------------------
         q0, q1 = self._project(fine, b)  # [B, 128, h4, w4] each
-        proj_f = torch.cat((q0, q1), dim=0)  # [2B, 128, h4, w4]
         mask_f, dist_f = self.distance_mask(q0)  # [B, 1, h4, w4], [B, h4*w4]
         up, q1w = self.refinement(disp, q1)  # x2 disparity in 1/4 px (detached), right warped by it
         h4, w4 = q0.shape[2:]
@@ -145,7 +143,7 @@ class DTDNet(nn.Module):
         u0, u1 = self.transformer(u_in0, u_in1, splits=splits)
         residual, prob_l = self.local_matching(u0, u1)  # [B, 1, h4, w4] in 1/4 px
         disp = (up + residual * mask_f).clamp(min=0)
-        s.update(disp_coarse_up2=up, proj_fine=proj_f, mask_fine=mask_f, nn_distance_fine=dist_f,
+        s.update(disp_coarse_up2=up, proj_fine=(q0, q1), mask_fine=mask_f, nn_distance_fine=dist_f,
                  warped_right_proj_fine=q1w, tr_in_fine=(u_in0, u_in1), tr_out_fine=(u0, u1),
                  local_match_disp=residual, local_match_prob=prob_l, disp_fine_refined=disp)
         if with_train_preds:

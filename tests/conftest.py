@@ -25,3 +25,14 @@ def stereo_dir() -> Path:
     if not (STEREO / "index.json").is_file():
         pytest.skip(f"real stereo pairs not found under {STEREO} (set DTD_SHARED)")
     return STEREO
+
+
+@pytest.fixture
+def recorded_threads():
+    """The reference fixtures were recorded with 2 intra-op threads; float32 sums depend on the split."""
+    import torch  # only the export tests use this; the runtime tests run without torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield
+    torch.set_num_threads(before)

@@ -122,3 +122,13 @@ def test_dinov2_option_builds_and_runs():
     with torch.no_grad():
         out = model(left, right)
     assert out["disparity"].shape == (1, 1, 112, 168)
+
+
+def test_settled_returns_the_value_two_calls_agree_on():
+    from export.position import settled
+
+    values = iter([torch.tensor([1.0001]), torch.tensor([1.0]), torch.tensor([1.0])])  # one bad first call
+    assert torch.equal(settled(lambda: next(values)), torch.tensor([1.0]))
+    counter = iter(range(10))
+    with pytest.raises(RuntimeError, match="did not settle after 4"):
+        settled(lambda: torch.tensor([float(next(counter))]))

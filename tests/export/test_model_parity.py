@@ -128,17 +128,12 @@ BIT_EXACT = [("proj_coarse_left_0", "proj_coarse", 0), ("proj_fine_right_0", "pr
              ("local_match_prob_0", "local_match_prob", None), ("disp_final_0", "disp_final", None)]
 
 
-def test_bit_identical_at_the_recorded_thread_count(reference, reference_dir):
+def test_bit_identical_at_the_recorded_thread_count(reference, reference_dir, recorded_threads):
     """At 2 threads (as recorded) the forward is the authors' op for op: training-gradient parity
     depends on it (see tests/export/test_train.py), so any reordering of the maths fails here."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(2)
-    try:
-        model = export.load_model(reference_dir / "dino_vits8_random_fp16.pth", reference_dir / "dtd_head_random.pth")
-        with torch.no_grad():
-            s = model.stages(torch.from_numpy(reference["input_left_0"]), torch.from_numpy(reference["input_right_0"]))
-    finally:
-        torch.set_num_threads(before)
+    model = export.load_model(reference_dir / "dino_vits8_random_fp16.pth", reference_dir / "dtd_head_random.pth")
+    with torch.no_grad():
+        s = model.stages(torch.from_numpy(reference["input_left_0"]), torch.from_numpy(reference["input_right_0"]))
     for name, key, view in BIT_EXACT:
         ref, idx = _ref(reference, name)
         got = (s[key] if view is None else _view(s[key], view)).numpy()

@@ -53,15 +53,6 @@ def test_training_intrinsics_are_the_authors_at_320(reference_dir):
     assert training_intrinsics(cfg, 64, 192)[0, 0, 0].item() / 100 == pytest.approx(cfg.px_per_unit(192))
 
 
-@pytest.fixture
-def recorded_threads():
-    """The reference was recorded with 2 intra-op threads; float32 sums depend on the split."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(2)
-    yield
-    torch.set_num_threads(before)
-
-
 def test_loss_and_gradient_parity(reference_dir, recorded_threads):
     cfg = DTDConfig(normalization="imagenet")  # train.py normalises
     model = export.load_model(reference_dir / "dino_vits8_random_fp16.pth", reference_dir / "dtd_head_random.pth",
