@@ -1,14 +1,16 @@
-"""int8 vs fp32 disparity deviation of the exported DTD model on the real pairs in ../shared/data/stereo.
+"""int8 / bf16 vs fp32 disparity deviation of the exported DTD model on the real pairs in ../shared/data/stereo.
 
 Exports (or takes) the fp32 model with the reference fixture weights at 192x320, quantizes it
-(``--variants``: dynamic and static QDQ calibrated on every other case, encoder or all MatMuls), runs each
+(``--variants``: dynamic and static QDQ calibrated on every other case, encoder or all MatMuls) or
+runs the same file on OpenVINO (``openvino:fp32``, ``openvino:bf16``; extra ``[openvino]``), and
+measures fp32's own sensitivity (``noise:0.5``: inputs + uniform noise of +-0.5/255), runs each
 on all real pairs (resized to 192x320) and reports the mean abs disparity difference (input
 pixels) and the share of pixels off by more than 1 px, per case and overall, plus the median
 onnxruntime time per pair (2 threads; times drift on shared machines, compare within one run).
 
 Run from the repository root:
 
-    python -m benchmarks.int8_deviation [--fp32 model.onnx] [--variants dynamic:encoder,static:all]
+    python -m benchmarks.int8_deviation [--fp32 model.onnx] [--variants dynamic:encoder,static:all,openvino:bf16]
 
 Results: benchmarks/results/int8_deviation_<machine>_<date>.json.
 """
@@ -43,11 +45,43 @@ def time_session(session, left, right, runs: int) -> float:
     return time_calls(lambda: run_session(session, left, right), runs=runs, warmup=1).p50
 
 
+class OpenVinoSession:
+    """An OpenVinoBackend behind onnxruntime's ``run(output_names, feeds)`` (outputs in OUTPUT_NAMES order)."""
+
+    def __init__(self, path: Path, threads: int, precision: str) -> None:
+        from dtd_runtime.openvino_backend import OpenVinoBackend
+
+        self.backend = OpenVinoBackend(path, threads=threads, precision=precision)
+
+    def run(self, output_names, feeds):
+        from dtd_runtime.contract import OUTPUT_NAMES
+
+        assert list(output_names) == list(OUTPUT_NAMES)
+        return self.backend.run_graph(feeds)
+
+
+class NoisySession:
+    """The fp32 session on inputs plus uniform noise of +-``amplitude``/255 (seeded per call order).
+
+    The floor any approximation is judged against: how far fp32 itself moves when the images
+    change by less than one 8-bit grey level.
+    """
+
+    def __init__(self, session, amplitude: float, seed: int = 0) -> None:
+        self.session, self.amplitude, self.rng = session, amplitude / 255.0, np.random.default_rng(seed)
+
+    def run(self, output_names, feeds):
+        noisy = {k: (v + self.rng.uniform(-self.amplitude, self.amplitude, v.shape)).astype(np.float32)
+                 for k, v in feeds.items()}
+        return self.session.run(output_names, noisy)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--fp32", type=Path, help="exported fp32 model (default: export the fixture weights)")
     parser.add_argument("--variants", default="dynamic:encoder,dynamic:all,static:encoder",
-                        help="comma-separated mode:scope list (mode dynamic|static, scope encoder|all)")
+                        help="comma-separated mode:scope list (mode dynamic|static, scope encoder|all; "
+                             "or openvino:fp32|bf16, or noise:A for fp32 on inputs + uniform noise of +-A/255)")
     parser.add_argument("--stereo", type=Path, default=SHARED / "data" / "stereo")
     parser.add_argument("--reference", type=Path, default=SHARED / "reference")
     parser.add_argument("--timing-runs", type=int, default=3, help="timed runs per model (0: skip timing)")
@@ -92,6 +126,16 @@ def main(argv: list[str] | None = None) -> int:
     sessions = {"fp32": ort_session(fp32, args.threads)}
     result["models"] = {"fp32": {"size_bytes": fp32.stat().st_size}}
     for mode, scope in variants:
+        if mode in ("openvino", "noise"):
+            key = f"{mode}_{scope}"
+            sessions[key] = (OpenVinoSession(fp32, args.threads, scope) if mode == "openvino"
+                             else NoisySession(sessions["fp32"], float(scope)))
+            dev = measure_deviation(sessions["fp32"], sessions[key], pairs, data=str(args.stereo))
+            dev["held_out_mean_abs_px"] = float(np.mean([dev["per_case"][n]["mean_abs_px"] for n in held_out]))
+            result["models"][key] = {"size_bytes": fp32.stat().st_size, "deviation": dev}
+            print(f"{key}: mean abs diff {dev['mean_abs_px']:.4f} px, share > 1 px {100 * dev['share_gt_1px']:.3f}%, "
+                  f"max {dev['max_abs_px']:.3f} px over {dev['pairs']} pairs")
+            continue
         key = f"int8_{mode}_{scope}"
         path = work / f"dtd_{key}.onnx"
         rep = quantize_int8(fp32, path, eval_pairs=pairs, calibration_images=calibration if mode == "static" else None,
@@ -106,9 +150,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.timing_runs > 0:
         _, left, right = pairs[0]
         # interleave the models so drift on a shared machine hits them alike
-        times: dict[str, list[float]] = {k: [] for k in sessions}
+        times: dict[str, list[float]] = {k: [] for k in sessions if not k.startswith("noise_")}
         for _ in range(args.timing_runs):
-            for key, sess in sessions.items():
+            for key in times:
+                sess = sessions[key]
                 times[key].append(time_session(sess, left, right, 1))
         for key, ts in times.items():
             result["models"][key]["seconds_per_pair_median"] = statistics.median(ts)

@@ -5,7 +5,8 @@
 
 Each backend runs in its own subprocess (so peak RSS is its own): onnxruntime fp32, fp32 with
 the encoder attention fused into com.microsoft.MultiHeadAttention and the GELUs into BiasGelu
-(export/optimize.py, as the default export), int8, int8 + the same fusions, the same weights in
+(export/optimize.py, as the default export), that fused file on OpenVINO fp32 and bf16 (when the
+``[openvino]`` extra is installed), int8, int8 + the same fusions, the same weights in
 torch eager fp32 and with bf16 autocast, and OpenCV SGBM. Input: the recorded Oxford night pair of ../shared/reference (or a synthetic pair).
 Every time is reported with its ratio to onnxruntime fp32 measured in the same run, since
 absolute times drift on shared machines; deviations are vs onnxruntime fp32 in input pixels.
@@ -58,6 +59,12 @@ def worker(kind: str, path: str, threads: int, runs: int, warmup: int, pair_file
         sess = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
         feeds = {"left": left, "right": right}
         fn = lambda: sess.run(["disparity"], feeds)[0]  # noqa: E731
+    elif kind.startswith("ov"):  # the fused export on OpenVINO's CPU plugin, through the runtime's backend
+        from dtd_runtime.openvino_backend import OpenVinoBackend
+
+        net = OpenVinoBackend(path, threads=threads, precision="bf16" if kind == "ov-bf16" else "fp32")
+        feeds = {"left": left, "right": right}
+        fn = lambda: net.run_graph(feeds)[0]  # noqa: E731
     elif kind.startswith("torch"):
         import torch
 
@@ -91,9 +98,11 @@ def worker(kind: str, path: str, threads: int, runs: int, warmup: int, pair_file
     Path(out_file + ".json").write_text(json.dumps({"times": samples, "peak_rss_mb": peak_rss_mb()}))
 
 
-ORDER = ["ort-fp32", "ort-fp32-mha", "ort-int8", "ort-int8-mha", "torch-fp32", "torch-bf16", "sgbm"]
+ORDER = ["ort-fp32", "ort-fp32-mha", "ov-fp32", "ort-int8", "ort-int8-mha", "ov-bf16", "torch-fp32", "torch-bf16",
+         "sgbm"]
 LABELS = {"ort-fp32": "onnxruntime fp32 (plain graph)", "ort-fp32-mha": "onnxruntime fp32, fused attention + GELU",
           "ort-int8": "onnxruntime int8 (dynamic, encoder MatMuls)", "ort-int8-mha": "onnxruntime int8, fused attention + GELU",
+          "ov-fp32": "OpenVINO fp32, same fused file", "ov-bf16": "OpenVINO bf16 (AMX), same fused file",
           "torch-fp32": "torch eager fp32", "torch-bf16": "torch eager bf16 autocast", "sgbm": "OpenCV SGBM (8-path)"}
 
 
@@ -115,7 +124,7 @@ def render_table(paths) -> str:
         any_row = next(iter(rows.values()))
         m = any_row["machine"]
         lines.append(f"\n{any_row['threads']} threads, input {any_row['input']}, {any_row['pair']}; {m['cpu']}, "
-                     f"onnxruntime {m['onnxruntime']}, {m['date'][:10]}. Command: `{any_row['command']}`")
+                     f"onnxruntime {m['onnxruntime']}, openvino {m.get('openvino')}, {m['date'][:10]}. Command: `{any_row['command']}`")
     return "\n".join(lines)
 
 
@@ -155,6 +164,10 @@ def main(argv=None) -> int:
         fused8, _ = fuse_contrib_ops(onnx.load(args.int8))
         onnx.save(fused8, tmp / "int8_mha.onnx")
         models["ort-int8-mha"] = str(tmp / "int8_mha.onnx")
+    from dtd_runtime.openvino_backend import openvino_version
+
+    if openvino_version():  # optional extra [openvino]
+        models["ov-fp32"] = models["ov-bf16"] = models["ort-fp32-mha"]
     backends = list(models) + ["torch-fp32", "torch-bf16", "sgbm"]
     skip = set(filter(None, args.skip.split(",")))
     results = {}

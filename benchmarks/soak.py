@@ -116,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
             result = soak(engine, bad if name == "sgm_bad_frames" else frames, args.calls, args.warmup)
             result["model"] = what
             if name == "onnx":
-                result["network_input"] = "%dx%d" % engine.onnx.input_size
+                result["network_input"] = "%dx%d" % engine.network.input_size
             report["backends"][name] = result
             print(f"{name:14s} {what}: RSS {result['rss_start_mb']:.1f} -> {result['rss_end_mb']:.1f} MiB "
                   f"({100 * result['growth']:+.2f} %) over {args.calls} calls, {result['mean_latency_ms']:.1f} ms/call")

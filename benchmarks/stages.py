@@ -1,12 +1,13 @@
 """Per-stage time (onnxruntime profiler) and FLOPs (from the exported graph) of a DTD ONNX model.
 
     python benchmarks/stages.py MODEL.onnx [--threads 2] [--runs 3] [--json out.json]
+    python benchmarks/stages.py MODEL.onnx --backend openvino [--precision bf16]   # OpenVINO's PERF_COUNT
 
 Stages come from the module name scopes the torch exporter writes on every node:
 encoder blocks 1-6 / 7-12, projection, mask, transformer (both scales), global and
-local matching, propagation, refinement (upsample + warp), convex upsampling. Nodes that onnxruntime creates while optimising
-take the stage of the original node they are named after, else of the node that ran
-before them. FLOPs count MatMul/Gemm/Conv multiply-adds as 2 FLOPs from the shapes
+local matching, propagation, refinement (upsample + warp), convex upsampling. Nodes that onnxruntime
+(or OpenVINO) creates while optimising take the stage of the original node they are named after,
+else of the node that ran before them. FLOPs count MatMul/Gemm/Conv multiply-adds as 2 FLOPs from the shapes
 after onnx shape inference; elementwise work is not counted.
 """
 
@@ -148,16 +149,48 @@ def profile(path: str, *, threads: int = 2, runs: int = 3, warmup: int = 1) -> d
     return {k: v / runs for k, v in totals.items()}
 
 
+def profile_openvino(path: str, *, threads: int = 2, runs: int = 3, warmup: int = 1,
+                     precision: str = "fp32") -> dict[str, float]:
+    """Mean seconds per stage from OpenVINO's per-node counters (``PERF_COUNT``), in execution order."""
+    import openvino as ov
+
+    from dtd_runtime.openvino_backend import PRECISIONS
+
+    stage_of, _ = graph_stages(onnx.load(path))
+    compiled = ov.Core().compile_model(path, "CPU", {"INFERENCE_PRECISION_HINT": PRECISIONS[precision],
+                                                     "PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": 1,
+                                                     "INFERENCE_NUM_THREADS": threads, "PERF_COUNT": True})
+    request = compiled.create_infer_request()
+    feeds = {i.get_any_name(): np.random.default_rng(k).random(list(i.get_shape()), dtype=np.float32)
+             for k, i in enumerate(compiled.inputs)}
+    for _ in range(warmup):
+        request.infer(feeds)
+    totals: collections.Counter = collections.Counter()
+    for _ in range(runs):
+        request.infer(feeds)
+        last = "other"
+        for info in request.profiling_info:
+            st = stage_of.get(info.node_name) or last
+            last = st
+            totals[st] += info.real_time.total_seconds()
+    return {k: v / runs for k, v in totals.items()}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("model")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--runs", type=int, default=3)
     p.add_argument("--json")
+    p.add_argument("--backend", choices=("onnxruntime", "openvino"), default="onnxruntime")
+    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32", help="OpenVINO inference precision")
     p.add_argument("--peak-gflops", type=float, default=333.0, help="fp32 peak of the machine, GFLOP/s")
     args = p.parse_args(argv)
     _, flops = graph_stages(onnx.load(args.model))
-    times = profile(args.model, threads=args.threads, runs=args.runs)
+    if args.backend == "openvino":
+        times = profile_openvino(args.model, threads=args.threads, runs=args.runs, precision=args.precision)
+    else:
+        times = profile(args.model, threads=args.threads, runs=args.runs)
     rows = []
     total_t = sum(times.values())
     for group, members in GROUPS.items():
@@ -172,7 +205,8 @@ def main(argv=None) -> int:
     tf = sum(flops.values()) / 1e9
     print(f"{'total (kernel time)':36s} {total_t * 1e3:9.1f} {'':7s} {tf:8.2f} {tf / total_t if total_t else 0:8.1f}")
     if args.json:
-        Path(args.json).write_text(json.dumps({"model": args.model, "threads": args.threads, "runs": args.runs,
+        Path(args.json).write_text(json.dumps({"model": args.model, "backend": args.backend,
+                                               "precision": args.precision, "threads": args.threads, "runs": args.runs,
                                                "stages": rows, "peak_gflops": args.peak_gflops}, indent=2))
     return 0
 

@@ -1,4 +1,5 @@
-"""Latency measurement of the runtime: the whole ``StereoDepth.predict`` path and the bare session.
+"""Latency measurement of the runtime: the whole ``StereoDepth.predict`` path and the bare session
+(the onnxruntime session or OpenVINO infer request, ``run_graph``).
 
 Used by ``dtd-bench`` and the scripts in ``benchmarks/``. Timings are wall-clock
 (``time.perf_counter``) after warm-up runs; peak RSS is the process's high-water mark.
@@ -106,6 +107,8 @@ def machine_slug() -> str:
 def machine_info() -> dict[str, Any]:
     import onnxruntime
 
+    from dtd_runtime.openvino_backend import openvino_version
+
     return {
         "cpu": cpu_model(),
         "cores_visible": os.cpu_count(),
@@ -113,6 +116,7 @@ def machine_info() -> dict[str, Any]:
         "python": platform.python_version(),
         "numpy": np.__version__,
         "onnxruntime": onnxruntime.__version__,
+        "openvino": openvino_version(),
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
     }
 
@@ -145,29 +149,30 @@ class BenchReport:
 
 
 def benchmark(model: str | None, *, backend: str | None = None, threads: int = 2, runs: int = 10, warmup: int = 2,
-              left: np.ndarray | None = None, right: np.ndarray | None = None) -> BenchReport:
-    """Time ``StereoDepth.predict`` (and, for an ONNX model, its bare session) on one pair.
+              left: np.ndarray | None = None, right: np.ndarray | None = None,
+              precision: str = "fp32") -> BenchReport:
+    """Time ``StereoDepth.predict`` (and, for a network backend, its bare inference call) on one pair.
+
+    ``backend``/``precision`` as for :class:`dtd_runtime.stereo.StereoDepth`.
 
     Without images, a synthetic pair at the network's input size (SGM: 320x192) is used.
     """
     from dtd_runtime.stereo import StereoDepth
 
-    engine = StereoDepth(model=model, backend=backend, threads=threads)
-    if engine.onnx is not None:
-        net_w, net_h = engine.onnx.input_size
-        precision = engine.onnx.contract.precision
+    engine = StereoDepth(model=model, backend=backend, threads=threads, precision=precision)
+    if engine.network is not None:
+        net_w, net_h = engine.network.input_size
     else:
         net_w, net_h = (left.shape[1], left.shape[0]) if left is not None else (320, 192)
-        precision = "classical"
     if left is None or right is None:
         left, right = synthetic_pair(net_w, net_h)
     predict = time_calls(lambda: engine.predict(left, right), runs=runs, warmup=warmup)
     session = None
-    if engine.onnx is not None:
-        sess = engine.onnx.session
+    if engine.network is not None:
+        network = engine.network
         feeds = {name: np.random.default_rng(i).random((1, 3, net_h, net_w), dtype=np.float32)
                  for i, name in enumerate(("left", "right"))}
-        session = time_calls(lambda: sess.run(None, feeds), runs=runs, warmup=warmup)
-    return BenchReport(model=str(model) if model else "", backend=engine.backend, precision=precision,
+        session = time_calls(lambda: network.run_graph(feeds), runs=runs, warmup=warmup)
+    return BenchReport(model=str(model) if model else "", backend=engine.backend, precision=engine.precision,
                        threads=threads, input_size=(net_w, net_h), image_size=(left.shape[1], left.shape[0]),
                        predict=predict, session=session, peak_rss_mb=peak_rss_mb(), machine=machine_info())

@@ -28,7 +28,7 @@ from dtd_runtime.errors import ModelError, UsageError
 from dtd_runtime.io import checked_path
 
 # ---- minimal protobuf walker (ModelProto -> graph -> tensors' external_data) --
-_MODEL_GRAPH = 7
+_MODEL_GRAPH, _MODEL_METADATA_PROPS = 7, 14
 _GRAPH_NODE, _GRAPH_INITIALIZER, _GRAPH_SPARSE_INITIALIZER = 1, 5, 15
 _NODE_ATTRIBUTE = 5
 _ATTR_T, _ATTR_G, _ATTR_TENSORS, _ATTR_GRAPHS = 5, 6, 10, 11
@@ -115,6 +115,16 @@ def external_data_locations(model_bytes: bytes) -> list[str]:
     return out
 
 
+def model_metadata(model_bytes: bytes) -> dict[str, str]:
+    """``metadata_props`` of a serialized ModelProto as a dict (read without the onnx package); ValueError if malformed."""
+    out: dict[str, str] = {}
+    for f, entry in _fields(memoryview(model_bytes)):
+        if f == _MODEL_METADATA_PROPS:
+            kv = {k: bytes(v).decode("utf-8", "replace") for k, v in _fields(entry)}
+            out[kv.get(_ENTRY_KEY, "")] = kv.get(_ENTRY_VALUE, "")
+    return out
+
+
 def _check_external_data(path: Path, data: bytes) -> None:
     try:
         locations = external_data_locations(data)
@@ -155,23 +165,48 @@ def find_model(explicit: str | os.PathLike | None = None) -> Path | None:
     return cached if cached.is_file() else None
 
 
+def read_model_file(path: str | os.PathLike, threads: int) -> tuple[Path, bytes]:
+    """Checked path and bytes of a model file: exists, non-empty, external data inside its folder.
+
+    Shared by the onnxruntime and OpenVINO backends; raises ModelError / UsageError.
+    """
+    p = checked_path(path, "model", ModelError)
+    if not p.is_file():
+        raise ModelError(f"model {str(path)!r}: no such file" if not p.exists() else f"model {str(path)!r}: not a file")
+    if not isinstance(threads, numbers.Integral) or isinstance(threads, bool) or threads < 1:
+        raise UsageError(f"threads={threads!r} must be an integer >= 1")
+    try:
+        data = p.read_bytes()
+    except OSError as exc:
+        raise ModelError(f"cannot read model {str(path)!r}: {exc.strerror or exc}") from None
+    if not data:
+        raise ModelError(f"model {str(path)!r}: file is empty")
+    _check_external_data(p, data)
+    return p, data
+
+
+def network_feeds(left: np.ndarray, right: np.ndarray) -> dict[str, np.ndarray]:
+    """Images of shape (H, W, 3) float RGB [0, 1] -> the graph's inputs, each of shape (1, 3, H, W) float32."""
+    return {"left": np.ascontiguousarray(left.transpose(2, 0, 1)[None], np.float32),  # [1, 3, H, W]
+            "right": np.ascontiguousarray(right.transpose(2, 0, 1)[None], np.float32)}  # [1, 3, H, W]
+
+
+def network_outputs(path: Path, disp: np.ndarray, mask: np.ndarray,
+                    h: int, w: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The graph's ``disparity`` and ``mask`` (each of shape (1, 1, H, W)) -> what ``run`` returns."""
+    if disp.size != h * w or mask.size != h * w:
+        raise ModelError(f"{path}: outputs of shape {disp.shape} / {mask.shape}, expected (1, 1, {h}, {w})")
+    disp = disp.reshape(h, w).astype(np.float32)  # [H, W]
+    valid = np.isfinite(disp) & (disp > 0)  # [H, W]
+    return np.where(valid, disp, 0).astype(np.float32), valid, mask.reshape(h, w) > 0.5
+
+
 class OnnxBackend:
     """An exported DTD model; see the module docstring for what loading checks."""
 
     def __init__(self, path: str | os.PathLike, *, threads: int = 2) -> None:
-        p = checked_path(path, "model", ModelError)
+        p, data = read_model_file(path, threads)
         self.path = p
-        if not p.is_file():
-            raise ModelError(f"model {str(path)!r}: no such file" if not p.exists() else f"model {str(path)!r}: not a file")
-        if not isinstance(threads, numbers.Integral) or isinstance(threads, bool) or threads < 1:
-            raise UsageError(f"threads={threads!r} must be an integer >= 1")
-        try:
-            data = p.read_bytes()
-        except OSError as exc:
-            raise ModelError(f"cannot read model {str(path)!r}: {exc.strerror or exc}") from None
-        if not data:
-            raise ModelError(f"model {str(path)!r}: file is empty")
-        _check_external_data(p, data)
         del data
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = int(threads)
@@ -214,15 +249,12 @@ class OnnxBackend:
         is dense: propagation fills the positions the feature mask rejects, so the
         feature mask does not invalidate pixels.
         """
-        feeds = {"left": np.ascontiguousarray(left.transpose(2, 0, 1)[None], np.float32),  # [1, 3, H, W]
-                 "right": np.ascontiguousarray(right.transpose(2, 0, 1)[None], np.float32)}  # [1, 3, H, W]
+        disp, mask = self.run_graph(network_feeds(left, right))
+        return network_outputs(self.path, disp, mask, *left.shape[:2])
+
+    def run_graph(self, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+        """Bare inference: ``feeds`` {"left", "right"} of shape (1, 3, H, W) -> [disparity, mask], each (1, 1, H, W)."""
         try:
-            disp, mask = self.session.run(list(OUTPUT_NAMES), feeds)
+            return self.session.run(list(OUTPUT_NAMES), feeds)
         except Exception as exc:  # onnxruntime's own exception types
             raise ModelError(f"{self.path}: inference failed ({_first_line(exc)})") from None
-        h, w = left.shape[:2]
-        if disp.size != h * w or mask.size != h * w:
-            raise ModelError(f"{self.path}: outputs of shape {disp.shape} / {mask.shape}, expected (1, 1, {h}, {w})")
-        disp = disp.reshape(h, w).astype(np.float32)  # [H, W]
-        valid = np.isfinite(disp) & (disp > 0)  # [H, W]
-        return np.where(valid, disp, 0).astype(np.float32), valid, mask.reshape(h, w) > 0.5

@@ -9,7 +9,7 @@ Pipeline of :meth:`StereoDepth.predict`:
    a uint16 pair shares one bit depth);
 4. crop the bottom ``crop_bottom`` fraction of rows (e.g. 0.2 drops a car
    bonnet, as the DTD authors keep the top 4/5 of RobotCar frames);
-5. ONNX: resize to the model's input size, run, scale disparity by
+5. network (onnxruntime or OpenVINO): resize to the model's input size, run, scale disparity by
    (cropped width / network width) and resize it back with valid-normalised
    interpolation; SGM: match at full resolution;
 6. cropped rows get disparity 0 and mask False; depth = fx * B / (d + doffs),
@@ -26,7 +26,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Mapping
+from typing import TYPE_CHECKING, Mapping
 
 import cv2
 import numpy as np
@@ -36,6 +36,10 @@ from dtd_runtime.errors import InputError, UsageError
 from dtd_runtime.geometry import disparity_to_depth, resize_disparity
 from dtd_runtime.image import DEFAULT_MAX_PIXELS, check_image, to_float_rgb, uint16_bits
 from dtd_runtime.sgm import SGMParams, sgm_disparity
+
+if TYPE_CHECKING:
+    from dtd_runtime.onnx_backend import OnnxBackend
+    from dtd_runtime.openvino_backend import OpenVinoBackend
 
 #: smallest image side accepted, px
 MIN_SIDE = 32
@@ -72,13 +76,21 @@ def _readonly(a: np.ndarray | None) -> np.ndarray | None:
     return a
 
 
+#: backends that run an exported DTD model
+NETWORK_BACKENDS = ("onnx", "openvino")
+
+
 class StereoDepth:
     """Stereo depth with an exported DTD ONNX model (``model=PATH``) or OpenCV SGM (``backend="sgm"``).
 
+    ``backend``: "onnx" (default with a model: onnxruntime), "openvino" (the same
+    file on OpenVINO's CPU plugin, optional extra ``[openvino]``) or "sgm".
+    ``precision``: "fp32" (default) or, with backend "openvino", "bf16" (AMX;
+    an approximation, see :mod:`dtd_runtime.openvino_backend`).
     ``calibration``: a :class:`StereoCalibration` or a path to a calibration
     file; without one, depth is None. ``color_order``: "rgb" (default) or
     "bgr" (arrays from ``cv2.imread``) for 3/4-channel inputs. ``threads``:
-    onnxruntime intra-op threads. ``bits``: bit depth of uint16 images
+    inference threads (onnxruntime intra-op, OpenVINO's INFERENCE_NUM_THREADS). ``bits``: bit depth of uint16 images
     (None: the smallest of 8/10/12/14/16 holding the pair's peak value; set it
     for video so frames are scaled alike).
     """
@@ -86,13 +98,18 @@ class StereoDepth:
     def __init__(self, model: str | os.PathLike | None = None, backend: str | None = None,
                  calibration: StereoCalibration | str | os.PathLike | None = None, threads: int = 2,
                  color_order: str = "rgb", crop_bottom: float = 0.0, sgm_params: SGMParams | None = None,
-                 max_pixels: int = DEFAULT_MAX_PIXELS, bits: int | None = None) -> None:
-        if backend not in (None, "onnx", "sgm"):
-            raise UsageError(f"backend={backend!r}, expected 'onnx' or 'sgm'")
+                 max_pixels: int = DEFAULT_MAX_PIXELS, bits: int | None = None, precision: str = "fp32") -> None:
+        if backend not in (None, *NETWORK_BACKENDS, "sgm"):
+            raise UsageError(f"backend={backend!r}, expected 'onnx', 'openvino' or 'sgm'")
         if model is not None and backend == "sgm":
             raise UsageError("give either model=PATH or backend='sgm', not both")
-        if model is None and backend in (None, "onnx"):
+        if model is None and backend != "sgm":
             raise UsageError("no model: pass model=PATH (an exported DTD .onnx) or backend='sgm'")
+        if precision not in ("fp32", "bf16"):
+            raise UsageError(f"precision={precision!r}, expected 'fp32' or 'bf16'")
+        if precision != "fp32" and backend != "openvino":
+            raise UsageError(f"precision={precision!r} needs backend='openvino' (onnxruntime and SGM run the "
+                             f"model's own precision)")
         if color_order not in ("rgb", "bgr"):
             raise UsageError(f"color_order={color_order!r}, expected 'rgb' or 'bgr'")
         if not isinstance(crop_bottom, numbers.Real) or isinstance(crop_bottom, bool) or not 0.0 <= crop_bottom < 0.9:
@@ -118,14 +135,23 @@ class StereoDepth:
         self.max_pixels = int(max_pixels)
         self.bits = None if bits is None else int(bits)
         self.sgm_params = sgm_params or SGMParams()
-        if model is not None:
+        #: the network backend (None for SGM): OnnxBackend or OpenVinoBackend
+        self.network: "OnnxBackend | OpenVinoBackend | None" = None
+        if backend == "openvino":
+            from dtd_runtime.openvino_backend import OpenVinoBackend
+
+            self.network = OpenVinoBackend(model, threads=threads, precision=precision)
+            self.backend = "openvino"
+        elif model is not None:
             from dtd_runtime.onnx_backend import OnnxBackend
 
-            self.onnx: "OnnxBackend | None" = OnnxBackend(model, threads=threads)
+            self.network = OnnxBackend(model, threads=threads)
             self.backend = "onnx"
         else:
-            self.onnx = None
             self.backend = "sgm"
+        #: "fp32"/"int8" (the model file's, onnxruntime), "fp32"/"bf16" (OpenVINO) or "classical" (SGM)
+        self.precision = ("classical" if self.network is None else
+                          precision if backend == "openvino" else self.network.contract.precision)
 
     def _check_pair(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         left, right = check_image(left, "left image"), check_image(right, "right image")
@@ -158,8 +184,8 @@ class StereoDepth:
         h, w = left_f.shape[:2]
         keep = h - int(round(h * self.crop_bottom))
         left_f, right_f = left_f[:keep], right_f[:keep]
-        if self.onnx is not None:
-            net_w, net_h = self.onnx.input_size
+        if self.network is not None:
+            net_w, net_h = self.network.input_size
             if keep * MAX_UPSAMPLING < net_h or w * MAX_UPSAMPLING < net_w:
                 raise InputError(f"image region of {w}x{keep} is too small for the model's {net_w}x{net_h} input "
                                  f"(at most {MAX_UPSAMPLING:g}x upsampling)")
@@ -168,7 +194,7 @@ class StereoDepth:
             right_n = cv2.resize(right_f, (net_w, net_h), interpolation=interp)  # [h, w, 3]
             t2 = time.perf_counter()
             timings["preprocess"] = t2 - t1
-            disp_n, mask_n, feat_n = self.onnx.run(left_n, right_n)
+            disp_n, mask_n, feat_n = self.network.run(left_n, right_n)
             t3 = time.perf_counter()
             timings["inference"] = t3 - t2
             disp_c, mask_c = resize_disparity(disp_n, mask_n, (w, keep))  # scales values by w / net_w

@@ -1,6 +1,7 @@
 """``dtd-bench``: latency of an exported model (or SGM) through ``StereoDepth.predict`` and the bare session.
 
     dtd-bench --model M.onnx [--threads 2] [--runs 10] [--warmup 2] [--left L --right R] [--json out.json]
+    dtd-bench --model M.onnx --backend openvino [--precision bf16] [...]
     dtd-bench --backend sgm [...]
 """
 
@@ -20,8 +21,11 @@ from dtd_runtime.io import write_bytes_atomic
 def build_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(prog="dtd-bench", description=__doc__.split("\n\n")[0])
     p.add_argument("--model", help="exported DTD .onnx")
-    p.add_argument("--backend", choices=("sgm",), help="benchmark the SGM backend instead")
-    p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (default 2)")
+    p.add_argument("--backend", choices=("onnx", "openvino", "sgm"),
+                   help="onnx (default with --model), openvino (the model on OpenVINO, extra [openvino]) or sgm")
+    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
+                   help="with --backend openvino: bf16 on AMX (an approximation; default fp32)")
+    p.add_argument("--threads", type=int, default=2, help="inference threads (default 2)")
     p.add_argument("--runs", type=int, default=10, help="timed runs (default 10)")
     p.add_argument("--warmup", type=int, default=2, help="untimed warm-up runs (default 2)")
     p.add_argument("--left", help="left image (default: synthetic pair at the network size)")
@@ -36,10 +40,16 @@ def _line(name: str, t) -> str:
             f"std {t.std * 1e3:7.1f} ms  (n={t.runs})")
 
 
+def _runtime(r: BenchReport) -> str:
+    if r.backend == "openvino":
+        return f"openvino {r.machine.get('openvino')}"
+    return f"onnxruntime {r.machine.get('onnxruntime')}"
+
+
 def format_report(r: BenchReport) -> str:
     lines = [f"dtd-bench: {r.backend} {r.precision} {r.model or ''}".rstrip(),
              f"  network input {r.input_size[0]}x{r.input_size[1]}, image {r.image_size[0]}x{r.image_size[1]}, "
-             f"{r.threads} threads, onnxruntime {r.machine.get('onnxruntime')}, CPU {r.machine.get('cpu')}",
+             f"{r.threads} threads, {_runtime(r)}, CPU {r.machine.get('cpu')}",
              "  " + _line("predict", r.predict)]
     if r.session is not None:
         lines.append("  " + _line("session", r.session))
@@ -48,7 +58,7 @@ def format_report(r: BenchReport) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    if bool(args.model) == bool(args.backend):
+    if bool(args.model) == (args.backend == "sgm"):
         raise UsageError("give exactly one of --model M.onnx or --backend sgm")
     if bool(args.left) != bool(args.right):
         raise UsageError("--left and --right go together")
@@ -60,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
 
         left, right = read_image(args.left), read_image(args.right)
     report = benchmark(args.model, backend=args.backend, threads=args.threads, runs=args.runs, warmup=args.warmup,
-                       left=left, right=right)
+                       left=left, right=right, precision=args.precision)
     print(format_report(report))
     if args.json:
         write_bytes_atomic(args.json, (json.dumps(report.to_dict(), indent=2) + "\n").encode())

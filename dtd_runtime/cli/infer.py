@@ -8,7 +8,8 @@
 
 Model: ``--model``, else ``$DTD_MODEL``, else the user cache file
 (``$XDG_CACHE_HOME/dtd-runtime/model.onnx``, default ``~/.cache/...``), else
-the SGM backend (said in one line on stderr); ``--backend sgm`` forces SGM.
+the SGM backend (said in one line on stderr); ``--backend sgm`` forces SGM,
+``--backend openvino [--precision bf16]`` runs the model on OpenVINO (extra ``[openvino]``).
 Errors: one line on stderr, exit code from :mod:`dtd_runtime.errors`,
 traceback only with ``--debug``; a failed pair leaves none of its files.
 """
@@ -57,7 +58,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pairs", metavar="LIST", help="text file, one 'LEFT RIGHT' pair per line")
     p.add_argument("--demo", action="store_true", help="run offline on scikit-image's motorcycle pair and print its error")
     p.add_argument("--model", help="exported DTD .onnx (default: $DTD_MODEL, then the user cache file)")
-    p.add_argument("--backend", choices=("onnx", "sgm"), help="force a backend")
+    p.add_argument("--backend", choices=("onnx", "openvino", "sgm"),
+                   help="force a backend (openvino: the same model on OpenVINO, extra [openvino])")
+    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
+                   help="with --backend openvino: bf16 on AMX (an approximation; default fp32)")
     p.add_argument("--calib", metavar="FILE", help="OpenCV YAML/XML, KITTI, Middlebury or RobotCar calibration")
     p.add_argument("--focal", type=float, help="focal length of the rectified pair, px")
     p.add_argument("--baseline", type=float, help="baseline, metres")
@@ -70,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-disparities", type=int,
                    help=f"SGM search range, px, a multiple of 16 (default {SGMParams.num_disparities}; "
                    f"{DEMO_NUM_DISPARITIES} for --demo)")
-    p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
+    p.add_argument("--threads", type=int, default=2, help="inference threads (default 2)")
     p.add_argument("--max-pixels", type=int, default=DEFAULT_MAX_PIXELS, help="largest image accepted")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--debug", action="store_true", help="tracebacks and debug logging")
@@ -238,14 +242,15 @@ def _engine(args: argparse.Namespace, calibration: StereoCalibration | None,
             num_disparities: int = SGMParams.num_disparities) -> StereoDepth:
     model = None if args.backend == "sgm" else find_model(args.model)
     if model is None:
-        if args.backend == "onnx":
-            raise UsageError("--backend onnx needs a model (--model, $DTD_MODEL or the user cache file)")
+        if args.backend in ("onnx", "openvino"):
+            raise UsageError(f"--backend {args.backend} needs a model (--model, $DTD_MODEL or the user cache file)")
         if args.backend != "sgm":
             print("dtd-infer: no model configured (--model, $DTD_MODEL, user cache); using the SGM backend",
                   file=sys.stderr)
     sgm = SGMParams(num_disparities=args.num_disparities or num_disparities)
-    return StereoDepth(model=model, backend=None if model else "sgm", calibration=calibration,
-                       threads=args.threads, crop_bottom=args.crop_bottom, sgm_params=sgm, max_pixels=args.max_pixels)
+    return StereoDepth(model=model, backend=(args.backend or "onnx") if model else "sgm", calibration=calibration,
+                       threads=args.threads, crop_bottom=args.crop_bottom, sgm_params=sgm, max_pixels=args.max_pixels,
+                       precision=args.precision)
 
 
 def run_demo(args: argparse.Namespace, save: Sequence[str]) -> int:

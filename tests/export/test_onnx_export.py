@@ -77,6 +77,26 @@ def test_parity_with_torch_eval(full_none, i):
 
 
 @pytest.mark.parametrize("i", PAIRS)
+def test_openvino_runs_the_same_file_within_1e3_px(full_none, reference, i):
+    """The default export (MultiHeadAttention, BiasGelu) on OpenVINO fp32 matches onnxruntime; bf16 really differs."""
+    pytest.importorskip("openvino")
+    from dtd_runtime.openvino_backend import OpenVinoBackend
+
+    feeds = {"left": reference[f"input_left_{i}"], "right": reference[f"input_right_{i}"]}
+    ort_disp, ort_mask = ort_session(full_none["path"]).run(list(OUTPUT_NAMES), feeds)
+    ov_disp, ov_mask = OpenVinoBackend(full_none["path"]).run_graph(feeds)
+    assert np.abs(ov_disp - ort_disp).max() <= 1e-3
+    assert (ov_mask != ort_mask).mean() <= 1e-3
+    import openvino
+
+    from dtd_runtime.openvino_backend import native_bf16
+
+    if native_bf16(openvino.Core()):
+        bf16_disp, _ = OpenVinoBackend(full_none["path"], precision="bf16").run_graph(feeds)
+        assert np.isfinite(bf16_disp).all() and np.abs(bf16_disp - ort_disp).mean() > 1e-3
+
+
+@pytest.mark.parametrize("i", PAIRS)
 def test_end_to_end_matches_authors_test_py(full_none, reference, i):
     disparity = full_none["parity"][i].onnx_outputs["disparity"]  # [1, 1, 192, 320], input px
     units = disparity[:, 0] / DTDConfig().px_per_unit(320)

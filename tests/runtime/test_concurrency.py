@@ -66,9 +66,12 @@ def test_sgm_shared_by_8_threads():
     _hammer(engine, _pairs(48, 160))
 
 
-def test_onnx_shared_by_8_threads(tmp_path):
+@pytest.mark.parametrize("backend", ["onnx", "openvino"])
+def test_onnx_shared_by_8_threads(tmp_path, backend):
+    if backend == "openvino":
+        pytest.importorskip("openvino")
     model = write_model(tmp_path / "absdiff.onnx", 48, 96, kind="absdiff", scale=30.0)
-    engine = StereoDepth(model=model, calibration=CALIB, threads=2)
+    engine = StereoDepth(model=model, backend=backend, calibration=CALIB, threads=2)
     _hammer(engine, _pairs(60, 120))
 
 

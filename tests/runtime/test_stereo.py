@@ -199,11 +199,14 @@ def test_find_model_order(tmp_path, monkeypatch):
     assert find_model("cli.onnx").name == "cli.onnx"
 
 
-@pytest.mark.parametrize("backend", ["sgm", "onnx"])
+@pytest.mark.parametrize("backend", ["sgm", "onnx", "openvino"])
 def test_four_threads_match_serial(model_dir, textured_pair, backend):
     rng = np.random.default_rng(1)
-    if backend == "onnx":
-        engine = StereoDepth(model=write_model(model_dir / "abs.onnx", kind="absdiff", scale=30.0), calibration=CALIB)
+    if backend != "sgm":
+        if backend == "openvino":
+            pytest.importorskip("openvino")
+        engine = StereoDepth(model=write_model(model_dir / "abs.onnx", kind="absdiff", scale=30.0), backend=backend,
+                             calibration=CALIB)
         pairs = [tuple(rng.integers(0, 255, (120, 240, 3), dtype=np.uint8) for _ in range(2)) for _ in range(8)]
     else:
         engine = StereoDepth(backend="sgm", calibration=CALIB, sgm_params=None)
