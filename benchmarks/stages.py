@@ -157,7 +157,7 @@ def profile_openvino(path: str, *, threads: int = 2, runs: int = 3, warmup: int 
     from dtd_runtime.openvino_backend import PRECISIONS
 
     stage_of, _ = graph_stages(onnx.load(path))
-    compiled = ov.Core().compile_model(path, "CPU", {"INFERENCE_PRECISION_HINT": PRECISIONS[precision],
+    compiled = ov.Core().compile_model(path, "CPU", {"INFERENCE_PRECISION_HINT": PRECISIONS[precision][0],
                                                      "PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": 1,
                                                      "INFERENCE_NUM_THREADS": threads, "PERF_COUNT": True})
     request = compiled.create_infer_request()

@@ -13,11 +13,16 @@ BiasGelu / Gelu nodes of the default export itself.
   always set explicitly. Exact maths: the disparity matches onnxruntime to
   about 1e-4 px (benchmarks/latency.py records it).
 * ``"bf16"``: matrix products, attention and element-wise ops in bfloat16 on
-  AMX (the plugin's choice of ops; reductions and TopK stay f32). This is an
-  approximation: measure its deviation on your data with your weights
-  (``python -m benchmarks.int8_deviation --variants openvino:bf16``) before
-  using it. Refused on CPUs without native bf16 (where OpenVINO would emulate
-  or silently fall back).
+  AMX (the plugin's choice of ops; reductions and TopK stay f32).
+* ``"bf16-encoder"``: the graph is split where the head reads the encoder's
+  two features (tensors ``encoder_coarse`` / ``encoder_fine``, named by
+  dtd-export); the ViT runs in bf16, the head (mask, transformer, matching,
+  propagation, refinement) in f32. Two compiled models, one call.
+
+Both bf16 modes are approximations: measure their deviation on your data with
+your weights (``python -m benchmarks.int8_deviation --variants
+noise:0.5,openvino:bf16-encoder``) before using them. They are refused on CPUs
+without native bf16 (where OpenVINO would emulate or silently fall back).
 
 One compiled model per instance, ``INFERENCE_NUM_THREADS`` = ``threads``,
 one stream, latency hint. ``run`` is thread-safe: each call takes an idle
@@ -38,8 +43,11 @@ from dtd_runtime.contract import INPUT_NAMES, OUTPUT_NAMES, ModelContract, parse
 from dtd_runtime.errors import ModelError, UsageError
 from dtd_runtime.onnx_backend import _first_line, model_metadata, network_feeds, network_outputs, read_model_file
 
-#: precision name -> OpenVINO INFERENCE_PRECISION_HINT
-PRECISIONS = {"fp32": "f32", "bf16": "bf16"}
+#: precision name -> OpenVINO INFERENCE_PRECISION_HINT of (encoder, head); head None: one graph
+PRECISIONS: dict[str, tuple[str, str | None]] = {"fp32": ("f32", None), "bf16": ("bf16", None),
+                                                 "bf16-encoder": ("bf16", "f32")}
+#: the encoder features where the head reads them, named so by dtd-export (export.optimize.ENCODER_OUTPUTS)
+ENCODER_OUTPUTS = ("encoder_coarse", "encoder_fine")
 
 
 def import_openvino() -> Any:
@@ -67,6 +75,38 @@ def native_bf16(core: Any) -> bool:
     return "BF16" in list(core.get_property("CPU", "OPTIMIZATION_CAPABILITIES"))
 
 
+def split_at_encoder(ov: Any, core: Any, path: Path) -> tuple[Any, Any]:
+    """(encoder, head) ``ov.Model`` s of an exported file, cut at ``ENCODER_OUTPUTS``.
+
+    The encoder maps (left, right) to the two features; the head takes (left, right, features)
+    to the graph's outputs. ModelError if the file lacks the named tensors (exported before
+    they were named, or not by dtd-export).
+    """
+    encoder = core.read_model(str(path))
+    ports = {n: o for op in encoder.get_ordered_ops() for o in op.outputs() for n in o.get_names()
+             if n in ENCODER_OUTPUTS}
+    missing = [n for n in ENCODER_OUTPUTS if n not in ports]
+    if missing:
+        raise ModelError(f"{path}: no tensor {', '.join(missing)}; precision 'bf16-encoder' needs a model "
+                         f"exported by this dtd-export (it names the encoder outputs)")
+    encoder = ov.Model([ports[n] for n in ENCODER_OUTPUTS], encoder.get_parameters(), "dtd_encoder")
+    head = core.read_model(str(path))
+    params = []
+    for op in head.get_ordered_ops():
+        for out in op.outputs():
+            name = next((n for n in out.get_names() if n in ENCODER_OUTPUTS), None)
+            if name is None:
+                continue
+            param = ov.op.Parameter(out.get_element_type(), out.get_partial_shape())
+            param.output(0).set_names({name})
+            param.set_friendly_name(name)
+            for target in list(out.get_target_inputs()):
+                target.replace_source_output(param.output(0))
+            params.append(param)
+    head = ov.Model(head.outputs, [*head.get_parameters(), *params], "dtd_head")
+    return encoder, head
+
+
 class OpenVinoBackend:
     """An exported DTD model on OpenVINO's CPU plugin; see the module docstring."""
 
@@ -89,19 +129,31 @@ class OpenVinoBackend:
         if precision == "bf16" and not native_bf16(core):
             caps = list(core.get_property("CPU", "OPTIMIZATION_CAPABILITIES"))
             raise UsageError(f"precision='bf16': this CPU has no native bf16 (OpenVINO capabilities {caps})")
-        config = {"INFERENCE_PRECISION_HINT": PRECISIONS[precision], "PERFORMANCE_HINT": "LATENCY",
-                  "NUM_STREAMS": 1, "INFERENCE_NUM_THREADS": int(threads)}
+        enc_hint, head_hint = PRECISIONS[precision]
+
+        def config(hint: str) -> dict[str, Any]:
+            return {"INFERENCE_PRECISION_HINT": hint, "PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": 1,
+                    "INFERENCE_NUM_THREADS": int(threads)}
+
         try:
-            self.compiled = core.compile_model(str(p), "CPU", config)
+            if head_hint is None:
+                self.compiled = core.compile_model(str(p), "CPU", config(enc_hint))
+                self.head = None
+            else:
+                encoder, head = split_at_encoder(ov, core, p)
+                self.compiled = core.compile_model(encoder, "CPU", config(enc_hint))
+                self.head = core.compile_model(head, "CPU", config(head_hint))
+        except ModelError:
+            raise
         except Exception as exc:  # OpenVINO raises RuntimeError subclasses of its own
             raise ModelError(f"model {str(path)!r}: OpenVINO cannot load it ({_first_line(exc)})") from None
-        self._check_graph(ov.Type.f32)
+        self._check_graph(ov.Type.f32, self.compiled.inputs, self.head.outputs if self.head else self.compiled.outputs)
         self._idle: list[Any] = []
         self._lock = threading.Lock()
 
-    def _check_graph(self, f32: Any) -> None:
-        inputs = {next(iter(i.get_names())): i for i in self.compiled.inputs}
-        outputs = {n for o in self.compiled.outputs for n in o.get_names()}
+    def _check_graph(self, f32: Any, input_ports: Any, output_ports: Any) -> None:
+        inputs = {next(iter(i.get_names())): i for i in input_ports}
+        outputs = {n for o in output_ports for n in o.get_names()}
         if set(inputs) != set(INPUT_NAMES):
             raise ModelError(f"{self.path}: inputs {sorted(inputs)}, expected {list(INPUT_NAMES)}")
         missing = [n for n in OUTPUT_NAMES if n not in outputs]
@@ -115,6 +167,11 @@ class OpenVinoBackend:
                     d is not None and d != w for d, w in zip(dims, want)):
                 raise ModelError(f"{self.path}: input {name!r} is {port.get_element_type()} of shape {dims}, "
                                  f"expected float32 {want}")
+
+    def _new_request(self) -> Any:
+        if self.head is None:
+            return self.compiled.create_infer_request()
+        return self.compiled.create_infer_request(), self.head.create_infer_request()
 
     @property
     def input_size(self) -> tuple[int, int]:
@@ -134,10 +191,15 @@ class OpenVinoBackend:
     def run_graph(self, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
         """Bare inference: ``feeds`` {"left", "right"} of shape (1, 3, H, W) -> [disparity, mask], each (1, 1, H, W)."""
         with self._lock:
-            request = self._idle.pop() if self._idle else self.compiled.create_infer_request()
+            request = self._idle.pop() if self._idle else self._new_request()
         try:
-            request.infer(feeds)
-            return [np.array(request.get_tensor(name).data, copy=True) for name in OUTPUT_NAMES]
+            if self.head is None:
+                request.infer(feeds)
+                return [np.array(request.get_tensor(name).data, copy=True) for name in OUTPUT_NAMES]
+            enc, head = request
+            enc.infer(feeds)
+            head.infer({**feeds, **{name: enc.get_tensor(name).data for name in ENCODER_OUTPUTS}})
+            return [np.array(head.get_tensor(name).data, copy=True) for name in OUTPUT_NAMES]
         except Exception as exc:  # OpenVINO's own exception types
             raise ModelError(f"{self.path}: inference failed ({_first_line(exc)})") from None
         finally:

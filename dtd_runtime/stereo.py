@@ -85,8 +85,9 @@ class StereoDepth:
 
     ``backend``: "onnx" (default with a model: onnxruntime), "openvino" (the same
     file on OpenVINO's CPU plugin, optional extra ``[openvino]``) or "sgm".
-    ``precision``: "fp32" (default) or, with backend "openvino", "bf16" (AMX;
-    an approximation, see :mod:`dtd_runtime.openvino_backend`).
+    ``precision``: "fp32" (default) or, with backend "openvino", "bf16" (AMX) or
+    "bf16-encoder" (ViT in bf16, head in fp32); both approximations, see
+    :mod:`dtd_runtime.openvino_backend`.
     ``calibration``: a :class:`StereoCalibration` or a path to a calibration
     file; without one, depth is None. ``color_order``: "rgb" (default) or
     "bgr" (arrays from ``cv2.imread``) for 3/4-channel inputs. ``threads``:
@@ -105,8 +106,8 @@ class StereoDepth:
             raise UsageError("give either model=PATH or backend='sgm', not both")
         if model is None and backend != "sgm":
             raise UsageError("no model: pass model=PATH (an exported DTD .onnx) or backend='sgm'")
-        if precision not in ("fp32", "bf16"):
-            raise UsageError(f"precision={precision!r}, expected 'fp32' or 'bf16'")
+        if precision not in ("fp32", "bf16", "bf16-encoder"):
+            raise UsageError(f"precision={precision!r}, expected 'fp32', 'bf16' or 'bf16-encoder'")
         if precision != "fp32" and backend != "openvino":
             raise UsageError(f"precision={precision!r} needs backend='openvino' (onnxruntime and SGM run the "
                              f"model's own precision)")
@@ -149,7 +150,7 @@ class StereoDepth:
             self.backend = "onnx"
         else:
             self.backend = "sgm"
-        #: "fp32"/"int8" (the model file's, onnxruntime), "fp32"/"bf16" (OpenVINO) or "classical" (SGM)
+        #: "fp32"/"int8" (the model file's, onnxruntime), "fp32"/"bf16"/"bf16-encoder" (OpenVINO) or "classical" (SGM)
         self.precision = ("classical" if self.network is None else
                           precision if backend == "openvino" else self.network.contract.precision)
 

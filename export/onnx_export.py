@@ -238,6 +238,9 @@ def export_onnx(model_or_loaded: DTDNet | LoadedModel, path: str | os.PathLike, 
     proto = _trace(net, height, width, int(opset))
     log.info("folding constants (%d nodes)", len(proto.graph.node))
     proto = fold_constants(proto)
+    from export.optimize import name_encoder_outputs
+
+    proto, _ = name_encoder_outputs(proto)  # the encoder/head boundary, for split runtimes
     if fuse_attention:
         from export.optimize import fuse_contrib_ops
 

@@ -23,8 +23,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", help="exported DTD .onnx")
     p.add_argument("--backend", choices=("onnx", "openvino", "sgm"),
                    help="onnx (default with --model), openvino (the model on OpenVINO, extra [openvino]) or sgm")
-    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
-                   help="with --backend openvino: bf16 on AMX (an approximation; default fp32)")
+    p.add_argument("--precision", choices=("fp32", "bf16", "bf16-encoder"), default="fp32",
+                   help="with --backend openvino: bf16 (AMX) or bf16-encoder (ViT bf16, head fp32); "
+                   "approximations, default fp32")
     p.add_argument("--threads", type=int, default=2, help="inference threads (default 2)")
     p.add_argument("--runs", type=int, default=10, help="timed runs (default 10)")
     p.add_argument("--warmup", type=int, default=2, help="untimed warm-up runs (default 2)")

@@ -60,8 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", help="exported DTD .onnx (default: $DTD_MODEL, then the user cache file)")
     p.add_argument("--backend", choices=("onnx", "openvino", "sgm"),
                    help="force a backend (openvino: the same model on OpenVINO, extra [openvino])")
-    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
-                   help="with --backend openvino: bf16 on AMX (an approximation; default fp32)")
+    p.add_argument("--precision", choices=("fp32", "bf16", "bf16-encoder"), default="fp32",
+                   help="with --backend openvino: bf16 (AMX) or bf16-encoder (ViT bf16, head fp32); "
+                   "approximations, default fp32")
     p.add_argument("--calib", metavar="FILE", help="OpenCV YAML/XML, KITTI, Middlebury or RobotCar calibration")
     p.add_argument("--focal", type=float, help="focal length of the rectified pair, px")
     p.add_argument("--baseline", type=float, help="baseline, metres")

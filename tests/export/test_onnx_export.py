@@ -92,8 +92,33 @@ def test_openvino_runs_the_same_file_within_1e3_px(full_none, reference, i):
     from dtd_runtime.openvino_backend import native_bf16
 
     if native_bf16(openvino.Core()):
-        bf16_disp, _ = OpenVinoBackend(full_none["path"], precision="bf16").run_graph(feeds)
-        assert np.isfinite(bf16_disp).all() and np.abs(bf16_disp - ort_disp).mean() > 1e-3
+        for precision in ("bf16", "bf16-encoder"):
+            bf16_disp, _ = OpenVinoBackend(full_none["path"], precision=precision).run_graph(feeds)
+            assert np.isfinite(bf16_disp).all() and np.abs(bf16_disp - ort_disp).mean() > 1e-3, precision
+
+
+def test_encoder_outputs_are_named_and_split_exactly(tiny_onnx, monkeypatch):
+    """dtd-export names the encoder/head boundary; OpenVINO's split there is the same maths."""
+    from export.optimize import ENCODER_OUTPUTS
+
+    model = onnx.load(str(tiny_onnx))
+    shapes = {vi.name: [d.dim_value for d in vi.type.tensor_type.shape.dim] for vi in model.graph.value_info}
+    coarse, fine = (shapes[n] for n in ENCODER_OUTPUTS)
+    assert coarse[:2] == fine[:2] and coarse[2] * coarse[3] < fine[2] * fine[3]
+    consumers = [n for n in model.graph.node if set(n.input) & set(ENCODER_OUTPUTS)]
+    assert consumers and all("'net.encoder'" not in str(n.metadata_props) for n in consumers)
+    pytest.importorskip("openvino")
+    from dtd_runtime import openvino_backend
+
+    assert openvino_backend.ENCODER_OUTPUTS == ENCODER_OUTPUTS
+    left, right = (t.numpy() for t in _pair())
+    feeds = {"left": left, "right": right}
+    whole = openvino_backend.OpenVinoBackend(tiny_onnx).run_graph(feeds)
+    monkeypatch.setitem(openvino_backend.PRECISIONS, "fp32-split", ("f32", "f32"))
+    split = openvino_backend.OpenVinoBackend(tiny_onnx, precision="fp32-split")
+    assert split.head is not None
+    for a, b in zip(split.run_graph(feeds), whole):
+        np.testing.assert_array_equal(a, b)
 
 
 @pytest.mark.parametrize("i", PAIRS)

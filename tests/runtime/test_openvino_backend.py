@@ -108,6 +108,13 @@ def test_openvino_backend_needs_a_model():
         StereoDepth(backend="openvino")
 
 
+def test_bf16_encoder_needs_the_named_encoder_outputs(tmp_path):
+    if not openvino_backend.native_bf16(ov.Core()):
+        pytest.skip("this CPU has no native bf16")
+    with pytest.raises(ModelError, match="no tensor encoder_coarse, encoder_fine"):
+        OpenVinoBackend(write_model(tmp_path / "m.onnx"), precision="bf16-encoder")
+
+
 def test_bf16_refuses_an_int8_model(tmp_path):
     path = write_model(tmp_path / "q.onnx", metadata=contract_metadata(48, 96, **{"dtd.precision": "int8"}))
     assert OpenVinoBackend(path).contract.precision == "int8"  # fp32 inference of an int8 file is allowed
