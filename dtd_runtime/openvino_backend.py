@@ -122,14 +122,15 @@ class OpenVinoBackend:
             raise ModelError(f"{p}: not a valid ONNX file ({exc})") from None
         del data
         self.contract: ModelContract = parse_contract(meta, source=str(path))
-        if precision == "bf16" and self.contract.precision != "fp32":
-            raise UsageError(f"precision='bf16' needs an fp32 model; {p} is {self.contract.precision}")
+        enc_hint, head_hint = PRECISIONS[precision]
+        uses_bf16 = "bf16" in (enc_hint, head_hint)
+        if uses_bf16 and self.contract.precision != "fp32":
+            raise UsageError(f"precision={precision!r} needs an fp32 model; {p} is {self.contract.precision}")
         ov = import_openvino()
         core = ov.Core()
-        if precision == "bf16" and not native_bf16(core):
+        if uses_bf16 and not native_bf16(core):
             caps = list(core.get_property("CPU", "OPTIMIZATION_CAPABILITIES"))
-            raise UsageError(f"precision='bf16': this CPU has no native bf16 (OpenVINO capabilities {caps})")
-        enc_hint, head_hint = PRECISIONS[precision]
+            raise UsageError(f"precision={precision!r}: this CPU has no native bf16 (OpenVINO capabilities {caps})")
 
         def config(hint: str) -> dict[str, Any]:
             return {"INFERENCE_PRECISION_HINT": hint, "PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": 1,

@@ -118,14 +118,16 @@ def test_bf16_encoder_needs_the_named_encoder_outputs(tmp_path):
 def test_bf16_refuses_an_int8_model(tmp_path):
     path = write_model(tmp_path / "q.onnx", metadata=contract_metadata(48, 96, **{"dtd.precision": "int8"}))
     assert OpenVinoBackend(path).contract.precision == "int8"  # fp32 inference of an int8 file is allowed
-    with pytest.raises(UsageError, match="needs an fp32 model"):
-        OpenVinoBackend(path, precision="bf16")
+    for precision in ("bf16", "bf16-encoder"):
+        with pytest.raises(UsageError, match="needs an fp32 model"):
+            OpenVinoBackend(path, precision=precision)
 
 
-def test_bf16_refused_without_native_bf16(tmp_path, monkeypatch):
+@pytest.mark.parametrize("precision", ["bf16", "bf16-encoder"])
+def test_bf16_refused_without_native_bf16(tmp_path, monkeypatch, precision):
     monkeypatch.setattr(openvino_backend, "native_bf16", lambda core: False)
     with pytest.raises(UsageError, match="no native bf16"):
-        OpenVinoBackend(write_model(tmp_path / "m.onnx"), precision="bf16")
+        OpenVinoBackend(write_model(tmp_path / "m.onnx"), precision=precision)
 
 
 def test_bf16_runs_where_the_cpu_has_it(tmp_path):
