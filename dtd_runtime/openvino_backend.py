@@ -13,7 +13,7 @@ BiasGelu / Gelu nodes of the default export itself.
   always set explicitly. Exact maths: the disparity matches onnxruntime to
   about 1e-4 px (benchmarks/latency.py records it).
 * ``"bf16"``: matrix products, attention and element-wise ops in bfloat16 on
-  AMX (the plugin's choice of ops; reductions and TopK stay f32).
+  AMX (the plugin chooses which ops run in bf16).
 * ``"bf16-encoder"``: the graph is split where the head reads the encoder's
   two features (tensors ``encoder_coarse`` / ``encoder_fine``, named by
   dtd-export); the ViT runs in bf16, the head (mask, transformer, matching,
@@ -70,6 +70,12 @@ def openvino_version() -> str | None:
         return None
 
 
+def compile_config(hint: str, threads: int, **extra: Any) -> dict[str, Any]:
+    """CPU plugin properties: inference precision ``hint`` ("f32"/"bf16"), ``threads``, one stream, latency."""
+    return {"INFERENCE_PRECISION_HINT": hint, "PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": 1,
+            "INFERENCE_NUM_THREADS": int(threads), **extra}
+
+
 def native_bf16(core: Any) -> bool:
     """Whether OpenVINO's CPU plugin reports native bf16 (AMX or AVX512-BF16) on this machine."""
     return "BF16" in list(core.get_property("CPU", "OPTIMIZATION_CAPABILITIES"))
@@ -89,8 +95,8 @@ def split_at_encoder(ov: Any, core: Any, path: Path) -> tuple[Any, Any]:
     if missing:
         raise ModelError(f"{path}: no tensor {', '.join(missing)}; precision 'bf16-encoder' needs a model "
                          f"exported by this dtd-export (it names the encoder outputs)")
+    head = encoder.clone()  # read the file once; the head is cut from a copy
     encoder = ov.Model([ports[n] for n in ENCODER_OUTPUTS], encoder.get_parameters(), "dtd_encoder")
-    head = core.read_model(str(path))
     params = []
     for op in head.get_ordered_ops():
         for out in op.outputs():
@@ -132,18 +138,14 @@ class OpenVinoBackend:
             caps = list(core.get_property("CPU", "OPTIMIZATION_CAPABILITIES"))
             raise UsageError(f"precision={precision!r}: this CPU has no native bf16 (OpenVINO capabilities {caps})")
 
-        def config(hint: str) -> dict[str, Any]:
-            return {"INFERENCE_PRECISION_HINT": hint, "PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": 1,
-                    "INFERENCE_NUM_THREADS": int(threads)}
-
         try:
             if head_hint is None:
-                self.compiled = core.compile_model(str(p), "CPU", config(enc_hint))
+                self.compiled = core.compile_model(str(p), "CPU", compile_config(enc_hint, threads))
                 self.head = None
             else:
                 encoder, head = split_at_encoder(ov, core, p)
-                self.compiled = core.compile_model(encoder, "CPU", config(enc_hint))
-                self.head = core.compile_model(head, "CPU", config(head_hint))
+                self.compiled = core.compile_model(encoder, "CPU", compile_config(enc_hint, threads))
+                self.head = core.compile_model(head, "CPU", compile_config(head_hint, threads))
         except ModelError:
             raise
         except Exception as exc:  # OpenVINO raises RuntimeError subclasses of its own
