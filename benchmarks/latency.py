@@ -6,7 +6,7 @@
 Each backend runs in its own subprocess (so peak RSS is its own): onnxruntime fp32, fp32 with
 the encoder attention fused into com.microsoft.MultiHeadAttention and the GELUs into BiasGelu
 (export/optimize.py, as the default export), that fused file on OpenVINO fp32 and bf16 (when the
-``[openvino]`` extra is installed), int8, int8 + the same fusions, the same weights in
+``[openvino]`` extra is installed; bf16-encoder when the file names the encoder outputs), int8, int8 + the same fusions, the same weights in
 torch eager fp32 and with bf16 autocast, and OpenCV SGBM. Input: the recorded Oxford night pair of ../shared/reference (or a synthetic pair).
 Every time is reported with its ratio to onnxruntime fp32 measured in the same run, since
 absolute times drift on shared machines; deviations are vs onnxruntime fp32 in input pixels.
@@ -62,7 +62,7 @@ def worker(kind: str, path: str, threads: int, runs: int, warmup: int, pair_file
     elif kind.startswith("ov"):  # the fused export on OpenVINO's CPU plugin, through the runtime's backend
         from dtd_runtime.openvino_backend import OpenVinoBackend
 
-        net = OpenVinoBackend(path, threads=threads, precision="bf16" if kind == "ov-bf16" else "fp32")
+        net = OpenVinoBackend(path, threads=threads, precision=OV_PRECISION[kind])
         feeds = {"left": left, "right": right}
         fn = lambda: net.run_graph(feeds)[0]  # noqa: E731
     elif kind.startswith("torch"):
@@ -98,11 +98,14 @@ def worker(kind: str, path: str, threads: int, runs: int, warmup: int, pair_file
     Path(out_file + ".json").write_text(json.dumps({"times": samples, "peak_rss_mb": peak_rss_mb()}))
 
 
-ORDER = ["ort-fp32", "ort-fp32-mha", "ov-fp32", "ort-int8", "ort-int8-mha", "ov-bf16", "torch-fp32", "torch-bf16",
-         "sgbm"]
+#: latency.py backend -> OpenVinoBackend precision
+OV_PRECISION = {"ov-fp32": "fp32", "ov-bf16": "bf16", "ov-bf16-encoder": "bf16-encoder"}
+ORDER = ["ort-fp32", "ort-fp32-mha", "ov-fp32", "ort-int8", "ort-int8-mha", "ov-bf16-encoder", "ov-bf16", "torch-fp32",
+         "torch-bf16", "sgbm"]
 LABELS = {"ort-fp32": "onnxruntime fp32 (plain graph)", "ort-fp32-mha": "onnxruntime fp32, fused attention + GELU",
           "ort-int8": "onnxruntime int8 (dynamic, encoder MatMuls)", "ort-int8-mha": "onnxruntime int8, fused attention + GELU",
           "ov-fp32": "OpenVINO fp32, same fused file", "ov-bf16": "OpenVINO bf16 (AMX), same fused file",
+          "ov-bf16-encoder": "OpenVINO bf16 ViT + fp32 head, same fused file",
           "torch-fp32": "torch eager fp32", "torch-bf16": "torch eager bf16 autocast", "sgbm": "OpenCV SGBM (8-path)"}
 
 
@@ -167,7 +170,14 @@ def main(argv=None) -> int:
     from dtd_runtime.openvino_backend import openvino_version
 
     if openvino_version():  # optional extra [openvino]
+        from dtd_runtime.openvino_backend import ENCODER_OUTPUTS
+
         models["ov-fp32"] = models["ov-bf16"] = models["ort-fp32-mha"]
+        if set(ENCODER_OUTPUTS) <= {o for node in fused.graph.node for o in node.output}:
+            models["ov-bf16-encoder"] = models["ort-fp32-mha"]
+        else:
+            print(f"{args.model} does not name {ENCODER_OUTPUTS} (exported before dtd-export named them): "
+                  "no bf16-encoder row", file=sys.stderr)
     backends = list(models) + ["torch-fp32", "torch-bf16", "sgbm"]
     skip = set(filter(None, args.skip.split(",")))
     results = {}

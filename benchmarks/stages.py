@@ -95,18 +95,27 @@ def node_flops(node, shapes: dict[str, list[int]]) -> float:
     return 0.0
 
 
-def graph_stages(model: onnx.ModelProto) -> tuple[dict[str, str], dict[str, float]]:
-    """Stage of every node name, and FLOPs per stage."""
+def graph_shapes(model: onnx.ModelProto) -> dict[str, list[int]]:
+    """Static shape of every tensor onnx shape inference resolves (initializers included)."""
     inferred = shape_inference.infer_shapes(model)
     shapes = {vi.name: s for vi in list(inferred.graph.value_info) + list(inferred.graph.input)
               + list(inferred.graph.output) if (s := _shape(vi)) is not None}
     for init in model.graph.initializer:
         shapes[init.name] = list(init.dims)
-    stage_of, flops = {}, collections.Counter()
-    split = 6
+    return shapes
+
+
+def split_block(model: onnx.ModelProto) -> int:
+    """The encoder block after which tokens are subsampled, from the dtd.config metadata (default 6)."""
     cfg = {p.key: p.value for p in model.metadata_props}.get("dtd.config")
-    if cfg:
-        split = int(json.loads(cfg).get("split_block", 6))
+    return int(json.loads(cfg).get("split_block", 6)) if cfg else 6
+
+
+def graph_stages(model: onnx.ModelProto) -> tuple[dict[str, str], dict[str, float]]:
+    """Stage of every node name, and FLOPs per stage."""
+    shapes = graph_shapes(model)
+    stage_of, flops = {}, collections.Counter()
+    split = split_block(model)
     producer_stage: dict[str, str] = {}
     for node in model.graph.node:
         st = node_stage(node, split)

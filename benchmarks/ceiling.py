@@ -1,0 +1,203 @@
+"""Kernel ceiling: how fast the network's FLOP-carrying ops run on this machine, each op alone.
+
+    python -m benchmarks.ceiling MODEL.onnx [--threads 2] [--runs 5] [--json out.json]
+
+Every MatMul / Gemm / Conv / com.microsoft.MultiHeadAttention node of an fp32 export is copied
+into a one-node model with the same attributes and input shapes (random data; initializers keep
+their role as constants) and timed alone on onnxruntime and, when the ``[openvino]`` extra is
+installed, on OpenVINO's CPU plugin in f32. Each op is charged the best run of the faster
+runtime. Nodes with the same signature are timed once.
+
+The sum over the nodes, grouped by stage as ``benchmarks/stages.py`` groups them, bounds the
+whole network's fp32 latency from below for these runtimes' kernels. The bound leaves out every
+norm, elementwise op, copy and transpose, and it charges each kernel its best warm-cache run.
+A 2048^3 MatMul gives the machine's best dense fp32 rate for comparison. FLOPs are counted as
+``stages.node_flops`` counts them (multiply-adds x 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import logging
+import sys
+import time
+from datetime import date
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+from onnx import TensorProto, helper, numpy_helper
+
+from benchmarks.stages import GROUPS, graph_shapes, graph_stages, node_flops
+
+log = logging.getLogger("ceiling")
+HERE = Path(__file__).resolve().parent
+
+
+def one_node_model(node: onnx.NodeProto, shapes: dict[str, list[int]], constants: set[str],
+                   opsets) -> onnx.ModelProto:
+    """``node`` alone: constant inputs become random initializers, the others graph inputs, all fp32."""
+    rng = np.random.default_rng(0)
+    inputs, inits = [], []
+    for name in node.input:
+        if not name:  # an omitted optional input stays omitted
+            continue
+        if name in constants:
+            inits.append(numpy_helper.from_array(rng.standard_normal(shapes[name]).astype(np.float32) * 0.05, name))
+        else:
+            inputs.append(helper.make_tensor_value_info(name, TensorProto.FLOAT, shapes[name]))
+    copy = helper.make_node(node.op_type, list(node.input), [node.output[0]] + [""] * (len(node.output) - 1),
+                            domain=node.domain)
+    copy.attribute.extend(node.attribute)
+    out = node.output[0]
+    graph = helper.make_graph([copy], "one_node", inputs, [], inits)
+    model = helper.make_model(graph, opset_imports=list(opsets))
+    shape = shapes.get(out)
+    if shape is None:  # not in the caller's table: what onnx infers for the copy
+        inferred = {vi.name: vi for vi in onnx.shape_inference.infer_shapes(model).graph.value_info}
+        shape = [d.dim_value for d in inferred[out].type.tensor_type.shape.dim]
+    model.graph.output.append(helper.make_tensor_value_info(out, TensorProto.FLOAT, shape))
+    return model
+
+
+def signature(node: onnx.NodeProto, shapes: dict[str, list[int]], constants: set[str]) -> str:
+    """Op type, attributes and (shape, constant?) of every input: nodes that run the same kernel."""
+    ins = [(tuple(shapes[i]), i in constants) if i else None for i in node.input]
+    attrs = sorted((a.name, str(helper.get_attribute_value(a))) for a in node.attribute)
+    return json.dumps([node.domain, node.op_type, ins, attrs])
+
+
+def _best(fn, runs: int) -> float:
+    fn()  # warm-up: first-run allocations and weight packing
+    best = float("inf")
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def time_onnxruntime(model: onnx.ModelProto, threads: int, runs: int) -> float:
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    sess = ort.InferenceSession(model.SerializeToString(), so, providers=["CPUExecutionProvider"])
+    feeds = {i.name: np.random.default_rng(k).standard_normal(i.shape).astype(np.float32)
+             for k, i in enumerate(sess.get_inputs())}
+    return _best(lambda: sess.run(None, feeds), runs)
+
+
+def time_openvino(model: onnx.ModelProto, threads: int, runs: int) -> float:
+    import openvino as ov
+
+    from dtd_runtime.openvino_backend import compile_config
+
+    core = ov.Core()
+    compiled = core.compile_model(core.read_model(model.SerializeToString(), b""), "CPU",
+                                  compile_config("f32", threads))
+    request = compiled.create_infer_request()
+    feeds = {i.get_any_name(): np.random.default_rng(k).standard_normal(list(i.get_shape())).astype(np.float32)
+             for k, i in enumerate(compiled.inputs)}
+    # shared buffers: no copy of the inputs in or of the output out, as inside a whole-graph run
+    return _best(lambda: request.infer(feeds, share_inputs=True, share_outputs=True), runs)
+
+
+def reference_gemm(n: int, threads: int, runs: int, backends) -> dict[str, float]:
+    """GFLOP/s of an n x n x n fp32 MatMul against a constant, per runtime."""
+    node = helper.make_node("MatMul", ["a", "w"], ["y"])
+    model = one_node_model(node, {"a": [n, n], "w": [n, n]}, {"w"}, [helper.make_opsetid("", 17)])
+    return {name: 2.0 * n ** 3 / fn(model, threads, runs) / 1e9 for name, fn in backends.items()}
+
+
+def ceiling(path: str | Path, *, threads: int = 2, runs: int = 5) -> dict:
+    """Best isolated-kernel seconds per stage and in total for the FLOP-carrying nodes of ``path``."""
+    model = onnx.load(str(path))
+    shapes = graph_shapes(model)
+    stage_of, _ = graph_stages(model)
+    constants = {i.name for i in model.graph.initializer}
+    constants |= {o for n in model.graph.node if n.op_type == "Constant" for o in n.output}
+    backends = {"onnxruntime": time_onnxruntime}
+    from dtd_runtime.openvino_backend import openvino_version
+
+    if openvino_version():
+        backends["openvino"] = time_openvino
+    groups: dict[str, list[onnx.NodeProto]] = collections.defaultdict(list)
+    skipped = 0
+    for node in model.graph.node:
+        flops = node_flops(node, shapes)
+        if flops <= 0.0:
+            continue
+        if any(i and i not in shapes for i in node.input):
+            skipped += 1
+            continue
+        groups[signature(node, shapes, constants)].append(node)
+    kernels, per_stage = [], collections.defaultdict(lambda: {"gflop": 0.0, "seconds": 0.0, "nodes": 0})
+    for k, (sig, nodes) in enumerate(groups.items()):
+        node = nodes[0]
+        one = one_node_model(node, shapes, constants, model.opset_import)
+        times = {name: fn(one, threads, runs) for name, fn in backends.items()}
+        best = min(times, key=times.get)
+        gflop = node_flops(node, shapes) / 1e9
+        log.info("[%d/%d] %s x%d: %.2f GFLOP, %s", k + 1, len(groups), node.op_type, len(nodes), gflop,
+                 ", ".join(f"{n} {t * 1e3:.1f} ms" for n, t in times.items()))
+        kernels.append({"op": node.op_type, "count": len(nodes), "inputs": json.loads(sig)[2], "gflop": gflop,
+                        "seconds": times, "best": best, "best_gflops_per_s": gflop / times[best]})
+        for n in nodes:
+            row = per_stage[stage_of.get(n.name, "other")]
+            row["gflop"] += gflop
+            row["seconds"] += times[best]
+            row["nodes"] += 1
+    stages = []
+    for group, members in GROUPS.items():
+        g = sum(per_stage[m]["gflop"] for m in members if m in per_stage)
+        s = sum(per_stage[m]["seconds"] for m in members if m in per_stage)
+        if g:
+            stages.append({"stage": group, "gflop": g, "seconds": s, "gflops_per_s": g / s})
+    total_g = sum(r["gflop"] for r in stages)
+    total_s = sum(r["seconds"] for r in stages)
+    return {"model": str(path), "threads": threads, "runs": runs, "backends": list(backends),
+            "stages": stages, "total_gflop": total_g, "total_seconds": total_s,
+            "total_gflops_per_s": total_g / total_s if total_s else 0.0, "kernels": kernels,
+            "skipped_nodes": skipped}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("model", help="fp32 ONNX export")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--runs", type=int, default=5)
+    p.add_argument("--gemm", type=int, default=2048, help="size n of the n^3 reference MatMul (0: skip)")
+    p.add_argument("--json", help="output path (default benchmarks/results/ceiling_<machine>_fp32_<date>.json)")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    from dtd_runtime.bench import machine_info, machine_slug
+
+    result = ceiling(args.model, threads=args.threads, runs=args.runs)
+    if args.gemm:
+        backends = {"onnxruntime": time_onnxruntime}
+        if "openvino" in result["backends"]:
+            backends["openvino"] = time_openvino
+        result["reference_gemm"] = {"n": args.gemm,
+                                    "gflops_per_s": reference_gemm(args.gemm, args.threads, args.runs, backends)}
+    result["machine"] = machine_info()
+    result["command"] = "python -m benchmarks.ceiling " + " ".join(sys.argv[1:] if argv is None else argv)
+    print(f"{'stage':36s} {'GFLOP':>8s} {'best ms':>9s} {'GFLOP/s':>8s}")
+    for r in result["stages"]:
+        print(f"{r['stage']:36s} {r['gflop']:8.2f} {r['seconds'] * 1e3:9.1f} {r['gflops_per_s']:8.1f}")
+    print(f"{'total (lower bound)':36s} {result['total_gflop']:8.2f} {result['total_seconds'] * 1e3:9.1f} "
+          f"{result['total_gflops_per_s']:8.1f}")
+    if "reference_gemm" in result:
+        print(f"reference {args.gemm}^3 MatMul GFLOP/s: " + ", ".join(
+            f"{k} {v:.0f}" for k, v in result["reference_gemm"]["gflops_per_s"].items()))
+    out = Path(args.json) if args.json else HERE / "results" / f"ceiling_{machine_slug()}_fp32_{date.today()}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    log.info("wrote %s", out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,92 @@
+"""benchmarks/ceiling.py: one-node copies compute the same op, and the bound charges every FLOP node once."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+from onnx import helper, numpy_helper
+
+from benchmarks.ceiling import ceiling, one_node_model, signature, time_onnxruntime, time_openvino
+from benchmarks.stages import GROUPS, graph_shapes, graph_stages, node_flops
+from dtd_runtime.openvino_backend import openvino_version
+from tests.export.onnx_tiny import export_tiny_model
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    return export_tiny_model(tmp_path_factory.mktemp("ceiling"))
+
+
+def _constants(model: onnx.ModelProto) -> set[str]:
+    return {i.name for i in model.graph.initializer} | {
+        o for n in model.graph.node if n.op_type == "Constant" for o in n.output}
+
+
+def _flop_nodes(model: onnx.ModelProto, shapes):
+    return [n for n in model.graph.node if node_flops(n, shapes) > 0]
+
+
+def test_one_node_matmul_is_the_same_product():
+    node = helper.make_node("MatMul", ["a", "w"], ["y"])
+    one = one_node_model(node, {"a": [2, 5, 7], "w": [7, 3]}, {"w"}, [helper.make_opsetid("", 17)])
+    onnx.checker.check_model(one)
+    assert [i.name for i in one.graph.input] == ["a"]  # the weight stays a constant
+    w = numpy_helper.to_array(one.graph.initializer[0])
+    a = np.random.default_rng(1).standard_normal((2, 5, 7)).astype(np.float32)
+    y = ort.InferenceSession(one.SerializeToString(), providers=["CPUExecutionProvider"]).run(None, {"a": a})[0]
+    np.testing.assert_allclose(y, a @ w, rtol=1e-5, atol=1e-6)
+
+
+def test_copies_of_the_exported_nodes_give_the_graph_shapes(tiny):
+    model = onnx.load(tiny)
+    shapes, constants = graph_shapes(model), _constants(model)
+    seen = set()
+    for node in _flop_nodes(model, shapes):
+        if node.op_type in seen:
+            continue
+        seen.add(node.op_type)
+        one = one_node_model(node, shapes, constants, model.opset_import)
+        sess = ort.InferenceSession(one.SerializeToString(), providers=["CPUExecutionProvider"])
+        feeds = {i.name: np.zeros(i.shape, np.float32) for i in sess.get_inputs()}
+        assert list(sess.run(None, feeds)[0].shape) == shapes[node.output[0]], node.name
+    assert {"MatMul", "Conv", "MultiHeadAttention"} <= seen
+
+
+def test_same_shapes_share_a_signature(tiny):
+    model = onnx.load(tiny)
+    shapes, constants = graph_shapes(model), _constants(model)
+    sigs = [signature(n, shapes, constants) for n in _flop_nodes(model, shapes)]
+    assert len(set(sigs)) < len(sigs)  # the encoder blocks repeat the same kernels
+    a, b = [n for n in model.graph.node if n.op_type == "MultiHeadAttention"][:2]
+    assert signature(a, shapes, constants) == signature(b, shapes, constants)
+
+
+def test_bound_charges_every_flop_node_once(tiny):
+    r = ceiling(tiny, threads=1, runs=1)
+    model = onnx.load(tiny)
+    shapes = graph_shapes(model)
+    _, flops = graph_stages(model)
+    assert r["skipped_nodes"] == 0
+    assert sum(k["count"] for k in r["kernels"]) == len(_flop_nodes(model, shapes))
+    assert r["total_gflop"] == pytest.approx(sum(flops.values()) / 1e9, rel=1e-9)
+    for row in r["stages"]:
+        assert row["gflop"] == pytest.approx(sum(flops.get(m, 0.0) for m in GROUPS[row["stage"]]) / 1e9, rel=1e-9)
+    for k in r["kernels"]:
+        assert k["seconds"][k["best"]] == min(k["seconds"].values()) > 0
+    charged = sum(k["count"] * k["seconds"][k["best"]] for k in r["kernels"])
+    assert r["total_seconds"] == pytest.approx(charged, rel=1e-9)
+    assert r["backends"] == (["onnxruntime", "openvino"] if openvino_version() else ["onnxruntime"])
+
+
+@pytest.mark.parametrize("timer", [time_onnxruntime, time_openvino], ids=["onnxruntime", "openvino"])
+def test_timers_return_a_positive_time(timer):
+    if timer is time_openvino and not openvino_version():
+        pytest.skip("the [openvino] extra is not installed")
+    node = helper.make_node("MatMul", ["a", "w"], ["y"])
+    one = one_node_model(node, {"a": [64, 64], "w": [64, 64]}, {"w"}, [helper.make_opsetid("", 17)])
+    t = timer(one, 1, 2)
+    assert math.isfinite(t) and t > 0
