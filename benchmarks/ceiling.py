@@ -105,6 +105,22 @@ def time_openvino(model: onnx.ModelProto, threads: int, runs: int) -> float:
     return _best(lambda: request.infer(feeds, share_inputs=True, share_outputs=True), runs)
 
 
+def timers() -> dict:
+    """The runtimes to time on: onnxruntime, and OpenVINO when the ``[openvino]`` extra is installed."""
+    from dtd_runtime.openvino_backend import openvino_version
+
+    found = {"onnxruntime": time_onnxruntime}
+    if openvino_version():
+        found["openvino"] = time_openvino
+    return found
+
+
+def graph_constants(model: onnx.ModelProto) -> set[str]:
+    """Names of the tensors that are constant in ``model``: initializers and Constant-node outputs."""
+    return {i.name for i in model.graph.initializer} | {
+        o for n in model.graph.node if n.op_type == "Constant" for o in n.output}
+
+
 def reference_gemm(n: int, threads: int, runs: int, backends) -> dict[str, float]:
     """GFLOP/s of an n x n x n fp32 MatMul against a constant, per runtime."""
     node = helper.make_node("MatMul", ["a", "w"], ["y"])
@@ -117,13 +133,8 @@ def ceiling(path: str | Path, *, threads: int = 2, runs: int = 5) -> dict:
     model = onnx.load(str(path))
     shapes = graph_shapes(model)
     stage_of, _ = graph_stages(model)
-    constants = {i.name for i in model.graph.initializer}
-    constants |= {o for n in model.graph.node if n.op_type == "Constant" for o in n.output}
-    backends = {"onnxruntime": time_onnxruntime}
-    from dtd_runtime.openvino_backend import openvino_version
-
-    if openvino_version():
-        backends["openvino"] = time_openvino
+    constants = graph_constants(model)
+    backends = timers()
     groups: dict[str, list[onnx.NodeProto]] = collections.defaultdict(list)
     skipped = 0
     for node in model.graph.node:
@@ -134,7 +145,7 @@ def ceiling(path: str | Path, *, threads: int = 2, runs: int = 5) -> dict:
             skipped += 1
             continue
         groups[signature(node, shapes, constants)].append(node)
-    kernels, per_stage = [], collections.defaultdict(lambda: {"gflop": 0.0, "seconds": 0.0, "nodes": 0})
+    kernels, per_stage = [], collections.defaultdict(lambda: {"gflop": 0.0, "seconds": 0.0})
     for k, (sig, nodes) in enumerate(groups.items()):
         node = nodes[0]
         one = one_node_model(node, shapes, constants, model.opset_import)
@@ -149,7 +160,6 @@ def ceiling(path: str | Path, *, threads: int = 2, runs: int = 5) -> dict:
             row = per_stage[stage_of.get(n.name, "other")]
             row["gflop"] += gflop
             row["seconds"] += times[best]
-            row["nodes"] += 1
     stages = []
     for group, members in GROUPS.items():
         g = sum(per_stage[m]["gflop"] for m in members if m in per_stage)
@@ -177,11 +187,8 @@ def main(argv=None) -> int:
 
     result = ceiling(args.model, threads=args.threads, runs=args.runs)
     if args.gemm:
-        backends = {"onnxruntime": time_onnxruntime}
-        if "openvino" in result["backends"]:
-            backends["openvino"] = time_openvino
         result["reference_gemm"] = {"n": args.gemm,
-                                    "gflops_per_s": reference_gemm(args.gemm, args.threads, args.runs, backends)}
+                                    "gflops_per_s": reference_gemm(args.gemm, args.threads, args.runs, timers())}
     result["machine"] = machine_info()
     result["command"] = "python -m benchmarks.ceiling " + " ".join(sys.argv[1:] if argv is None else argv)
     print(f"{'stage':36s} {'GFLOP':>8s} {'best ms':>9s} {'GFLOP/s':>8s}")

@@ -10,7 +10,8 @@ import onnxruntime as ort
 import pytest
 from onnx import helper, numpy_helper
 
-from benchmarks.ceiling import ceiling, one_node_model, signature, time_onnxruntime, time_openvino
+from benchmarks.ceiling import (ceiling, graph_constants, one_node_model, signature, time_onnxruntime,
+                                time_openvino, timers)
 from benchmarks.stages import GROUPS, graph_shapes, graph_stages, node_flops
 from dtd_runtime.openvino_backend import openvino_version
 from tests.export.onnx_tiny import export_tiny_model
@@ -19,11 +20,6 @@ from tests.export.onnx_tiny import export_tiny_model
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     return export_tiny_model(tmp_path_factory.mktemp("ceiling"))
-
-
-def _constants(model: onnx.ModelProto) -> set[str]:
-    return {i.name for i in model.graph.initializer} | {
-        o for n in model.graph.node if n.op_type == "Constant" for o in n.output}
 
 
 def _flop_nodes(model: onnx.ModelProto, shapes):
@@ -43,7 +39,7 @@ def test_one_node_matmul_is_the_same_product():
 
 def test_copies_of_the_exported_nodes_give_the_graph_shapes(tiny):
     model = onnx.load(tiny)
-    shapes, constants = graph_shapes(model), _constants(model)
+    shapes, constants = graph_shapes(model), graph_constants(model)
     seen = set()
     for node in _flop_nodes(model, shapes):
         if node.op_type in seen:
@@ -58,7 +54,7 @@ def test_copies_of_the_exported_nodes_give_the_graph_shapes(tiny):
 
 def test_same_shapes_share_a_signature(tiny):
     model = onnx.load(tiny)
-    shapes, constants = graph_shapes(model), _constants(model)
+    shapes, constants = graph_shapes(model), graph_constants(model)
     sigs = [signature(n, shapes, constants) for n in _flop_nodes(model, shapes)]
     assert len(set(sigs)) < len(sigs)  # the encoder blocks repeat the same kernels
     a, b = [n for n in model.graph.node if n.op_type == "MultiHeadAttention"][:2]
@@ -79,7 +75,7 @@ def test_bound_charges_every_flop_node_once(tiny):
         assert k["seconds"][k["best"]] == min(k["seconds"].values()) > 0
     charged = sum(k["count"] * k["seconds"][k["best"]] for k in r["kernels"])
     assert r["total_seconds"] == pytest.approx(charged, rel=1e-9)
-    assert r["backends"] == (["onnxruntime", "openvino"] if openvino_version() else ["onnxruntime"])
+    assert r["backends"] == list(timers()) == (["onnxruntime", "openvino"] if openvino_version() else ["onnxruntime"])
 
 
 @pytest.mark.parametrize("timer", [time_onnxruntime, time_openvino], ids=["onnxruntime", "openvino"])
