@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-import synthetic
+from tests.runtime import synthetic
 from dtd_runtime.calibration import StereoCalibration
 from dtd_runtime.errors import CalibrationError, InputError
 from dtd_runtime.stereo import StereoDepth

@@ -2,21 +2,18 @@
 
 from __future__ import annotations
 
-import importlib.util
 import threading
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from onnx_fixtures import write_model
+from tests.runtime.onnx_fixtures import write_model
 from dtd_runtime.calibration import StereoCalibration
 from dtd_runtime.sgm import SGMParams
 from dtd_runtime.stereo import StereoDepth
 
 THREADS, CALLS, PAIRS = 8, 50, 12
 CALIB = StereoCalibration.from_focal_baseline(500.0, 0.1)
-ONNX_TINY = Path(__file__).resolve().parents[1] / "export" / "onnx_tiny.py"
 
 
 def _pairs(height: int, width: int) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -78,11 +75,8 @@ def test_onnx_shared_by_8_threads(tmp_path, backend):
 @pytest.mark.slow
 def test_real_tiny_dtd_export_shared_by_8_threads(tmp_path):
     """The same with a real (random-weight) DTD export from tests/export/onnx_tiny.py."""
-    if not ONNX_TINY.is_file():
-        pytest.skip("tests/export/onnx_tiny.py not present")
-    spec = importlib.util.spec_from_file_location("onnx_tiny", ONNX_TINY)
-    onnx_tiny = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(onnx_tiny)
-    model = onnx_tiny.export_tiny_model(tmp_path)
+    from tests.export.onnx_tiny import export_tiny_model  # needs torch: imported only here
+
+    model = export_tiny_model(tmp_path)
     engine = StereoDepth(model=model, calibration=CALIB, threads=2)
     _hammer(engine, _pairs(64, 96))

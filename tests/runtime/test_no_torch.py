@@ -8,7 +8,7 @@ import textwrap
 
 import pytest
 
-from onnx_fixtures import write_model
+from tests.runtime.onnx_fixtures import write_model
 
 SCRIPT = textwrap.dedent("""
     import sys

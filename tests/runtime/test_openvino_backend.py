@@ -11,7 +11,7 @@ import threading
 import numpy as np
 import pytest
 
-from onnx_fixtures import build_model, contract_metadata, write_model
+from tests.runtime.onnx_fixtures import build_model, contract_metadata, write_model
 from dtd_runtime import openvino_backend
 from dtd_runtime.calibration import StereoCalibration
 from dtd_runtime.errors import ModelError, UsageError
