@@ -1,29 +1,24 @@
-"""Shared fixtures: where ../shared lives, and skips when it is absent."""
+"""Shared fixtures: the ../shared folders (a missing one skips locally, fails under CI; see
+tests/fixtures.py) and the recorded thread count."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("DTD_SHARED", REPO.parent / "shared"))
-REFERENCE = SHARED / "reference"
-STEREO = SHARED / "data" / "stereo"
+from tests.fixtures import REFERENCE, STEREO, require_fixture
 
 
 @pytest.fixture(scope="session")
 def reference_dir() -> Path:
-    if not (REFERENCE / "dtd_reference.npz").is_file():
-        pytest.skip(f"reference fixtures not found under {REFERENCE} (set DTD_SHARED)")
+    require_fixture(REFERENCE / "dtd_reference.npz", "reference fixtures")
     return REFERENCE
 
 
 @pytest.fixture(scope="session")
 def stereo_dir() -> Path:
-    if not (STEREO / "index.json").is_file():
-        pytest.skip(f"real stereo pairs not found under {STEREO} (set DTD_SHARED)")
+    require_fixture(STEREO / "index.json", "real stereo pairs")
     return STEREO
 
 

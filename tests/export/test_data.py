@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import os
 from pathlib import Path
 
 import cv2
@@ -22,8 +21,8 @@ from export.data import (
 )
 from export.losses import compute_losses, warp_pixels
 from export.synthetic import SyntheticStereo, render_pair
+from tests.fixtures import SPLITS, require_fixture
 
-SPLITS = Path(os.environ.get("DTD_SHARED", Path(__file__).resolve().parents[2].parent / "shared")) / "data" / "robotcar-splits"
 
 
 def mosaic_gbrg(rgb: np.ndarray) -> np.ndarray:
@@ -203,8 +202,7 @@ def test_read_split_columns(tmp_path):
 
 
 def test_read_authors_split_files():
-    if not SPLITS.is_dir():
-        pytest.skip(f"RobotCar split files not found under {SPLITS}")
+    require_fixture(SPLITS, "RobotCar split files")
     train_rows = (SPLITS / "2014-12-16-18-44-24_train.txt").read_text().split()
     test_rows = (SPLITS / "2014-12-16-18-44-24_test.txt").read_text().split()
     train = read_split(SPLITS / "2014-12-16-18-44-24_train.txt")

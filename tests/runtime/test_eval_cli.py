@@ -11,6 +11,7 @@ import pytest
 from dtd_runtime.cli.eval import main
 from dtd_runtime.errors import EXIT_CODES
 from dtd_runtime.metrics import METRIC_NAMES
+from tests.fixtures import require_fixture
 
 
 def _case(root, name, depth, calib=True):
@@ -67,10 +68,7 @@ def test_pred_folders_table_json_csv_plot(dataset, tmp_path, capsys):
 
 
 def test_authors_format_matches_reference(reference_dir, tmp_path, capsys):
-    ref_path = reference_dir / "metrics_reference.npz"
-    if not ref_path.is_file():
-        pytest.skip("metrics_reference.npz not found")
-    ref = np.load(ref_path)
+    ref = np.load(require_fixture(reference_dir / "metrics_reference.npz", "metrics reference"))
     np.save(tmp_path / "preds.npy", ref["pred_disps"])
     np.save(tmp_path / "gt.npy", ref["gt_depths"])
     out = tmp_path / "r.json"

@@ -23,16 +23,14 @@ from dtd_runtime.metrics import (
     resize_bilinear,
     score_image,
 )
+from tests.fixtures import require_fixture
 
 REL = 1e-6
 
 
 @pytest.fixture(scope="module")
 def ref(reference_dir):
-    path = reference_dir / "metrics_reference.npz"
-    if not path.is_file():
-        pytest.skip(f"{path} not found")
-    return dict(np.load(path))
+    return dict(np.load(require_fixture(reference_dir / "metrics_reference.npz", "metrics reference")))
 
 
 def _vec(d: dict) -> np.ndarray:

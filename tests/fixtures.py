@@ -1,0 +1,43 @@
+"""Where the shared fixtures live (../shared, or $DTD_SHARED) and what a missing one does.
+
+Locally a missing fixture skips its test, with the path in the reason (shown by `-ra`). Under CI
+(`CI` truthy) or with `DTD_REQUIRE_FIXTURES=1` it fails the test instead, so a run without the
+fixtures cannot pass by skipping them.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("DTD_SHARED", REPO.parent / "shared"))
+REFERENCE = SHARED / "reference"
+STEREO = SHARED / "data" / "stereo"
+SPLITS = SHARED / "data" / "robotcar-splits"
+
+REQUIRE_VARS = ("CI", "DTD_REQUIRE_FIXTURES")
+_FALSE = {"", "0", "false", "no", "off"}
+
+
+def fixtures_required() -> str | None:
+    """The first of CI / DTD_REQUIRE_FIXTURES set to a true value ("NAME=value"), or None."""
+    for name in REQUIRE_VARS:
+        value = os.environ.get(name, "")
+        if value.strip().lower() not in _FALSE:
+            return f"{name}={value}"
+    return None
+
+
+def require_fixture(path: Path, what: str = "fixture") -> Path:
+    """`path` if it exists; otherwise skip the test, or fail it when fixtures are required."""
+    if path.exists():
+        return path
+    required = fixtures_required()
+    if required:
+        pytest.fail(f"{what} missing: {path} ({required} requires every fixture; set DTD_SHARED "
+                    f"to the folder holding reference/ and data/)", pytrace=False)
+    pytest.skip(f"{what} not found: {path} (set DTD_SHARED; CI=true or DTD_REQUIRE_FIXTURES=1 "
+                f"makes this a failure)")
