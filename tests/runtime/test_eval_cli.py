@@ -58,7 +58,8 @@ def test_pred_folders_table_json_csv_plot(dataset, tmp_path, capsys):
     report = json.loads(out_json.read_text())
     assert report["images"] == 3 and [s["image"] for s in report["skipped"]] == ["case_nogt"]
     good_m, noisy_m = report["methods"]
-    assert good_m["unweighted"]["abs_rel"] < 2e-3  # GT quantised to 1/256 px and good_m["unweighted"]["a1"] == 1.0
+    assert good_m["unweighted"]["abs_rel"] < 2e-3  # GT quantised to 1/256 px
+    assert good_m["unweighted"]["a1"] == 1.0
     assert 0.01 < noisy_m["unweighted"]["abs_rel"] < 0.2
     assert set(good_m["weighted_by_aggregation"]) == {"dataset-bins", "per-image"}
     assert sum(report["gt_histogram"]) == 3 * 48 * 64
