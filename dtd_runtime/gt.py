@@ -263,18 +263,25 @@ def case_focal_baseline(case: Case) -> tuple[float, float, float]:
 
 def load_gt_depth(case: Case) -> np.ndarray:
     """The GT depth of a case in metres, float32 (H, W), 0 where invalid."""
+    return load_gt_maps(case)[0]
+
+
+def load_gt_maps(case: Case) -> tuple[np.ndarray, np.ndarray | None]:
+    """The GT of a case read once: depth in metres, float32 (H, W), 0 where invalid, and the GT
+    disparity (float32 px, positive, left-referenced, 0 where invalid) when the GT is a disparity
+    map, else None (depth GT: ``depth_gt.npy``, RobotCar)."""
     if case.gt is None:
         raise InputError(f"case {case.name!r}: no ground truth")
     if case.gt_index is not None:
         stack = _open_depth_stack(case.gt)
         if not 0 <= case.gt_index < stack.shape[0]:
             raise InputError(f"{case.gt}: row {case.gt_index} requested, the file holds {stack.shape[0]}")
-        return _as_map(np.array(stack[case.gt_index]), f"{case.gt}[{case.gt_index}]")
+        return _as_map(np.array(stack[case.gt_index]), f"{case.gt}[{case.gt_index}]"), None
     gt = read_gt(case.gt, case.gt_encoding)
     if gt.kind == "depth":
-        return gt.values
+        return gt.values, None
     focal, baseline, doffs = case_focal_baseline(case)
-    return disparity_to_depth(gt.values, focal, baseline, doffs)
+    return disparity_to_depth(gt.values, focal, baseline, doffs), gt.values
 
 
 def _open_depth_stack(path: Path) -> np.ndarray:

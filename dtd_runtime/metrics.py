@@ -11,6 +11,18 @@ Conventions (as in the authors' ``evaluation/eval_depth_weighted.py``):
   pixels is reported as the coverage;
 - metrics, in this order: abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3 (:data:`METRIC_NAMES`).
 
+Disparity metrics (:data:`DISPARITY_METRIC_NAMES`), for images whose GT is a disparity map:
+
+- on disparity in pixels at the GT resolution (a prediction of another size is resized bilinearly,
+  values scaled by the width ratio, by the caller: :func:`disparity_at`);
+- over the GT-valid pixels, where the GT disparity is finite and > 0 (all of them: the depth range
+  does not apply), the same pixels for every method;
+- an invalid predicted disparity (0, negative, NaN, inf) counts as disparity 0, the disparity of
+  an infinitely far point, as an invalid depth counts as ``max_depth`` (with ``fill_invalid`` the
+  holes are filled along rows first, with the smaller neighbouring disparity, i.e. the farther);
+- ``epe``: mean |d_pred - d_gt| in px; ``bad1`` / ``bad3``: percent of the pixels with an error
+  above 1 / 3 px; per image, then the mean over the images that have a disparity GT.
+
 Aggregations:
 
 - **unweighted**: the metrics per image over all its valid pixels, then the mean over images;
@@ -31,7 +43,7 @@ exactly the same GT pixels.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -40,6 +52,8 @@ from dtd_runtime.errors import InputError, UsageError
 
 #: order of the metrics in every array this module returns
 METRIC_NAMES = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
+#: disparity metrics (px, %, %), see the module docstring; all lower is better
+DISPARITY_METRIC_NAMES = ("epe", "bad1", "bad3")
 #: metrics where lower is better (the others, a1..a3, are better when higher)
 LOWER_IS_BETTER = frozenset({"abs_rel", "sq_rel", "rmse", "rmse_log"})
 #: weighted aggregations, see the module docstring
@@ -81,18 +95,24 @@ class EvalSettings:
         return np.linspace(0.0, float(self.max_depth), int(self.bins) + 1)
 
 
+def _matching_pixels(gt: np.ndarray, pred: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray]:
+    """Both as flat float64 arrays; :class:`InputError` when their sizes differ or they are empty."""
+    gt = np.asarray(gt, dtype=np.float64).ravel()
+    pred = np.asarray(pred, dtype=np.float64).ravel()
+    if gt.shape != pred.shape:
+        raise InputError(f"{what}: gt has {gt.size} values, pred has {pred.size}; expected the same count")
+    if gt.size == 0:
+        raise InputError(f"{what}: no pixels to score (expected at least one)")
+    return gt, pred
+
+
 def compute_errors(gt: np.ndarray, pred: np.ndarray) -> np.ndarray:
     """The seven metrics between matching 1-D arrays of positive depths, float64 of shape (7,).
 
     No masking or clipping here: callers pass valid pixels only. Raises :class:`InputError` for
     empty or mismatched inputs.
     """
-    gt = np.asarray(gt, dtype=np.float64).ravel()
-    pred = np.asarray(pred, dtype=np.float64).ravel()
-    if gt.shape != pred.shape:
-        raise InputError(f"compute_errors: gt has {gt.size} values, pred has {pred.size}; expected the same count")
-    if gt.size == 0:
-        raise InputError("compute_errors: no pixels to score (expected at least one)")
+    gt, pred = _matching_pixels(gt, pred, "compute_errors")
     thresh = np.maximum(gt / pred, pred / gt)
     diff = gt - pred
     sq = diff * diff
@@ -159,6 +179,51 @@ def fill_invalid(depth: np.ndarray) -> np.ndarray:
     return np.where(valid, d, np.maximum(from_left, from_right)).astype(np.float32)
 
 
+def disparity_errors(gt: np.ndarray, pred: np.ndarray) -> np.ndarray:
+    """EPE (px), bad-1 and bad-3 (%) between matching 1-D arrays of disparities, float64 of shape (3,).
+
+    No masking here: callers pass GT-valid pixels only, with invalid predictions already set to 0.
+    Raises :class:`InputError` for empty or mismatched inputs.
+    """
+    gt, pred = _matching_pixels(gt, pred, "disparity_errors")
+    err = np.abs(pred - gt)
+    return np.array([err.mean(), 100.0 * np.mean(err > 1.0), 100.0 * np.mean(err > 3.0)], dtype=np.float64)
+
+
+def disparity_at(disparity: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """A disparity map (px) of shape (h, w) at ``shape`` = (H, W): bilinear (:func:`resize_bilinear`),
+    values scaled by W / w so they are pixels of the new width. Returns float32 of shape (H, W)."""
+    arr = np.asarray(disparity, dtype=np.float32)
+    if arr.ndim == 2 and arr.shape == tuple(shape):
+        return arr
+    out = resize_bilinear(arr, shape)
+    return out * np.float32(int(shape[1]) / arr.shape[1])
+
+
+def score_disparity(gt_disparity: np.ndarray, pred_disparity: np.ndarray, *, fill: bool = False, name: str = "") -> np.ndarray | None:
+    """EPE, bad-1, bad-3 (float64 (3,)) of one predicted disparity map against its GT, both px at
+    the GT resolution (H, W); invalid predictions count as 0 (``fill``: filled along rows first).
+    None when the GT has no valid pixel."""
+    gt = _check_map(gt_disparity, "GT disparity", name).astype(np.float64)
+    pred = _check_map(pred_disparity, "predicted disparity", name)
+    if pred.shape != gt.shape:
+        raise InputError(f"predicted disparity of {name!r}: shape {pred.shape}, expected the GT's {gt.shape} (see disparity_at)")
+    mask = np.isfinite(gt) & (gt > 0)
+    if not mask.any():
+        return None
+    pred = pred.astype(np.float64)
+    invalid = ~np.isfinite(pred) | (pred <= 0)
+    if fill and invalid.any():  # fill 1/d like a depth: the farther neighbour is the smaller disparity
+        inverse = np.zeros_like(pred)
+        inverse[~invalid] = 1.0 / pred[~invalid]
+        filled = fill_invalid(inverse).astype(np.float64)  # float32 inside: filled values to ~1e-7 relative
+        holes = invalid & (filled > 0)
+        pred[holes] = 1.0 / filled[holes]
+        invalid &= ~holes
+    pred[invalid] = 0.0
+    return disparity_errors(gt[mask], pred[mask])
+
+
 def authors_disparity_to_depth(disparity: np.ndarray, gt_shape: tuple[int, int], scale_factor: float = AUTHORS_SCALE_FACTOR) -> np.ndarray:
     """The authors' conversion: resize their disparity (bilinear, not rescaled) to the GT size,
     then ``depth = scale_factor / (disp + 1e-6)`` in float32. Returns float32 of shape ``gt_shape``."""
@@ -180,6 +245,7 @@ class ImageScores:
     bin_metrics: np.ndarray
     bin_counts: np.ndarray
     invalid: int = 0
+    disparity: np.ndarray | None = None  # float64 (3,) of DISPARITY_METRIC_NAMES, None without a disparity GT
 
 
 @dataclass(frozen=True)
@@ -188,7 +254,9 @@ class MethodResult:
 
     ``bin_means`` maps each non-empty bin index to its metrics averaged over the images where it
     is non-empty; ``empty_bins`` lists the bins empty in every image (left out of ``weighted``);
-    ``coverage`` is the fraction of scored pixels where the prediction was valid.
+    ``coverage`` is the fraction of scored pixels where the prediction was valid. ``disparity``
+    (keyed by :data:`DISPARITY_METRIC_NAMES`) is the mean over the ``disparity_images`` images with
+    a disparity GT, None when there is none; ``per_image_disparity`` as ``per_image``.
     """
 
     method: str
@@ -200,10 +268,13 @@ class MethodResult:
     empty_bins: tuple
     per_image: tuple  # ((image name, {metric: value}), ...)
     coverage: float = 1.0
+    disparity: dict | None = None
+    disparity_images: int = 0
+    per_image_disparity: tuple = ()  # ((image name, {disparity metric: value}), ...)
 
 
-def _as_dict(values: np.ndarray) -> dict:
-    return {name: float(v) for name, v in zip(METRIC_NAMES, values)}
+def _as_dict(values: np.ndarray, names: Sequence[str] = METRIC_NAMES) -> dict:
+    return {name: float(v) for name, v in zip(names, values)}
 
 
 def score_image(gt_depth: np.ndarray, pred_depth: np.ndarray, settings: EvalSettings = EvalSettings(), *, name: str = "") -> ImageScores | None:
@@ -269,6 +340,8 @@ def aggregate(scores: Sequence[ImageScores], settings: EvalSettings = EvalSettin
     bin_metrics = np.stack([s.bin_metrics for s in scores])  # [N, M, 7]
     present = np.stack([s.bin_counts for s in scores]) > 0  # [N, M]
     used = np.flatnonzero(present.any(axis=0))
+    with_disparity = [s for s in scores if s.disparity is not None]
+    disparity = np.stack([s.disparity for s in with_disparity]).mean(axis=0) if with_disparity else None  # [3]
     bin_means = {}
     for b in used:
         bin_means[int(b)] = bin_metrics[present[:, b], b].mean(axis=0)  # over images where b is non-empty
@@ -286,6 +359,9 @@ def aggregate(scores: Sequence[ImageScores], settings: EvalSettings = EvalSettin
         empty_bins=tuple(int(b) for b in np.flatnonzero(~present.any(axis=0))),
         per_image=tuple((s.name, _as_dict(s.metrics)) for s in scores),
         coverage=1.0 - sum(s.invalid for s in scores) / max(1, sum(int(s.bin_counts.sum()) for s in scores)),
+        disparity=None if disparity is None else _as_dict(disparity, DISPARITY_METRIC_NAMES),
+        disparity_images=len(with_disparity),
+        per_image_disparity=tuple((s.name, _as_dict(s.disparity, DISPARITY_METRIC_NAMES)) for s in with_disparity),
     )
 
 
@@ -325,14 +401,17 @@ class DepthEvaluator:
         self._histogram = np.zeros(int(settings.bins), dtype=np.int64)
         self._skipped: list = []
 
-    def add(self, gt_depth: np.ndarray, predictions: Mapping[str, np.ndarray], *, name: str = "") -> bool:
+    def add(self, gt_depth: np.ndarray, predictions: Mapping[str, np.ndarray], *, name: str = "",
+            gt_disparity: np.ndarray | None = None, disparities: Mapping[str, np.ndarray] | None = None) -> bool:
         """Score one image for every method; returns False (and records it) when it has no valid
-        GT pixel. Raises :class:`InputError` when a method is missing or a map is malformed."""
+        GT pixel in the depth range. With ``gt_disparity`` (px, (H, W), 0 invalid), ``disparities``
+        gives every method's predicted disparity at that resolution (:func:`disparity_at`) and the
+        disparity metrics are scored too. Raises :class:`InputError` when a method is missing or a
+        map is malformed."""
         name = name or f"image{len(self._scores[self.methods[0]]) + len(self._skipped)}"
-        missing = [m for m in self.methods if m not in predictions]
-        extra = [m for m in predictions if m not in self._scores]
-        if missing or extra:
-            raise InputError(f"image {name!r}: predictions for {sorted(predictions)}, expected exactly {list(self.methods)}")
+        self._check_methods(name, predictions)
+        if gt_disparity is not None:
+            self._check_methods(name, disparities or {})
         gt = _check_map(gt_depth, "GT depth", name)
         preds = {m: _check_map(predictions[m], f"prediction of {m!r}", name) for m in self.methods}
         mask = (gt > self.settings.min_depth) & (gt < self.settings.max_depth)
@@ -340,10 +419,19 @@ class DepthEvaluator:
             self._skipped.append((name, "no valid GT pixel in the depth range"))
             return False
         scores = {m: _score_masked(gt, preds[m], mask, self.settings, name) for m in self.methods}
+        if gt_disparity is not None:
+            scores = {m: replace(s, disparity=score_disparity(gt_disparity, disparities[m], fill=self.settings.fill_invalid, name=name))
+                      for m, s in scores.items()}
         for m, s in scores.items():
             self._scores[m].append(s)
         self._histogram += scores[self.methods[0]].bin_counts
         return True
+
+    def _check_methods(self, name: str, predictions: Mapping[str, np.ndarray]) -> None:
+        missing = [m for m in self.methods if m not in predictions]
+        extra = [m for m in predictions if m not in self._scores]
+        if missing or extra:
+            raise InputError(f"image {name!r}: predictions for {sorted(predictions)}, expected exactly {list(self.methods)}")
 
     def skip(self, name: str, reason: str) -> None:
         """Record an image that could not be scored (bad file, failed prediction, ...)."""

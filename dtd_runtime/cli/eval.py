@@ -7,6 +7,9 @@ Methods (any number, scored in one pass on identical GT pixels):
 - ``--pred preds.npy --gt gt.npy``: the authors' format, disparities [N, h, w] in their units
   (depth = ``--scale-factor`` / (disp + 1e-6), default 23.998) and GT depths [N, H, W]; no ``--data``.
 
+Disparity metrics (EPE px, bad-1 %, bad-3 %; :data:`dtd_runtime.metrics.DISPARITY_METRIC_NAMES`) are
+scored beside the depth metrics wherever the GT is a disparity map (``n/a`` otherwise).
+
 Outputs: the table on stdout, ``--json``, ``--csv``, ``--plot`` (PNG: GT histogram over the bins and
 per-bin error curves per method). Errors are one line on stderr with the exit code of their class
 (:mod:`dtd_runtime.errors`); ``--debug`` adds tracebacks.
@@ -30,22 +33,25 @@ import numpy as np
 
 from dtd_runtime.cli.common import ArgumentParser, run_cli
 from dtd_runtime.errors import DTDError, InputError, ModelError, OutputError, UsageError
-from dtd_runtime.geometry import disparity_to_depth
-from dtd_runtime.gt import Case, case_focal_baseline, check_npy_header, discover, load_gt_depth
+from dtd_runtime.geometry import depth_to_disparity, disparity_to_depth
+from dtd_runtime.gt import Case, case_focal_baseline, check_npy_header, discover, load_gt_maps
 from dtd_runtime.io import write_bytes_atomic
 from dtd_runtime.metrics import (
     AGGREGATIONS,
     AUTHORS_SCALE_FACTOR,
+    DISPARITY_METRIC_NAMES,
     METRIC_NAMES,
     DepthEvaluator,
     EvalSettings,
     EvaluationReport,
     authors_disparity_to_depth,
+    disparity_at,
     resize_bilinear,
 )
 
 LOG = logging.getLogger("dtd_runtime.cli.eval")
 METRIC_LABELS = ("AbsRel", "SqRel", "RMSE", "RMSElog", "d<1.25", "d<1.25^2", "d<1.25^3")
+DISPARITY_LABELS = ("EPE", "bad-1", "bad-3")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -142,17 +148,19 @@ def _find_prediction(folder: Path, case: Case) -> tuple[Path, str] | None:
     return None
 
 
-def _prediction_depth(path: Path, kind: str, case: Case, gt_shape: tuple[int, int]) -> np.ndarray:
+def _prediction_maps(path: Path, kind: str, case: Case, gt_shape: tuple[int, int], need_disparity: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """Depth (m, at its own size or the GT's) and, when ``need_disparity``, disparity (px at the GT size)."""
     arr = _load_array(path, "prediction")
     arr = arr[0] if arr.ndim == 3 and arr.shape[0] == 1 else arr
     if arr.ndim != 2:
         raise InputError(f"{path}: prediction must be a 2-D map, got shape {arr.shape}")
     arr = arr.astype(np.float32)
-    if kind == "depth":
-        return arr
+    if kind == "depth":  # depth resized (values kept) to the GT size, then d = fx * B / Z - doffs
+        disp = depth_to_disparity(resize_bilinear(arr, gt_shape), *case_focal_baseline(case)) if need_disparity else None
+        return arr, disp
     # disparity in pixels of its own width: rescale values to the GT width before converting
-    disp = resize_bilinear(arr, gt_shape) * np.float32(gt_shape[1] / arr.shape[1])
-    return disparity_to_depth(disp, *case_focal_baseline(case))
+    disp = disparity_at(arr, gt_shape)
+    return disparity_to_depth(disp, *case_focal_baseline(case)), disp
 
 
 class _Runner:
@@ -166,7 +174,7 @@ class _Runner:
         if model is not None and not Path(model).is_file():
             raise UsageError(f"--model {model!r}: no such file")
 
-    def depth(self, case: Case, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    def predict(self, case: Case, left: np.ndarray, right: np.ndarray):
         from dtd_runtime.calibration import StereoCalibration
 
         if case.focal_px is not None and case.baseline_m is not None:
@@ -179,7 +187,7 @@ class _Runner:
             raise InputError(f"case {case.name!r}: no calibration to run a model on it")
         if key not in self._engines:
             self._engines[key] = self._cls(model=self.model, backend=self.backend, calibration=make(), threads=self.threads)
-        return np.asarray(self._engines[key].predict(left, right).depth, dtype=np.float32)
+        return self._engines[key].predict(left, right)
 
 
 def _read_pair(case: Case) -> tuple[np.ndarray, np.ndarray]:
@@ -246,19 +254,22 @@ def evaluate_dataset(args: argparse.Namespace, settings: EvalSettings) -> DepthE
     bar = _progress(len(dataset.cases), not args.no_progress)
     for case in dataset.cases:
         try:
-            gt = load_gt_depth(case)
-            preds = {}
+            gt, gt_disp = load_gt_maps(case)
+            preds, disps = {}, {}
             pair = None
             for name, (kind, value) in zip(names, [s for _, s in sources]):
                 if kind == "pred":
                     found = _find_prediction(value, case)
                     if found is None:
                         raise InputError(f"no prediction for it in {value}")
-                    preds[name] = _prediction_depth(found[0], found[1], case, gt.shape)
+                    preds[name], disps[name] = _prediction_maps(found[0], found[1], case, gt.shape, gt_disp is not None)
                 else:
                     pair = pair or _read_pair(case)
-                    preds[name] = runners[name].depth(case, *pair)
-            evaluator.add(gt, preds, name=case.name)
+                    result = runners[name].predict(case, *pair)
+                    preds[name] = np.asarray(result.depth, dtype=np.float32)
+                    if gt_disp is not None:
+                        disps[name] = disparity_at(result.disparity, gt.shape)  # px of the GT width
+            evaluator.add(gt, preds, name=case.name, gt_disparity=gt_disp, disparities=disps if gt_disp is not None else None)
         except DTDError as exc:
             if isinstance(exc, (UsageError, ModelError)):
                 raise  # not a property of this case
@@ -279,11 +290,20 @@ def _bin_label(settings: EvalSettings, b: int) -> str:
     return f"[{edges[b]:g},{edges[b + 1]:g})"
 
 
+def _disparity_cells(m, row: str) -> str:
+    """The EPE / bad-1 / bad-3 cells of a table row: on the U row only (they have no W variant)."""
+    if row != "U":
+        return ""
+    if m.disparity is None:
+        return " ".join(f"{'n/a':>8}" for _ in DISPARITY_METRIC_NAMES)
+    return " ".join(f"{m.disparity[k]:8.4f}" for k in DISPARITY_METRIC_NAMES)
+
+
 def format_table(report: EvaluationReport) -> str:
     s = report.settings
     width = max([len(m.method) for m in report.methods] + [6])
     head = f"{'':2} {'method':<{width}} | " + " ".join(f"{x:>8}" for x in METRIC_LABELS[:4]) + " | " + \
-        " ".join(f"{x:>9}" for x in METRIC_LABELS[4:]) + " | coverage"
+        " ".join(f"{x:>9}" for x in METRIC_LABELS[4:]) + " | coverage | " + " ".join(f"{x:>8}" for x in DISPARITY_LABELS)
     lines = [
         f"dtd-eval: {report.images} images, GT depth in ({s.min_depth:g}, {s.max_depth:g}) m, "
         f"{s.bins} bins of {s.max_depth / s.bins:g} m, W aggregation: {report.aggregation}, invalid predictions: "
@@ -295,7 +315,9 @@ def format_table(report: EvaluationReport) -> str:
         for m in report.methods:
             values = m.unweighted if row == "U" else m.weighted
             lines.append(f"{row:2} {m.method:<{width}} | " + " ".join(f"{values[k]:8.4f}" for k in METRIC_NAMES[:4]) + " | " +
-                         " ".join(f"{values[k]:9.4f}" for k in METRIC_NAMES[4:]) + f" | {m.coverage:8.1%}")
+                         " ".join(f"{values[k]:9.4f}" for k in METRIC_NAMES[4:]) + (f" | {m.coverage:8.1%} | " + _disparity_cells(m, row)).rstrip())
+    lines.append(f"EPE (px), bad-1, bad-3 (% of pixels off by > 1 / > 3 px): disparity at the GT resolution, "
+                 f"{report.methods[0].disparity_images} of {report.images} images with a disparity GT, invalid predictions as disparity 0")
     empty = report.methods[0].empty_bins
     if empty:
         lines.append("empty bins, left out of W: " + ", ".join(_bin_label(s, b) for b in empty))
@@ -313,6 +335,7 @@ def report_dict(report: EvaluationReport, other: EvaluationReport | None = None)
         weighted_by = {report.aggregation: m.weighted}
         if m.method in by_method:
             weighted_by[other.aggregation] = by_method[m.method].weighted
+        per_image_disparity = dict(m.per_image_disparity)
         methods.append({
             "method": m.method,
             "images": m.images,
@@ -323,10 +346,13 @@ def report_dict(report: EvaluationReport, other: EvaluationReport | None = None)
             "bins": [{"bin": b, "range_m": [float(s.bin_edges[b]), float(s.bin_edges[b + 1])],
                       "metrics": m.bin_means.get(b)} for b in range(s.bins)],
             "empty_bins": list(m.empty_bins),
-            "per_image": [{"image": n, **v} for n, v in m.per_image],
+            "disparity": m.disparity,
+            "disparity_images": m.disparity_images,
+            "per_image": [{"image": n, **v, **per_image_disparity.get(n, {})} for n, v in m.per_image],
         })
     return {
         "metrics": list(METRIC_NAMES),
+        "disparity_metrics": list(DISPARITY_METRIC_NAMES),
         "settings": {"min_depth": s.min_depth, "max_depth": s.max_depth, "bins": s.bins, "fill_invalid": s.fill_invalid,
                      "bin_edges": [float(e) for e in s.bin_edges]},
         "aggregation": report.aggregation,
@@ -340,13 +366,15 @@ def report_dict(report: EvaluationReport, other: EvaluationReport | None = None)
 def format_csv(report: EvaluationReport) -> str:
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(["method", "row", "aggregation", "gt_pixels", *METRIC_NAMES])
+    writer.writerow(["method", "row", "aggregation", "gt_pixels", *METRIC_NAMES, *DISPARITY_METRIC_NAMES])
     for m in report.methods:
-        writer.writerow([m.method, "U", "", int(report.gt_histogram.sum()), *(f"{m.unweighted[k]:.9g}" for k in METRIC_NAMES)])
-        writer.writerow([m.method, "W", report.aggregation, int(report.gt_histogram.sum()), *(f"{m.weighted[k]:.9g}" for k in METRIC_NAMES)])
+        disparity = [f"{m.disparity[k]:.9g}" if m.disparity else "" for k in DISPARITY_METRIC_NAMES]  # U row only
+        writer.writerow([m.method, "U", "", int(report.gt_histogram.sum()), *(f"{m.unweighted[k]:.9g}" for k in METRIC_NAMES), *disparity])
+        blank = [""] * len(DISPARITY_METRIC_NAMES)
+        writer.writerow([m.method, "W", report.aggregation, int(report.gt_histogram.sum()), *(f"{m.weighted[k]:.9g}" for k in METRIC_NAMES), *blank])
         for b, values in sorted(m.bin_means.items()):
             writer.writerow([m.method, f"bin{_bin_label(report.settings, b)}", "", int(report.gt_histogram[b]),
-                             *(f"{values[k]:.9g}" for k in METRIC_NAMES)])
+                             *(f"{values[k]:.9g}" for k in METRIC_NAMES), *blank])
     return buf.getvalue()
 
 

@@ -10,7 +10,7 @@ import pytest
 
 from dtd_runtime.cli.eval import main
 from dtd_runtime.errors import EXIT_CODES
-from dtd_runtime.metrics import METRIC_NAMES
+from dtd_runtime.metrics import DISPARITY_METRIC_NAMES, METRIC_NAMES
 from tests.fixtures import require_fixture
 
 
@@ -63,7 +63,7 @@ def test_pred_folders_table_json_csv_plot(dataset, tmp_path, capsys):
     assert 0.01 < noisy_m["unweighted"]["abs_rel"] < 0.2
     assert set(good_m["weighted_by_aggregation"]) == {"dataset-bins", "per-image"}
     assert sum(report["gt_histogram"]) == 3 * 48 * 64
-    assert out_csv.read_text().splitlines()[0].split(",")[4:] == list(METRIC_NAMES)
+    assert out_csv.read_text().splitlines()[0].split(",")[4:] == [*METRIC_NAMES, *DISPARITY_METRIC_NAMES]
     img = cv2.imread(str(out_png))
     assert img is not None and img.shape[0] > 200
 
@@ -150,3 +150,57 @@ def test_sgm_and_pred_share_one_pass(tmp_path, capsys):
     assert methods["preds"]["unweighted"]["abs_rel"] < 1e-6
     assert methods["sgm"]["coverage"] > 0.8
     assert methods["sgm"]["unweighted"]["a1"] > 0.8
+
+
+def test_disparity_metrics_by_hand_and_na_for_depth_gt(dataset, tmp_path, capsys):
+    data, good, noisy = dataset  # case0, case1: disparity GT (fx 100 px, B 0.5 m); case2: depth GT only
+    out_json, out_csv = tmp_path / "r.json", tmp_path / "r.csv"
+    assert main(["--data", str(data), "--pred", str(good), "--pred", str(noisy), "--json", str(out_json), "--csv", str(out_csv)]) == 0
+    table = capsys.readouterr().out
+    report = json.loads(out_json.read_text())
+    expected = []
+    for i in range(2):  # by hand: predicted depth -> 50 / depth px, against the 1/256-quantised GT disparity
+        gt = cv2.imread(str(data / f"case{i}" / "disp_gt.png"), cv2.IMREAD_UNCHANGED) / 256.0
+        err = np.abs(50.0 / np.load(noisy / f"case{i}_depth.npy").astype(np.float64) - gt)
+        expected.append([err.mean(), 100 * np.mean(err > 1), 100 * np.mean(err > 3)])
+    good_m, noisy_m = report["methods"]
+    assert good_m["disparity_images"] == noisy_m["disparity_images"] == 2
+    assert good_m["disparity"]["epe"] < 1 / 512 + 1e-6 and good_m["disparity"]["bad1"] == 0
+    np.testing.assert_allclose([noisy_m["disparity"][k] for k in DISPARITY_METRIC_NAMES], np.mean(expected, axis=0), rtol=1e-5)
+    assert [k for k in report["methods"][1]["per_image"][0] if k in DISPARITY_METRIC_NAMES] == list(DISPARITY_METRIC_NAMES)
+    assert "EPE" in table and "2 of 3 images with a disparity GT" in table
+    rows = {tuple(r.split(",")[:2]): r.split(",") for r in out_csv.read_text().splitlines()}
+    assert float(rows[("noisy", "U")][-3]) == pytest.approx(noisy_m["disparity"]["epe"], rel=1e-8)
+    assert rows[("noisy", "W")][-3:] == ["", "", ""]
+
+    depth_only = tmp_path / "depth_only"
+    depth_only.mkdir()
+    (data / "case2").rename(depth_only / "case2")
+    assert main(["--data", str(depth_only), "--pred", str(good), "--json", str(out_json), "--csv", str(out_csv)]) == 0
+    u_row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("U "))
+    assert u_row.split()[-3:] == ["n/a", "n/a", "n/a"]
+    m = json.loads(out_json.read_text())["methods"][0]
+    assert m["disparity"] is None and m["disparity_images"] == 0
+    assert out_csv.read_text().splitlines()[1].split(",")[-3:] == ["", "", ""]
+
+
+def test_disparity_prediction_at_half_width_is_rescaled(tmp_path, capsys):
+    folder = tmp_path / "data" / "flat"
+    folder.mkdir(parents=True)
+    img = np.random.default_rng(5).integers(0, 255, (40, 64), dtype=np.uint8)
+    cv2.imwrite(str(folder / "left.png"), img)
+    cv2.imwrite(str(folder / "right.png"), img)
+    (folder / "calib.txt").write_text("cam0=[100 0 32; 0 100 20; 0 0 1]\ncam1=[100 0 32; 0 100 20; 0 0 1]\ndoffs=0\nbaseline=500\n")
+    cv2.imwrite(str(folder / "disp_gt.png"), np.full((40, 64), 10 * 256, np.uint16))
+    preds = tmp_path / "preds"
+    preds.mkdir()
+    half = np.full((20, 32), 5.0, np.float32)  # 5 px at half width = 10 px at the GT width
+    half[:, :4] = 0  # invalid: scored as disparity 0, 10 px off (and bilinear mixes one column)
+    np.save(preds / "flat_disparity.npy", half)
+    out = tmp_path / "r.json"
+    assert main(["--data", str(tmp_path / "data"), "--pred", str(preds), "--json", str(out)]) == 0, capsys.readouterr().err
+    m = json.loads(out.read_text())["methods"][0]
+    gt_width_pred = cv2.resize(half, (64, 40), interpolation=cv2.INTER_LINEAR) * 2.0
+    err = np.abs(gt_width_pred - 10.0)
+    assert m["disparity"]["epe"] == pytest.approx(err.mean(), rel=1e-5)
+    assert m["disparity"]["bad3"] == pytest.approx(100 * np.mean(err > 3), rel=1e-9)

@@ -12,15 +12,19 @@ from hypothesis.extra.numpy import arrays
 
 from dtd_runtime.errors import InputError, UsageError
 from dtd_runtime.metrics import (
+    DISPARITY_METRIC_NAMES,
     METRIC_NAMES,
     DepthEvaluator,
     EvalSettings,
     aggregate,
     authors_disparity_to_depth,
     compute_errors,
+    disparity_at,
+    disparity_errors,
     evaluate_authors,
     fill_invalid,
     resize_bilinear,
+    score_disparity,
     score_image,
 )
 from tests.fixtures import require_fixture
@@ -166,6 +170,67 @@ def test_prediction_is_resized_to_gt():
     gt = np.full((8, 12), 4.0)
     scores = score_image(gt, np.full((4, 6), 4.0))
     assert scores.metrics[0] == 0 and int(scores.bin_counts.sum()) == 96
+
+
+# ----------------------------------------------------------------- disparity metrics, by hand
+
+
+def test_disparity_errors_by_hand():
+    gt, pred = np.array([1.0, 2.0, 4.0, 10.0]), np.array([1.5, 4.0, 4.0, 6.0])  # errors 0.5, 2, 0, 4 px
+    np.testing.assert_allclose(disparity_errors(gt, pred), [6.5 / 4, 50.0, 25.0], rtol=1e-12)
+
+
+_GT_DISP = np.array([[2.0, 0.0, 5.0, 8.0], [4.0, 3.0, 2.0, 0.0]])  # 0: no GT, not scored
+_PRED_DISP = np.array([[np.nan, 4.0, 2.0, -1.0], [4.0, np.inf, 2.0, 1.0]])
+
+
+@pytest.mark.parametrize("fill, expected", [
+    # invalid (NaN, -1, inf) -> 0: errors 2, 3, 8, 0, 3, 0 on the 6 GT-valid pixels
+    (False, [16 / 6, 100 * 4 / 6, 100 * 1 / 6]),
+    # filled along rows with the smaller (farther) neighbour: 4 (only right), 2 (only left), min(4, 2) = 2;
+    # errors 2, 3, 6, 0, 1, 0 (1 is not > 1 px)
+    (True, [12 / 6, 100 * 3 / 6, 100 * 1 / 6]),
+])
+def test_score_disparity_invalid_predictions(fill, expected):
+    np.testing.assert_allclose(score_disparity(_GT_DISP, _PRED_DISP, fill=fill), expected, rtol=1e-12)
+
+
+def test_score_disparity_without_valid_gt_and_shape_mismatch():
+    assert score_disparity(np.zeros((2, 2)), np.ones((2, 2))) is None
+    with pytest.raises(InputError, match="disparity_at"):
+        score_disparity(np.ones((2, 2)), np.ones((4, 4)))
+
+
+def test_disparity_at_scales_by_the_width_ratio():
+    disp = np.array([[2.0, 4.0], [2.0, 4.0]], np.float32)
+    out = disparity_at(disp, (4, 8))  # 4x the width: values x4
+    np.testing.assert_allclose(out, resize_bilinear(disp, (4, 8)) * 4, rtol=1e-7)
+    assert out[0, 0] == 8.0 and out[0, -1] == 16.0
+    assert np.array_equal(disparity_at(disp, (2, 2)), disp)
+
+
+def test_evaluator_disparity_means_over_images_with_disparity_gt():
+    ev = DepthEvaluator(["a", "b"], EvalSettings(1e-3, 50.0, 1))
+    gt_depth = np.full((2, 4), 10.0)
+    gt_disp = _GT_DISP
+    a = np.where(np.isfinite(_PRED_DISP) & (_PRED_DISP > 0), _PRED_DISP, 0)
+    ev.add(gt_depth, {"a": gt_depth, "b": gt_depth}, name="x", gt_disparity=gt_disp, disparities={"a": a, "b": gt_disp + 0.5})
+    ev.add(gt_depth, {"a": gt_depth, "b": gt_depth}, name="y", gt_disparity=gt_disp, disparities={"a": gt_disp, "b": gt_disp + 2.0})
+    ev.add(gt_depth, {"a": gt_depth, "b": gt_depth}, name="depth-only")  # no disparity GT: depth metrics only
+    m_a, m_b = ev.report().methods
+    assert m_a.disparity_images == m_b.disparity_images == 2 and m_a.images == 3
+    assert [m_a.disparity[k] for k in DISPARITY_METRIC_NAMES] == pytest.approx([16 / 12, 100 * 4 / 12, 100 * 1 / 12], rel=1e-12)
+    assert [m_b.disparity[k] for k in DISPARITY_METRIC_NAMES] == pytest.approx([1.25, 50.0, 0.0], rel=1e-12)
+    assert [n for n, _ in m_b.per_image_disparity] == ["x", "y"]
+    with pytest.raises(InputError, match="expected exactly"):
+        ev.add(gt_depth, {"a": gt_depth, "b": gt_depth}, gt_disparity=gt_disp, disparities={"a": gt_disp})
+
+
+def test_no_disparity_gt_gives_no_disparity_metrics():
+    ev = DepthEvaluator(["m"])
+    ev.add(np.full((2, 2), 5.0), {"m": np.full((2, 2), 5.0)})
+    m = ev.report().methods[0]
+    assert m.disparity is None and m.disparity_images == 0 and m.per_image_disparity == ()
 
 
 # ----------------------------------------------------------------- properties
