@@ -49,6 +49,8 @@ MAX_CALIB_BYTES = 1_000_000
 #: largest image side a calibration may declare, px
 MAX_IMAGE_SIDE = 100_000
 _UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+#: lens model -> numbers of distortion coefficients OpenCV accepts for it
+_LENS_MODELS = {"pinhole": (4, 5, 8, 12, 14), "fisheye": (4,)}
 
 
 def _positive(name: str, value: Any, source: str) -> float:
@@ -112,6 +114,12 @@ class StereoCalibration:
     T: np.ndarray | None = None
     image_size: tuple[int, int] | None = None
     source: str = "calibration"
+    #: lens model of D1/D2: "pinhole" (OpenCV's radial-tangential/rational, ROS plumb_bob and
+    #: rational_polynomial, Kalibr radtan) or "fisheye" (4 coefficients; ROS/Kalibr equidistant)
+    distortion_model: str = "pinhole"
+    #: (R1, R2, P1, P2) rectifying rotations (3x3) and rectified projections (3x4) when the file gives them
+    #: (ROS CameraInfo); None: computed by cv2.stereoRectify with CALIB_ZERO_DISPARITY
+    rectification: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "fx", _positive("focal length", self.fx, self.source))
@@ -130,6 +138,9 @@ class StereoCalibration:
             raise CalibrationError(f"{self.source}: the image size is needed to rectify (image_size: [width, height])")
         if self.image_size is not None:
             object.__setattr__(self, "image_size", _image_size(self.image_size, self.source))
+        if self.distortion_model not in _LENS_MODELS:
+            raise CalibrationError(f"{self.source}: distortion_model={self.distortion_model!r}, expected one of "
+                                   f"{', '.join(_LENS_MODELS)}")
 
     @property
     def needs_rectification(self) -> bool:
@@ -143,20 +154,22 @@ class StereoCalibration:
         return cls(fx=focal_px, baseline=baseline_m, doffs=doffs, source="focal/baseline")
 
     @classmethod
-    def from_rig(cls, K1, D1, K2, D2, R, T, image_size, *, source: str = "rig") -> "StereoCalibration":
-        """Raw rig (OpenCV conventions, ``T`` in metres); rectified fx/baseline are derived."""
+    def from_rig(cls, K1, D1, K2, D2, R, T, image_size, *, source: str = "rig",
+                 distortion_model: str = "pinhole") -> "StereoCalibration":
+        """Raw rig (OpenCV conventions, ``T`` in metres); rectified fx/baseline are derived.
+
+        ``distortion_model="fisheye"`` takes 4 coefficients per camera (OpenCV's fisheye model,
+        ROS/Kalibr ``equidistant``) and rectifies with ``cv2.fisheye.stereoRectify``.
+        """
         K1 = _finite_matrix("K1", K1, (3, 3), source)
         K2 = _finite_matrix("K2", K2, (3, 3), source)
-        D1 = _finite_matrix("D1", D1 if D1 is not None else np.zeros(5), None, source).reshape(-1)
-        D2 = _finite_matrix("D2", D2 if D2 is not None else np.zeros(5), None, source).reshape(-1)
+        D1 = _distortion("D1", D1, distortion_model, source)
+        D2 = _distortion("D2", D2, distortion_model, source)
         R = _finite_matrix("R", R, None, source)
         if R.size == 3:
             R = cv2.Rodrigues(R.reshape(3, 1))[0]
         R = R.reshape(3, 3) if R.size == 9 else _finite_matrix("R", R, (3, 3), source)
-        with np.errstate(all="ignore"):  # huge entries overflow to inf/nan, refused as "not a rotation"
-            det = float(np.linalg.det(R))
-        if not abs(det - 1.0) <= 1e-3:
-            raise CalibrationError(f"{source}: R is not a rotation (det={det:.4f})")
+        _rotation("R", R, source)
         T = _finite_matrix("T", T, (3,), source)
         for name, K in (("K1", K1), ("K2", K2)):
             _positive(f"{name} focal length", K[0, 0], source)
@@ -167,30 +180,61 @@ class StereoCalibration:
         if baseline > 5.0:
             log.warning("%s: baseline |T|=%.3f m is large; is T in millimetres? (set T_units: mm)", source, baseline)
         w, h = _image_size(image_size, source)
-        P1, P2 = _rectify(K1, D1, K2, D2, R, T, (w, h), source)[2:4]
+        R1, R2, P1, P2 = _rectify(K1, D1, K2, D2, R, T, (w, h), source, distortion_model)[:4]
         return cls(fx=P1[0, 0], baseline=-P2[0, 3] / P2[0, 0], doffs=P2[0, 2] - P1[0, 2],
                    cx=P1[0, 2], cy=P1[1, 2], K1=K1, D1=D1, K2=K2, D2=D2, R=R, T=T,
-                   image_size=(w, h), source=source)
+                   image_size=(w, h), source=source, distortion_model=distortion_model,
+                   rectification=(R1, R2, P1, P2))
+
+    @classmethod
+    def from_camera_info(cls, left: Any, right: Any, *, rectified: bool | None = None,
+                         source: str | tuple[str, str] = ("left camera_info", "right camera_info"),
+                         ) -> "StereoCalibration":
+        """Calibration from a left/right pair of ROS ``sensor_msgs/CameraInfo``-like records.
+
+        ``left``/``right``: any object with the message's fields (ROS 2 ``k, d, r, p``, ROS 1
+        ``K, D, R, P``, plus ``distortion_model``, ``width``, ``height``) or the equivalent dict,
+        including a parsed ``camera_calibration`` YAML (``camera_matrix: {rows, cols, data}``, ...).
+        Distortion models ``plumb_bob``, ``rational_polynomial``, ``equidistant``. Depth comes from
+        the projections P (3x4): fx = P[0, 0], baseline from the right camera's ``Tx = P[0, 3] =
+        -fx * B``. Raw images are rectified the way image_proc does (``initUndistortRectifyMap(K,
+        D, R, P)``, the fisheye variant for equidistant). ``rectified=None`` treats the pair as
+        already rectified when both cameras have R = identity, D = 0 and P[:, :3] = K; ``True``
+        (e.g. ``image_rect`` topics) or ``False`` force it. ``source``: one name for both or
+        (left, right) names used in errors.
+        """
+        from dtd_runtime import calibration_yaml  # imports this module
+
+        return calibration_yaml.from_camera_info(left, right, rectified=rectified, source=source)
+
+    @classmethod
+    def from_ros_yaml(cls, left: str | os.PathLike, right: str | os.PathLike) -> "StereoCalibration":
+        """Load a ROS ``camera_calibration`` / ``camera_info_manager`` YAML pair (one file per camera).
+
+        Keys: ``image_width``, ``image_height``, ``camera_matrix``, ``distortion_model``,
+        ``distortion_coefficients``, ``rectification_matrix``, ``projection_matrix``
+        (matrices as ``{rows, cols, data}``); see :meth:`from_camera_info`.
+        """
+        from dtd_runtime import calibration_yaml
+
+        return calibration_yaml.from_ros_yaml(left, right)
 
     @classmethod
     def from_file(cls, path: str | os.PathLike) -> "StereoCalibration":
         """Load a calibration file, detecting its format (see the module docstring)."""
-        p = checked_path(path, "calibration", CalibrationError)
+        p, text = read_calibration_text(path)
         source = str(path)
-        try:
-            if p.stat().st_size > MAX_CALIB_BYTES:
-                raise CalibrationError(f"{source}: {p.stat().st_size} bytes, larger than any calibration file "
-                                       f"(limit {MAX_CALIB_BYTES})")
-            data = p.read_bytes()
-        except OSError as exc:
-            raise CalibrationError(f"cannot read calibration {source!r}: {exc.strerror or exc}") from None
-        try:
-            text = data.decode("utf-8")
-        except UnicodeDecodeError:
-            raise CalibrationError(f"{source}: not a text calibration file") from None
-        if not text.strip():
-            raise CalibrationError(f"{source}: calibration file is empty")
         head = text.lstrip()[:200]
+        plain_yaml = not head.startswith("%") and "!!opencv" not in text  # PyYAML, not OpenCV's dialect
+        if plain_yaml and re.search(r"^camera_matrix\s*:", text, re.M) \
+                and re.search(r"^projection_matrix\s*:", text, re.M):
+            from dtd_runtime import calibration_yaml
+
+            return calibration_yaml.ros_yaml_with_sibling(p, text, source)
+        if plain_yaml and re.search(r"^cam0\s*:", text, re.M) and re.search(r"^\s+intrinsics\s*:", text, re.M):
+            from dtd_runtime import calibration_yaml
+
+            return calibration_yaml.from_kalibr(text, source)
         if head.startswith("%YAML") or head.startswith("<?xml") or "opencv_storage" in head \
                 or p.suffix.lower() in (".yml", ".yaml", ".xml"):
             return _from_opencv(text, source)
@@ -200,8 +244,8 @@ class StereoCalibration:
             return _from_middlebury(text, source)
         if _robotcar_rows(text) is not None:
             return _from_robotcar(p, text, source)
-        raise CalibrationError(f"{source}: unrecognised calibration format (expected OpenCV YAML/XML, KITTI "
-                               "calib_cam_to_cam.txt, Middlebury calib.txt or a RobotCar camera model)")
+        raise CalibrationError(f"{source}: unrecognised calibration format (expected OpenCV YAML/XML, ROS or Kalibr "
+                               "YAML, KITTI calib_cam_to_cam.txt, Middlebury calib.txt or a RobotCar camera model)")
 
     # ---- rectification ------------------------------------------------
     def rectifier(self) -> "Rectifier":
@@ -211,10 +255,55 @@ class StereoCalibration:
         return Rectifier(self)
 
 
-def _rectify(K1, D1, K2, D2, R, T, size, source):
+def read_calibration_text(path: Any) -> tuple[Path, str]:
+    """The text of a calibration file (at most MAX_CALIB_BYTES, UTF-8, not blank); CalibrationError otherwise."""
+    p = checked_path(path, "calibration", CalibrationError)
+    source = str(path)
     try:
-        R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(K1, D1, K2, D2, size, R, T.reshape(3, 1),
-                                                    flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
+        if p.stat().st_size > MAX_CALIB_BYTES:
+            raise CalibrationError(f"{source}: {p.stat().st_size} bytes, larger than any calibration file "
+                                   f"(limit {MAX_CALIB_BYTES})")
+        data = p.read_bytes()
+    except OSError as exc:
+        raise CalibrationError(f"cannot read calibration {source!r}: {exc.strerror or exc}") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise CalibrationError(f"{source}: not a text calibration file") from None
+    if not text.strip():
+        raise CalibrationError(f"{source}: calibration file is empty")
+    return p, text
+
+
+def _distortion(name: str, D: Any, model: str, source: str) -> np.ndarray:
+    """Distortion coefficients as a flat float64 array of a length OpenCV accepts for ``model``."""
+    if model not in _LENS_MODELS:
+        raise CalibrationError(f"{source}: distortion_model={model!r}, expected one of {', '.join(_LENS_MODELS)}")
+    counts = _LENS_MODELS[model]
+    D = _finite_matrix(name, D if D is not None else np.zeros(counts[0]), None, source).reshape(-1)
+    if D.size not in counts:
+        raise CalibrationError(f"{source}: {name} has {D.size} coefficients; the {model} model takes "
+                               f"{' or '.join(map(str, counts))}")
+    return D
+
+
+def _rotation(name: str, R: np.ndarray, source: str) -> None:
+    with np.errstate(all="ignore"):  # huge entries overflow to inf/nan, refused as "not a rotation"
+        det = float(np.linalg.det(R))
+        orthogonal = bool(np.all(np.abs(R @ R.T - np.eye(3)) <= 1e-3))  # [3, 3]
+    if not (abs(det - 1.0) <= 1e-3 and orthogonal):
+        raise CalibrationError(f"{source}: {name} is not a rotation (det={det:.4f})")
+
+
+def _rectify(K1, D1, K2, D2, R, T, size, source, model="pinhole"):
+    try:
+        if model == "fisheye":
+            R1, R2, P1, P2, Q = cv2.fisheye.stereoRectify(K1, D1, K2, D2, size, R, T.reshape(3, 1),
+                                                          flags=cv2.CALIB_ZERO_DISPARITY, newImageSize=size,
+                                                          balance=0.0, fov_scale=1.0)
+        else:
+            R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(K1, D1, K2, D2, size, R, T.reshape(3, 1),
+                                                        flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
     except cv2.error as exc:
         raise CalibrationError(f"{source}: cv2.stereoRectify failed ({str(exc).strip().splitlines()[-1]})") from None
     if not (np.all(np.isfinite(P1)) and np.all(np.isfinite(P2))):
@@ -244,10 +333,13 @@ class Rectifier:
         with self._lock:
             if self._maps is None:
                 c = self.calibration
-                R1, R2, P1, P2, _ = _rectify(c.K1, c.D1, c.K2, c.D2, c.R, c.T, c.image_size, c.source)
+                R1, R2, P1, P2 = c.rectification if c.rectification is not None else _rectify(
+                    c.K1, c.D1, c.K2, c.D2, c.R, c.T, c.image_size, c.source, c.distortion_model)[:4]
+                maps = cv2.fisheye.initUndistortRectifyMap if c.distortion_model == "fisheye" \
+                    else cv2.initUndistortRectifyMap
                 try:
-                    m1 = cv2.initUndistortRectifyMap(c.K1, c.D1, R1, P1, c.image_size, cv2.CV_16SC2)
-                    m2 = cv2.initUndistortRectifyMap(c.K2, c.D2, R2, P2, c.image_size, cv2.CV_16SC2)
+                    m1 = maps(c.K1, c.D1, R1, P1, c.image_size, cv2.CV_16SC2)
+                    m2 = maps(c.K2, c.D2, R2, P2, c.image_size, cv2.CV_16SC2)
                 except cv2.error as exc:
                     raise CalibrationError(f"{c.source}: cannot build the rectification maps "
                                            f"({str(exc).strip().splitlines()[-1]})") from None
