@@ -33,6 +33,11 @@ from tests.export.onnx_tiny import export_tiny_model, save_tiny_checkpoint, tiny
 PAIRS = (0, 1)
 DINO = "dino_vits8_random_fp16.pth"
 HEAD = "dtd_head_random.pth"
+# onnxruntime vs the authors' recorded disp_final, max abs in reference units (x 2.4576 = px at
+# 320 wide). Measured worst (pair 0 / pair 1): test.py variant 8.25e-5 / 8.20e-5, ImageNet
+# variant 2.14e-4 / 1.11e-4; each tolerance is ~2.4x its variant's worst. The tanh GELU in one
+# encoder block moves pair 0 by 6.9e-4 (test_tanh_gelu_fails_the_end_to_end_check).
+END_TO_END_TOL = {"": 2e-4, "_imnet": 5e-4}
 
 
 # ---- full-size fixtures ----------------------------------------------------------------------
@@ -121,23 +126,35 @@ def test_encoder_outputs_are_named_and_split_exactly(tiny_onnx, monkeypatch):
         np.testing.assert_array_equal(a, b)
 
 
+def _end_to_end_error(disparity: np.ndarray, reference, name: str) -> float:
+    """Max abs difference of a [1, 1, 192, 320] disparity (input px) from a recorded one (reference units)."""
+    units = disparity[:, 0] / DTDConfig().px_per_unit(320)
+    return float(np.abs(units - reference[name]).max())
+
+
 @pytest.mark.parametrize("i", PAIRS)
 def test_end_to_end_matches_authors_test_py(full_none, reference, i):
-    disparity = full_none["parity"][i].onnx_outputs["disparity"]  # [1, 1, 192, 320], input px
-    units = disparity[:, 0] / DTDConfig().px_per_unit(320)
-    err = float(np.abs(units - reference[f"disp_final_{i}"]).max())
-    assert err <= 1e-3, f"pair {i}: max diff {err:.3g} reference units"
+    err = _end_to_end_error(full_none["parity"][i].onnx_outputs["disparity"], reference, f"disp_final_{i}")
+    assert err <= END_TO_END_TOL[""], f"pair {i}: max diff {err:.3g} reference units"
     mask = full_none["parity"][i].onnx_outputs["mask"]
     expected = np.repeat(np.repeat(reference[f"mask_fine_{i}"], 4, axis=2), 4, axis=3)
     assert np.mean(mask != expected) <= 1e-3
 
 
+def test_tanh_gelu_fails_the_end_to_end_check(full_none, reference):
+    """The end-to-end tolerance is tight enough to see the tanh approximation of a single GELU."""
+    model = onnx.load(str(full_none["path"]))
+    gelu = next(n for n in model.graph.node if n.op_type == "BiasGelu")  # the first encoder block's MLP
+    gelu.op_type = "FastGelu"  # com.microsoft, same inputs (x, bias): the tanh approximation
+    out = run_session(ort_session(model.SerializeToString()), reference["input_left_0"], reference["input_right_0"])
+    assert _end_to_end_error(out["disparity"], reference, "disp_final_0") > END_TO_END_TOL[""]
+
+
 @pytest.mark.slow  # a second full-size export (~25 s) + two onnxruntime runs; the default run has test.py's
 @pytest.mark.parametrize("i", PAIRS)
 def test_end_to_end_matches_authors_train_py_normalisation(full_imnet, reference, i):
-    units = full_imnet["outputs"][i]["disparity"][:, 0] / DTDConfig().px_per_unit(320)
-    err = float(np.abs(units - reference[f"disp_final_imnet_{i}"]).max())
-    assert err <= 1e-3, f"pair {i}: max diff {err:.3g} reference units"
+    err = _end_to_end_error(full_imnet["outputs"][i]["disparity"], reference, f"disp_final_imnet_{i}")
+    assert err <= END_TO_END_TOL["_imnet"], f"pair {i}: max diff {err:.3g} reference units"
     # the normalisation really is in the graph: the two variants differ on the same inputs
     assert float(np.abs(reference[f"disp_final_imnet_{i}"] - reference[f"disp_final_{i}"]).max()) > 1e-2
 
