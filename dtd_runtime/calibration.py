@@ -9,7 +9,11 @@ formats read by :meth:`StereoCalibration.from_file`:
   ``K1``/``M1``/``cameraMatrix1``, ``D1``/``distCoeffs1``, the same for camera 2,
   ``R``, ``T`` (metres unless a ``T_units`` entry says ``mm`` or ``cm``) and
   the image size (``image_size``/``imageSize`` as [width, height], or
-  ``image_width`` + ``image_height``);
+  ``image_width`` + ``image_height``); matrices as ``!!opencv-matrix`` or, as
+  cv2's writer saves 1-D arrays, ``!!opencv-nd-matrix``; other keys are ignored unread;
+* ROS ``camera_calibration`` YAML, one file per camera (``from_ros_yaml(left, right)``;
+  ``from_file`` of a ``*left*`` file reads its ``*right*`` sibling), and Kalibr
+  ``camchain.yaml`` (see :mod:`dtd_runtime.calibration_yaml`);
 * KITTI ``calib_cam_to_cam.txt`` (``P_rect_02``/``P_rect_03``, also ``P2``/``P3``
   as in the odometry/object ``calib.txt``);
 * Middlebury / ETH3D ``calib.txt`` (``cam0``, ``cam1``, ``doffs``, ``baseline`` in mm);
@@ -19,10 +23,13 @@ formats read by :meth:`StereoCalibration.from_file`:
   model files; pass either file and its sibling (``*_left.txt`` <->
   ``*_right.txt``) is read from the same folder.
 
+:meth:`StereoCalibration.from_camera_info` builds one from ROS ``CameraInfo``-like records.
+
 Conventions: OpenCV's ``R``, ``T`` map left-camera coordinates to the right
 camera (``X_r = R X_l + T``), so a right camera to the right of the left one
 has ``T[0] < 0``. Rectification uses ``CALIB_ZERO_DISPARITY`` (so ``doffs`` is
-0 afterwards) and keeps the input image size.
+0 afterwards) and keeps the input image size; fisheye rigs use ``cv2.fisheye``
+(balance 0); CameraInfo pairs use their own R and P.
 """
 
 from __future__ import annotations
@@ -56,7 +63,7 @@ _LENS_MODELS = {"pinhole": (4, 5, 8, 12, 14), "fisheye": (4,)}
 def _positive(name: str, value: Any, source: str) -> float:
     try:
         v = float(value)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise CalibrationError(f"{source}: {name}={value!r} is not a number") from None
     if not math.isfinite(v) or v <= 0:
         raise CalibrationError(f"{source}: {name}={v} must be positive and finite")
@@ -67,7 +74,7 @@ def _image_size(value: Any, source: str) -> tuple[int, int]:
     """(width, height) as positive ints from two finite whole numbers; :class:`CalibrationError` otherwise."""
     try:
         w, h = (float(v) for v in value)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise CalibrationError(f"{source}: image size {value!r} is not two numbers (width, height)") from None
     if not all(math.isfinite(v) and v == int(v) and 0 < v <= MAX_IMAGE_SIDE for v in (w, h)):
         raise CalibrationError(f"{source}: image size {w:g}x{h:g} must be whole numbers in [1, {MAX_IMAGE_SIDE}]")
@@ -77,7 +84,7 @@ def _image_size(value: Any, source: str) -> tuple[int, int]:
 def _finite_matrix(name: str, value: Any, shape: tuple[int, ...] | None, source: str) -> np.ndarray:
     try:
         arr = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise CalibrationError(f"{source}: {name} is not numeric") from None
     if shape is not None:
         if arr.size != math.prod(shape):
@@ -126,7 +133,7 @@ class StereoCalibration:
         object.__setattr__(self, "baseline", _positive("baseline", self.baseline, self.source))
         try:
             doffs = float(self.doffs)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise CalibrationError(f"{self.source}: doffs={self.doffs!r} is not a number") from None
         if not math.isfinite(doffs):
             raise CalibrationError(f"{self.source}: doffs={doffs} must be finite")
@@ -226,12 +233,13 @@ class StereoCalibration:
         source = str(path)
         head = text.lstrip()[:200]
         plain_yaml = not head.startswith("%") and "!!opencv" not in text  # PyYAML, not OpenCV's dialect
-        if plain_yaml and re.search(r"^camera_matrix\s*:", text, re.M) \
-                and re.search(r"^projection_matrix\s*:", text, re.M):
+        if plain_yaml and re.search(r"^camera_matrix\s*:", text, re.M) and re.search(
+                r"^(image_width|projection_matrix|rectification_matrix|distortion_model)\s*:", text, re.M):
             from dtd_runtime import calibration_yaml
 
             return calibration_yaml.ros_yaml_with_sibling(p, text, source)
-        if plain_yaml and re.search(r"^cam0\s*:", text, re.M) and re.search(r"^\s+intrinsics\s*:", text, re.M):
+        if plain_yaml and re.search(r"^cam0\s*:", text, re.M) and re.search(
+                r"^\s+(intrinsics|T_cn_cnm1|camera_model|distortion_coeffs)\s*:", text, re.M):
             from dtd_runtime import calibration_yaml
 
             return calibration_yaml.from_kalibr(text, source)
@@ -364,47 +372,89 @@ class Rectifier:
 _FS_MAX_VALUES = 64
 
 
-def _fs_matrix(node, source: str) -> np.ndarray:
-    """An ``!!opencv-matrix`` map read entry by entry.
+def _fs_items(node, most: int) -> list:
+    """Elements of a sequence node of at most ``most`` elements; a lone number (XML ``<sizes>2</sizes>``) is one."""
+    if node.isSeq():
+        return [node.at(i) for i in range(node.size())] if node.size() <= most else []
+    return [node] if node.isInt() or node.isReal() else []
+
+
+def _fs_shape(node, key: str, source: str) -> tuple[int, ...]:
+    """Declared shape of an ``!!opencv-matrix`` (rows, cols) or ``!!opencv-nd-matrix`` (sizes).
+
+    cv2's Python writer saves every 1-D array (``np.array([640, 480])``, a flat ``D1``) as an
+    opencv-nd-matrix with ``sizes: [n]``; OpenCV reads both kinds back.
+    """
+    data = node.getNode("data")
+    has_data = data.isSeq() or data.isInt() or data.isReal()
+    if "sizes" in node.keys():
+        dims = _fs_items(node.getNode("sizes"), 2)
+        if not (dims and all(d.isInt() for d in dims) and has_data):
+            raise CalibrationError(f"{source}: {key}: malformed opencv-nd-matrix (needs one or two integer sizes "
+                                   "and a data list)")
+        return tuple(int(d.real()) for d in dims)
+    rows, cols = node.getNode("rows"), node.getNode("cols")
+    if not (rows.isInt() and cols.isInt() and has_data):
+        raise CalibrationError(f"{source}: {key}: malformed opencv-matrix (needs integer rows, cols and a data list)")
+    return int(rows.real()), int(cols.real())
+
+
+def _fs_matrix(node, key: str, source: str) -> np.ndarray:
+    """An ``!!opencv-matrix`` / ``!!opencv-nd-matrix`` map read entry by entry.
 
     ``FileNode.mat()`` is not used: in OpenCV 5.1 it corrupts the heap on a
-    matrix lacking ``cols`` (found by tests/runtime/test_fuzz.py), so rows,
-    cols and data are checked here first and the array is built in numpy.
+    matrix lacking ``cols`` (found by tests/runtime/test_fuzz.py), so the shape
+    and data are checked here first and the array is built in numpy.
     """
-    rows, cols, data = node.getNode("rows"), node.getNode("cols"), node.getNode("data")
-    if not (rows.isInt() and cols.isInt() and data.isSeq()):
-        raise CalibrationError(f"{source}: malformed opencv-matrix (needs integer rows, cols and a data list)")
-    r, c, n = int(rows.real()), int(cols.real()), data.size()
-    if not (1 <= r <= _FS_MAX_VALUES and 1 <= c <= _FS_MAX_VALUES and r * c == n <= _FS_MAX_VALUES):
-        raise CalibrationError(f"{source}: opencv-matrix of {r}x{c} with {n} values (expected a small full matrix)")
-    items = [data.at(i) for i in range(n)]
-    if not all(item.isInt() or item.isReal() for item in items):
-        raise CalibrationError(f"{source}: opencv-matrix data holds non-numeric values")
-    return np.array([item.real() for item in items], np.float64).reshape(r, c)
+    shape = _fs_shape(node, key, source)
+    data = node.getNode("data")
+    n, size = (data.size() if data.isSeq() else 1), math.prod(shape)
+    if not (all(1 <= d <= _FS_MAX_VALUES for d in shape) and size == n <= _FS_MAX_VALUES):
+        dims = "x".join(map(str, shape))
+        raise CalibrationError(f"{source}: {key}: opencv-matrix of {dims} with {n} values (expected a small full "
+                               "matrix)")
+    items = _fs_items(data, _FS_MAX_VALUES)
+    if len(items) != n or not all(item.isInt() or item.isReal() for item in items):
+        raise CalibrationError(f"{source}: {key}: opencv-matrix data holds non-numeric values")
+    return np.array([item.real() for item in items], np.float64).reshape(shape)
 
 
-def _fs_value(node, source: str, depth: int = 0) -> Any:
+def _fs_value(node, key: str, source: str, depth: int = 0) -> Any:
     if node.empty() or node.isNone():
         return None
     if node.isMap():
-        return _fs_matrix(node, source)
+        if not {"data", "rows", "sizes"} & set(node.keys()):
+            raise CalibrationError(f"{source}: {key} is a map of {', '.join(node.keys()[:5])}, expected a matrix")
+        return _fs_matrix(node, key, source)
     if node.isSeq():
         if depth > 2 or node.size() > _FS_MAX_VALUES:
-            raise CalibrationError(f"{source}: sequence nested too deeply or too long for a calibration value")
-        return [_fs_value(node.at(i), source, depth + 1) for i in range(node.size())]
+            raise CalibrationError(f"{source}: {key}: sequence nested too deeply or too long for a calibration value")
+        return [_fs_value(node.at(i), key, source, depth + 1) for i in range(node.size())]
     if node.isString():
         return node.string()
     return node.real()
 
 
+#: the OpenCV FileStorage keys the reader uses (all others are ignored, unread)
+_FS_KEYS = {
+    "K1": ("K1", "M1", "cameraMatrix1", "camera_matrix_left"),
+    "K2": ("K2", "M2", "cameraMatrix2", "camera_matrix_right"),
+    "D1": ("D1", "distCoeffs1"), "D2": ("D2", "distCoeffs2"), "R": ("R",), "T": ("T",),
+    "size": ("image_size", "imageSize", "size"), "width": ("image_width", "width"),
+    "height": ("image_height", "height"), "units": ("T_units", "units"),
+}
+
+
 def _from_opencv(text: str, source: str) -> StereoCalibration:
+    wanted = {n for names in _FS_KEYS.values() for n in names}
     try:
         fs = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
-        values = {k: _fs_value(fs.getNode(k), source) for k in fs.root().keys()} if fs.isOpened() else None
+        keys = fs.root().keys() if fs.isOpened() else ()
+        values = {k: _fs_value(fs.getNode(k), k, source) for k in keys if k in wanted}
     except (cv2.error, SystemError) as exc:
         msg = str(exc.__cause__ or exc).strip().splitlines()
         raise CalibrationError(f"{source}: malformed OpenCV YAML/XML ({msg[0] if msg else 'parse error'})") from None
-    if not values:
+    if not keys:
         raise CalibrationError(f"{source}: OpenCV YAML/XML file holds no entries")
 
     def pick(*names: str) -> Any:
@@ -413,22 +463,21 @@ def _from_opencv(text: str, source: str) -> StereoCalibration:
                 return values[n]
         return None
 
-    K1, K2 = pick("K1", "M1", "cameraMatrix1", "camera_matrix_left"), pick("K2", "M2", "cameraMatrix2", "camera_matrix_right")
-    R, T = pick("R"), pick("T")
+    K1, K2, R, T = pick(*_FS_KEYS["K1"]), pick(*_FS_KEYS["K2"]), pick("R"), pick("T")
     missing = [n for n, v in (("K1", K1), ("K2", K2), ("R", R), ("T", T)) if v is None]
     if missing:
         raise CalibrationError(f"{source}: OpenCV calibration lacks {', '.join(missing)}")
-    size = pick("image_size", "imageSize", "size")
-    if size is None and pick("image_width", "width") is not None and pick("image_height", "height") is not None:
-        size = [pick("image_width", "width"), pick("image_height", "height")]
+    size = pick(*_FS_KEYS["size"])
+    if size is None and pick(*_FS_KEYS["width"]) is not None and pick(*_FS_KEYS["height"]) is not None:
+        size = [pick(*_FS_KEYS["width"]), pick(*_FS_KEYS["height"])]
     if size is None:
         raise CalibrationError(f"{source}: OpenCV calibration lacks image_size ([width, height])")
     size_arr = _finite_matrix("image_size", size, (2,), source)
-    units = str(pick("T_units", "units") or "m").strip().lower()
+    units = str(pick(*_FS_KEYS["units"]) or "m").strip().lower()
     if units not in _UNITS:
         raise CalibrationError(f"{source}: T_units={units!r}, expected one of {', '.join(_UNITS)}")
     T = _finite_matrix("T", T, (3,), source) * _UNITS[units]
-    return StereoCalibration.from_rig(K1, pick("D1", "distCoeffs1"), K2, pick("D2", "distCoeffs2"), R, T,
+    return StereoCalibration.from_rig(K1, pick(*_FS_KEYS["D1"]), K2, pick(*_FS_KEYS["D2"]), R, T,
                                       _image_size(size_arr, source), source=source)
 
 

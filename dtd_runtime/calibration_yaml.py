@@ -147,8 +147,11 @@ def _is_rectified(c: _Camera) -> bool:
                 and np.allclose(c.P[:, :3], c.K, rtol=1e-6, atol=1e-6))
 
 
-def _pair_baseline(L: _Camera, R: _Camera, source: str) -> float:
-    """Baseline in metres from the projections (Tx = P[0, 3] = -fx * B), rig checked to be horizontal."""
+def _pair_baseline(L: _Camera, R: _Camera, source: str, right_source: str) -> float:
+    """Baseline in metres from the projections (Tx = P[0, 3] = -fx * B), rig checked to be horizontal.
+
+    Errors about the pair name ``source``, those about the right projection ``right_source``.
+    """
     P1, P2 = L.P, R.P
     if L.size != R.size:
         raise CalibrationError(f"{source}: left and right image sizes differ ({L.size[0]}x{L.size[1]} vs "
@@ -161,15 +164,15 @@ def _pair_baseline(L: _Camera, R: _Camera, source: str) -> float:
                                f"({P1[0, 0]:g}, {P1[1, 1]:g}, {P1[1, 2]:g} vs {P2[0, 0]:g}, {P2[1, 1]:g}, "
                                f"{P2[1, 2]:g}); not a rectified horizontal pair")
     if abs(P2[1, 3] - P1[1, 3]) > 1e-6 * abs(P2[1, 1]):
-        raise CalibrationError(f"{source}: right {R.p_key}[1,3]={P2[1, 3]:g} is not 0: vertical stereo rig; only "
+        raise CalibrationError(f"{right_source}: right {R.p_key}[1,3]={P2[1, 3]:g} is not 0: vertical stereo rig; only "
                                "horizontal rigs are supported")
     baseline = P1[0, 3] / P1[0, 0] - P2[0, 3] / P2[0, 0]
     if baseline < 0:
-        raise CalibrationError(f"{source}: right camera is left of the left camera (right {R.p_key}[0,3]="
+        raise CalibrationError(f"{right_source}: right camera is left of the left camera (right {R.p_key}[0,3]="
                                f"{P2[0, 3]:g} > 0, Tx = -fx * B); swap the images and the cameras")
     if not baseline > 0:
-        raise CalibrationError(f"{source}: zero baseline (the right {R.p_key}[0,3] = Tx = -fx * B is {P2[0, 3]:g}); "
-                               "is it the right camera's calibration?")
+        raise CalibrationError(f"{right_source}: zero baseline (the right {R.p_key}[0,3] = Tx = -fx * B is "
+                               f"{P2[0, 3]:g}); is it the right camera's calibration?")
     return float(baseline)
 
 
@@ -179,7 +182,7 @@ def from_camera_info(left: Any, right: Any, *, rectified: bool | None = None,
     src_l, src_r = (source, source) if isinstance(source, str) else source
     L, R = _camera(left, src_l), _camera(right, src_r)
     name = src_l if src_l == src_r else f"{src_l} + {src_r}"
-    baseline = _pair_baseline(L, R, name)
+    baseline = _pair_baseline(L, R, name, src_r)
     common = dict(fx=float(L.P[0, 0]), baseline=baseline, doffs=float(R.P[0, 2] - L.P[0, 2]),
                   cx=float(L.P[0, 2]), cy=float(L.P[1, 2]),
                   image_size=L.size, source=name)

@@ -63,7 +63,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--precision", choices=("fp32", "bf16", "bf16-encoder"), default="fp32",
                    help="with --backend openvino: bf16 (AMX) or bf16-encoder (ViT bf16, head fp32); "
                    "approximations, default fp32")
-    p.add_argument("--calib", metavar="FILE", help="OpenCV YAML/XML, KITTI, Middlebury or RobotCar calibration")
+    p.add_argument("--calib", metavar="FILE", help="OpenCV YAML/XML, ROS (left camera) or Kalibr camchain YAML, "
+                   "KITTI, Middlebury or RobotCar calibration")
+    p.add_argument("--calib-right", metavar="FILE",
+                   help="with a ROS camera_calibration --calib: the right camera's YAML")
     p.add_argument("--focal", type=float, help="focal length of the rectified pair, px")
     p.add_argument("--baseline", type=float, help="baseline, metres")
     p.add_argument("--doffs", type=float, default=0.0, help="principal point offset cx_right - cx_left, px")
@@ -103,6 +106,10 @@ def _parse_save(text: str | None, calibrated: bool) -> tuple[str, ...]:
 def _calibration(args: argparse.Namespace) -> StereoCalibration | None:
     if args.calib and (args.focal is not None or args.baseline is not None):
         raise UsageError("give --calib FILE or --focal/--baseline, not both")
+    if args.calib_right and not args.calib:
+        raise UsageError("--calib-right needs --calib (the left camera's ROS calibration YAML)")
+    if args.calib_right:
+        return StereoCalibration.from_ros_yaml(args.calib, args.calib_right)
     if args.calib:
         return StereoCalibration.from_file(args.calib)
     if (args.focal is None) != (args.baseline is None):
@@ -260,7 +267,7 @@ def run_demo(args: argparse.Namespace, save: Sequence[str]) -> int:
         from skimage.data import stereo_motorcycle
     except ImportError:
         raise UsageError('--demo needs scikit-image: pip install -e ".[demo]"') from None
-    if args.calib or args.focal is not None or args.left or args.pairs:
+    if args.calib or args.calib_right or args.focal is not None or args.left or args.pairs:
         raise UsageError("--demo brings its own pair and calibration; drop the image and calibration arguments")
     left, right, gt = stereo_motorcycle()
     calib = StereoCalibration(**DEMO_CALIB, source="skimage motorcycle")

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import array
 import math
+import re
 from types import SimpleNamespace
 
 import cv2
@@ -15,12 +17,15 @@ from dtd_runtime.errors import CalibrationError, InputError
 from dtd_runtime.stereo import StereoDepth
 
 
-@pytest.fixture(scope="module")
-def rig_scene():
-    rig = synthetic.default_rig()
+def _scene(rig):
     left, right = synthetic.render_pair(rig)
     z_true, plane = synthetic.true_rectified_depth(rig)
     return rig, left, right, z_true, plane
+
+
+@pytest.fixture(scope="module")
+def rig_scene():
+    return _scene(synthetic.default_rig())
 
 
 def assert_known_depths(calib, left, right, z_true, plane):
@@ -182,26 +187,19 @@ def test_bad_calibration_files(tmp_path, name, content, match):
 
 
 # ---------------------------------------------------------------- ROS CameraInfo records
-def _stereo_rectify(rig):
-    return cv2.stereoRectify(rig.K1, rig.D1, rig.K2, rig.D2, rig.size, rig.R, rig.T.reshape(3, 1),
-                             flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)[:4]
-
-
-def camera_infos(rig, style="ros2 dict", model="plumb_bob"):
-    """Left/right CameraInfo-like records of ``rig`` as ROS's camera_calibration would publish them."""
-    R1, R2, P1, P2 = _stereo_rectify(rig)
+def camera_infos(rig, style="ros2 dict"):
+    """Left/right CameraInfo-like records of ``rig`` in the shape a ROS 2 dict, rclpy or ROS 1 message has."""
     out = []
-    for K, D, R, P in ((rig.K1, rig.D1, R1, P1), (rig.K2, rig.D2, R2, P2)):
-        fields = dict(k=K.ravel(), d=D.copy(), r=R.ravel(), p=P.ravel(), distortion_model=model,
-                      width=rig.size[0], height=rig.size[1])
+    for fields in synthetic.camera_infos(rig):
         if style == "ros2 dict":
-            out.append({k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in fields.items()})
+            out.append(fields)
         elif style == "ros2 message":  # rclpy: numpy arrays for k, r, p; array.array for d; roi, binning
-            out.append(SimpleNamespace(**fields, binning_x=0, binning_y=0,
-                                       roi=SimpleNamespace(x_offset=0, y_offset=0, width=0, height=0)))
+            arrays = {k: np.array(v) for k, v in fields.items() if k in ("k", "r", "p")}
+            out.append(SimpleNamespace(**{**fields, **arrays, "d": array.array("d", fields["d"])}, binning_x=0,
+                                       binning_y=0, roi=SimpleNamespace(x_offset=0, y_offset=0, width=0, height=0)))
         else:  # ROS 1 (rospy / rosbags ROS 1 types): upper-case tuples
-            out.append(SimpleNamespace(**{k.upper() if len(k) == 1 else k: tuple(v) if isinstance(v, np.ndarray)
-                                          else v for k, v in fields.items()}))
+            out.append(SimpleNamespace(**{k.upper() if len(k) == 1 else k: tuple(v) if isinstance(v, list) else v
+                                          for k, v in fields.items()}))
     return out
 
 
@@ -291,3 +289,243 @@ def test_bad_camera_info(infos, match):
         StereoCalibration.from_camera_info(*infos, source=("left_info", "right_info"))
     msg = str(info.value)
     assert "\n" not in msg and msg.startswith(("left_info", "right_info")), msg
+
+
+# ---------------------------------------------------------------- ROS and Kalibr YAML files
+@pytest.fixture(scope="module")
+def fisheye_scene():
+    return _scene(synthetic.fisheye_rig())
+
+
+def _write_rig(tmp_path, rig, fmt) -> list:
+    """The rig in file format ``fmt``; the paths to give (one, or left and right)."""
+    if fmt == "ros":
+        synthetic.write_ros_yaml(tmp_path / "left.yaml", tmp_path / "right.yaml", rig)
+        return [tmp_path / "left.yaml", tmp_path / "right.yaml"]
+    synthetic.write_kalibr(tmp_path / "camchain.yaml", rig)
+    return [tmp_path / "camchain.yaml"]
+
+
+def _load(paths):
+    return StereoCalibration.from_ros_yaml(*paths) if len(paths) == 2 else StereoCalibration.from_file(paths[0])
+
+
+@pytest.mark.parametrize("fmt, lens", [("ros", "pinhole"), ("ros", "fisheye"), ("kalibr", "pinhole"),
+                                       ("kalibr", "fisheye"), ("camera_info", "fisheye")])
+def test_yaml_rig_depths_within_3_percent(tmp_path, rig_scene, fisheye_scene, monkeypatch, fmt, lens):
+    """ROS YAML pair (plumb_bob / equidistant), Kalibr camchain (radtan / equidistant), equidistant CameraInfo."""
+    rig, left, right, z_true, plane = fisheye_scene if lens == "fisheye" else rig_scene
+    if fmt == "camera_info":
+        calib = StereoCalibration.from_camera_info(*camera_infos(rig))
+    else:
+        calib = _load(_write_rig(tmp_path, rig, fmt))
+    assert calib.needs_rectification and calib.distortion_model == lens and calib.image_size == rig.size
+    assert calib.baseline == pytest.approx(np.linalg.norm(rig.T), rel=1e-6)
+    maps = []
+    name = "fisheye" if lens == "fisheye" else "pinhole"
+    module = cv2.fisheye if lens == "fisheye" else cv2
+    real = module.initUndistortRectifyMap
+    monkeypatch.setattr(module, "initUndistortRectifyMap", lambda *a, **k: maps.append(name) or real(*a, **k))
+    assert_known_depths(calib, left, right, z_true, plane)
+    assert maps == [name, name]  # the lens model's maps, once per camera
+
+
+def test_ros_yaml_left_file_alone_finds_its_right_sibling(tmp_path, rig_scene):
+    rig = rig_scene[0]
+    left, right = _write_rig(tmp_path, rig, "ros")
+    for given in (left, right):
+        calib = StereoCalibration.from_file(given)
+        assert calib.source == f"{left} + {right}" and calib.baseline == pytest.approx(np.linalg.norm(rig.T))
+    lone = tmp_path / "cam.yaml"
+    lone.write_text(left.read_text())
+    with pytest.raises(CalibrationError, match="describes one camera.*--calib-right"):
+        StereoCalibration.from_file(lone)
+
+
+def test_ros_yaml_equals_camera_info_and_opencv(tmp_path, rig_scene):
+    rig = rig_scene[0]
+    ros = _load(_write_rig(tmp_path, rig, "ros"))
+    info = StereoCalibration.from_camera_info(*camera_infos(rig))
+    synthetic.write_opencv_yaml(tmp_path / "cv.yml", rig)
+    cv = StereoCalibration.from_file(tmp_path / "cv.yml")
+    for c in (info, cv):
+        assert (ros.fx, ros.baseline, ros.doffs, ros.cx, ros.cy) == pytest.approx(
+            (c.fx, c.baseline, c.doffs, c.cx, c.cy))
+
+
+def _infer_depth(tmp_path, calib_args, left, right, monkeypatch, capsys):
+    from dtd_runtime.cli.infer import main
+
+    monkeypatch.delenv("DTD_MODEL", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "empty-cache"))
+    cv2.imwrite(str(tmp_path / "l.png"), left)
+    cv2.imwrite(str(tmp_path / "r.png"), right)
+    code = main([str(tmp_path / "l.png"), str(tmp_path / "r.png"), *map(str, calib_args), "--out-dir",
+                 str(tmp_path / "out"), "--save", "depth", "--no-progress"])
+    return code, capsys.readouterr().err
+
+
+@pytest.mark.parametrize("fmt, lens", [("ros", "pinhole"), ("kalibr", "fisheye"), ("cv2", "pinhole")])
+def test_dtd_infer_with_ros_and_kalibr_files(tmp_path, rig_scene, fisheye_scene, monkeypatch, capsys, fmt, lens):
+    """dtd-infer --calib [--calib-right] finds the known depths (cv2: a cv2.FileStorage-written calib.yml)."""
+    rig, left, right, z_true, plane = fisheye_scene if lens == "fisheye" else rig_scene
+    if fmt == "cv2":
+        _write_cv2(tmp_path / "calib.yml", rig, "everything")
+    paths = [tmp_path / "calib.yml"] if fmt == "cv2" else _write_rig(tmp_path, rig, fmt)
+    args = ["--calib", paths[0]] + (["--calib-right", paths[1]] if len(paths) == 2 else [])
+    code, err = _infer_depth(tmp_path, args, left, right, monkeypatch, capsys)
+    assert code == 0, err
+    depth = np.load(tmp_path / "out" / "l_depth.npy")
+    for i, pl in enumerate(synthetic.PLANES):
+        region = cv2.erode(((plane == i) & (depth > 0)).astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+        rel = np.abs(depth[region] - z_true[region]) / z_true[region]
+        assert region.sum() > 5000 and np.median(rel) < 0.03 and np.mean(rel < 0.03) > 0.9, (pl.z, np.median(rel))
+
+
+def test_calib_right_without_calib_is_a_usage_error(tmp_path, rig_scene, monkeypatch, capsys):
+    rig, left, right, _, _ = rig_scene
+    paths = _write_rig(tmp_path, rig, "ros")
+    code, err = _infer_depth(tmp_path, ["--calib-right", paths[1]], left, right, monkeypatch, capsys)
+    assert code == 2 and "--calib-right needs --calib" in err and not (tmp_path / "out").exists()
+
+
+# ---------------------------------------------------------------- OpenCV FileStorage as cv2 writes it
+def _write_cv2(path, rig, variant):
+    """A calib file written by cv2.FileStorage; ``variant`` adds what cv2 users commonly save."""
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    one_d = variant in ("1-D arrays", "everything")
+    fs.write("image_size", np.array(rig.size) if one_d else np.array(rig.size, np.int32).reshape(1, 2))
+    for name, value in (("K1", rig.K1), ("D1", rig.D1), ("K2", rig.K2), ("D2", rig.D2), ("R", rig.R), ("T", rig.T)):
+        if not one_d and value.ndim == 1:  # as write_opencv_yaml: D as 1xN, T as 3x1 (2-D opencv-matrix)
+            value = value.reshape(3, 1) if name == "T" else value.reshape(1, -1)
+        fs.write(name, value)
+    if variant in ("extra 1-D array", "everything"):
+        fs.write("per_view_errors", np.array([0.21, 0.18, 0.25]))
+        fs.write("rms", 0.21)
+        fs.write("E", np.eye(3))
+    if variant in ("nested map", "everything"):
+        fs.startWriteStruct("calibration_info", cv2.FileNode_MAP)
+        fs.write("date", "2026-12-15")
+        fs.write("board", np.array([9, 6]))
+        fs.startWriteStruct("deeper", cv2.FileNode_MAP)
+        fs.write("square_mm", 25.0)
+        fs.endWriteStruct()
+        fs.endWriteStruct()
+        fs.startWriteStruct("views", cv2.FileNode_SEQ)
+        fs.write("", np.eye(3))
+        fs.endWriteStruct()
+    fs.release()
+
+
+@pytest.mark.parametrize("ext", [".yml", ".xml"])
+@pytest.mark.parametrize("variant", ["1-D arrays", "extra 1-D array", "nested map", "everything"])
+def test_cv2_written_filestorage_loads(tmp_path, rig_scene, ext, variant):
+    """Issue 15 item 3: image_size = np.array([640, 480]), 1-D D1/T (!!opencv-nd-matrix), extra keys ignored."""
+    rig = rig_scene[0]
+    _write_cv2(tmp_path / f"calib{ext}", rig, variant)
+    if variant in ("1-D arrays", "everything"):
+        assert "opencv-nd-matrix" in (tmp_path / f"calib{ext}").read_text()  # what cv2 writes for 1-D arrays
+    calib = StereoCalibration.from_file(tmp_path / f"calib{ext}")
+    ref = StereoCalibration.from_rig(rig.K1, rig.D1, rig.K2, rig.D2, rig.R, rig.T, rig.size)
+    assert calib.image_size == rig.size
+    assert (calib.fx, calib.baseline, calib.doffs) == pytest.approx((ref.fx, ref.baseline, ref.doffs), rel=1e-12)
+
+
+def test_cv2_written_filestorage_depths_within_3_percent(tmp_path, rig_scene):
+    rig, left, right, z_true, plane = rig_scene
+    _write_cv2(tmp_path / "calib.yml", rig, "everything")
+    assert_known_depths(StereoCalibration.from_file(tmp_path / "calib.yml"), left, right, z_true, plane)
+
+
+_ND = "!!opencv-nd-matrix\n   sizes: [ {s} ]\n   dt: d\n   data: [ {d} ]\n"
+
+
+@pytest.mark.parametrize("edit, match", [
+    (lambda t: t.replace("K1: " + MAT.format(r=3, c=3, d="600, 0, 320, 0, 600, 240, 0, 0, 1"),
+                         "K1: !!opencv-matrix\n   rows: 3\n   dt: d\n   data: [1, 2, 3]\n"),
+     "K1: malformed opencv-matrix \\(needs integer rows, cols and a data list\\)"),
+    (lambda t: t + "D1: " + _ND.format(s="x", d="0.1, 0, 0, 0, 0"), "D1: malformed opencv-nd-matrix"),
+    (lambda t: t + "D1: " + _ND.format(s="5", d="0.1, 0, 0"), "D1: opencv-matrix of 5 with 3 values"),
+    (lambda t: t + "D2: " + _ND.format(s="5", d="0.1, a, 0, 0, 0"), "D2: opencv-matrix data holds non-numeric"),
+    (lambda t: t.replace("image_size: [640, 480]", "image_size:\n   width: 640\n   height: 480"),
+     "image_size is a map of width, height, expected a matrix"),
+    (lambda t: t + "per_view_errors: " + _ND.format(s="x", d="1") + "extra:\n   a: 1\n", None),  # unused: ignored
+])
+def test_opencv_malformed_matrix_names_its_key(tmp_path, edit, match):
+    path = tmp_path / "calib.yml"
+    path.write_text(edit(_yaml()))
+    if match is None:
+        assert StereoCalibration.from_file(path).fx == 600
+        return
+    with pytest.raises(CalibrationError, match=match):
+        StereoCalibration.from_file(path)
+
+
+def _drop_block(key):
+    """Remove a top-level (ROS) or camera-level (Kalibr) YAML entry and its indented lines."""
+    def edit(text):
+        out, skipping = [], None
+        for line in text.splitlines(keepends=True):
+            indent = len(line) - len(line.lstrip())
+            if skipping is not None and (indent > skipping or line.lstrip().startswith("- ")):
+                continue
+            skipping = None
+            if line.strip().startswith(f"{key}:"):
+                skipping = indent
+                continue
+            out.append(line)
+        return "".join(out)
+    return edit
+
+
+def _sub(old, new, count=1):
+    return lambda text: text.replace(old, new, count)
+
+
+_TX = repr(float(synthetic.camera_infos(synthetic.default_rig())[1]["p"][3]))
+#: (format, file edited, edit, message regex naming the key)
+BAD_YAML = {
+    "ROS missing projection_matrix": ("ros", "right.yaml", _drop_block("projection_matrix"),
+                                      "lacks .*projection_matrix"),
+    "ROS camera_matrix wrong shape": ("ros", "left.yaml", _sub("rows: 3\n  cols: 3", "rows: 2\n  cols: 3"),
+                                      "camera_matrix is 2x3 but its data holds 9 values"),
+    "ROS non-finite camera_matrix": ("ros", "left.yaml", _sub("data: [600.0", "data: [.nan"),
+                                     "camera_matrix contains non-finite"),
+    "ROS zero baseline": ("ros", "right.yaml", _sub(_TX, "0.0"), r"zero baseline \(the right projection_matrix\[0,3\]"),
+    "ROS unknown distortion model": ("ros", "left.yaml", _sub("plumb_bob", "fov"),
+                                     "distortion_model='fov' is not supported"),
+    "ROS malformed YAML": ("ros", "right.yaml", _sub("data: [603.0,", "data: [603.0, ["), "malformed YAML"),
+    "Kalibr missing cam1": ("kalibr", "camchain.yaml", lambda t: t[:t.index("cam1:")], "lacks cam1"),
+    "Kalibr missing T_cn_cnm1": ("kalibr", "camchain.yaml", _drop_block("T_cn_cnm1"), "cam1.T_cn_cnm1 is missing"),
+    "Kalibr missing intrinsics": ("kalibr", "camchain.yaml", _drop_block("intrinsics"), "cam0.intrinsics is missing"),
+    "Kalibr T_cn_cnm1 wrong shape": ("kalibr", "camchain.yaml", _sub("  - [0.0, 0.0, 0.0, 1.0]\n", ""),
+                                     r"cam1.T_cn_cnm1 has 12 values, expected shape \(4, 4\)"),
+    "Kalibr non-finite intrinsics": ("kalibr", "camchain.yaml", _sub("intrinsics: [600.0", "intrinsics: [.inf"),
+                                     "cam0.intrinsics contains non-finite"),
+    "Kalibr zero baseline": ("kalibr", "camchain.yaml", lambda t: t.replace(", -0.2]", ", 0.0]").replace(
+        ", 0.003]", ", 0.0]").replace(", 0.002]", ", 0.0]"), r"cam1.T_cn_cnm1 translation \|t\| \(baseline\)=0.0"),
+    "Kalibr unknown distortion model": ("kalibr", "camchain.yaml", _sub("radtan", "fov"),
+                                        "cam0.distortion_model='fov' is not supported"),
+    "Kalibr omni camera": ("kalibr", "camchain.yaml", _sub("camera_model: pinhole", "camera_model: omni"),
+                           "cam0.camera_model='omni' is not supported"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_YAML))
+def test_bad_ros_and_kalibr_files(tmp_path, rig_scene, monkeypatch, capsys, case):
+    """Library and dtd-infer: CalibrationError naming the file and the key, exit code 4, no output."""
+    fmt, name, edit, match = BAD_YAML[case]
+    rig, left, right, _, _ = rig_scene
+    paths = _write_rig(tmp_path, rig, fmt)
+    bad = tmp_path / name
+    text = bad.read_text()
+    bad.write_text(edit(text))
+    assert bad.read_text() != text
+    with pytest.raises(CalibrationError, match=match) as info:
+        _load(paths)
+    assert str(info.value).startswith(str(bad)) and "\n" not in str(info.value)
+    args = ["--calib", paths[0]] + (["--calib-right", paths[1]] if len(paths) == 2 else [])
+    code, err = _infer_depth(tmp_path, args, left, right, monkeypatch, capsys)
+    lines = [ln for ln in err.strip().splitlines() if "using the SGM backend" not in ln]
+    assert code == 4 and len(lines) == 1 and lines[0].startswith(f"dtd-infer: error: {bad}"), err
+    assert re.search(match, lines[0]) and not (tmp_path / "out").exists()

@@ -31,7 +31,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from dtd_runtime import calibration as cal
+from dtd_runtime import calibration as cal, calibration_yaml as cal_yaml
 from dtd_runtime.calibration import StereoCalibration
 from dtd_runtime.contract import REQUIRED_KEYS, build_metadata, parse_contract
 from dtd_runtime.errors import DTDError
@@ -220,8 +220,42 @@ ROBOTCAR_LEFT = ("983.044006 983.044006 643.646973 493.378998\n0.000000 0.000000
                  "1.000000 0.000000 0.000000 0.000000\n0.000000 1.000000 0.000000 0.000000\n"
                  "0.000000 0.000000 0.000000 1.000000\n")
 ROBOTCAR_RIGHT = ROBOTCAR_LEFT.replace("1.000000 0.000000 0.000000 0.000000", "1.000000 0.000000 0.000000 0.239983")
+
+
+def _cv2_written_yaml() -> str:
+    """A calibration as cv2.FileStorage writes it: 1-D arrays as opencv-nd-matrix, unused extra keys, a nested map."""
+    fs = cv2.FileStorage(".yml", cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_MEMORY)
+    for key, value in (("image_size", np.array([640, 480])), ("K1", np.array([[600.0, 0, 320], [0, 600, 240], [0, 0, 1]])),
+                       ("D1", np.array([0.01, -0.02, 0, 0, 0])), ("R", np.eye(3)), ("T", np.array([-0.12, 0.001, 0])),
+                       ("per_view_errors", np.array([0.2, 0.3]))):
+        fs.write(key, value)
+    fs.write("K2", np.array([[600.0, 0, 320], [0, 600, 240], [0, 0, 1]]))
+    fs.startWriteStruct("info", cv2.FileNode_MAP)
+    fs.write("board", np.array([9, 6]))
+    fs.endWriteStruct()
+    return fs.releaseAndGetString()
+
+
+OPENCV_YAML_CV2 = _cv2_written_yaml()
+_ROS_MAT = "{k}:\n  rows: {r}\n  cols: {c}\n  data: [{d}]\n"
+ROS_LEFT, ROS_RIGHT = (
+    "image_width: 640\nimage_height: 480\ncamera_name: " + name + "\n"
+    + _ROS_MAT.format(k="camera_matrix", r=3, c=3, d="600.0, 0.0, 320.0, 0.0, 600.0, 240.0, 0.0, 0.0, 1.0")
+    + "distortion_model: plumb_bob\n" + _ROS_MAT.format(k="distortion_coefficients", r=1, c=5, d="-0.1, 0.02, 0.0, 0.0, 0.0")
+    + _ROS_MAT.format(k="rectification_matrix", r=3, c=3, d="1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0")
+    + _ROS_MAT.format(k="projection_matrix", r=3, c=4, d=f"600.0, 0.0, 320.0, {tx}, 0.0, 600.0, 240.0, 0.0, 0.0, 0.0, 1.0, 0.0")
+    for name, tx in (("left", "0.0"), ("right", "-72.0")))
+KALIBR = ("cam0:\n  camera_model: pinhole\n  distortion_coeffs: [-0.28, 0.07, 0.0002, 1.7e-05]\n  distortion_model: radtan\n"
+          "  intrinsics: [458.654, 457.296, 367.215, 248.375]\n  resolution: [752, 480]\n  rostopic: /cam0/image_raw\n"
+          "cam1:\n  T_cn_cnm1:\n  - [0.99999, 0.00231, 0.00037, -0.11007]\n  - [-0.00231, 0.99996, 0.00814, 0.00039]\n"
+          "  - [-0.00035, -0.00814, 0.99996, -0.00085]\n  - [0.0, 0.0, 0.0, 1.0]\n  camera_model: pinhole\n"
+          "  distortion_coeffs: [-0.28, 0.07, -0.0001, -3.6e-05]\n  distortion_model: radtan\n"
+          "  intrinsics: [457.587, 456.134, 379.999, 255.238]\n  resolution: [752, 480]\n  rostopic: /cam1/image_raw\n")
+KALIBR_EQUI = KALIBR.replace("radtan", "equidistant")
 CALIB_SEEDS = {
-    "opencv_yaml": ("calib.yml", [OPENCV_YAML.encode()]),
+    "opencv_yaml": ("calib.yml", [OPENCV_YAML.encode(), OPENCV_YAML_CV2.encode()]),
+    "ros_yaml": ("left.yaml", [ROS_LEFT.encode()]),
+    "kalibr": ("camchain.yaml", [KALIBR.encode(), KALIBR_EQUI.encode()]),
     "opencv_xml": ("calib.xml", [OPENCV_XML.encode()]),
     "kitti": ("calib_cam_to_cam.txt", [KITTI.encode(), KITTI_ODOMETRY.encode()]),
     "middlebury": ("calib.txt", [MIDDLEBURY.encode()]),
@@ -233,6 +267,7 @@ def test_seeds_are_valid():
     """Every seed parses: the mutations start from real files."""
     with tempfile.TemporaryDirectory() as tmp:
         (Path(tmp) / "stereo_wide_right.txt").write_text(ROBOTCAR_RIGHT)
+        (Path(tmp) / "right.yaml").write_text(ROS_RIGHT)
         for name, seeds in CALIB_SEEDS.values():
             for seed in seeds:
                 (Path(tmp) / name).write_bytes(seed)
@@ -251,6 +286,7 @@ def test_seeds_are_valid():
 def calib_dir():
     with tempfile.TemporaryDirectory() as tmp:
         (Path(tmp) / "stereo_wide_right.txt").write_text(ROBOTCAR_RIGHT)
+        (Path(tmp) / "right.yaml").write_text(ROS_RIGHT)
         yield Path(tmp)
 
 
@@ -275,6 +311,9 @@ _TEXT_READERS = {
     "kitti": lambda text: cal._from_kitti(text, "fuzz"),
     "middlebury": lambda text: cal._from_middlebury(text, "fuzz"),
     "robotcar_rows": lambda text: cal._robotcar_rows(text),
+    "ros_yaml": lambda text: cal_yaml.from_camera_info(cal_yaml.ros_yaml_camera(text, "fuzz"),
+                                                        cal_yaml.ros_yaml_camera(ROS_RIGHT, "right")),
+    "kalibr": lambda text: cal_yaml.from_kalibr(text, "fuzz"),
 }
 _ALL_CALIB_SEEDS = [s for _, seeds in CALIB_SEEDS.values() for s in seeds]
 
