@@ -93,7 +93,7 @@ def time_onnxruntime(model: onnx.ModelProto, threads: int, runs: int) -> float:
 def time_openvino(model: onnx.ModelProto, threads: int, runs: int) -> float:
     import openvino as ov
 
-    from dtd_runtime.openvino_backend import compile_config
+    from dtd_runtime.backends.openvino import compile_config
 
     core = ov.Core()
     compiled = core.compile_model(core.read_model(model.SerializeToString(), b""), "CPU",
@@ -107,7 +107,7 @@ def time_openvino(model: onnx.ModelProto, threads: int, runs: int) -> float:
 
 def timers() -> dict:
     """The runtimes to time on: onnxruntime, and OpenVINO when the ``[openvino]`` extra is installed."""
-    from dtd_runtime.openvino_backend import openvino_version
+    from dtd_runtime.backends.openvino import openvino_version
 
     found = {"onnxruntime": time_onnxruntime}
     if openvino_version():

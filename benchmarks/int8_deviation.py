@@ -49,7 +49,7 @@ class OpenVinoSession:
     """An OpenVinoBackend behind onnxruntime's ``run(output_names, feeds)`` (outputs in OUTPUT_NAMES order)."""
 
     def __init__(self, path: Path, threads: int, precision: str) -> None:
-        from dtd_runtime.openvino_backend import OpenVinoBackend
+        from dtd_runtime.backends.openvino import OpenVinoBackend
 
         self.backend = OpenVinoBackend(path, threads=threads, precision=precision)
 

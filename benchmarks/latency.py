@@ -60,7 +60,7 @@ def worker(kind: str, path: str, threads: int, runs: int, warmup: int, pair_file
         feeds = {"left": left, "right": right}
         fn = lambda: sess.run(["disparity"], feeds)[0]  # noqa: E731
     elif kind.startswith("ov"):  # the fused export on OpenVINO's CPU plugin, through the runtime's backend
-        from dtd_runtime.openvino_backend import OpenVinoBackend
+        from dtd_runtime.backends.openvino import OpenVinoBackend
 
         net = OpenVinoBackend(path, threads=threads, precision=OV_PRECISION[kind])
         feeds = {"left": left, "right": right}
@@ -167,10 +167,10 @@ def main(argv=None) -> int:
         fused8, _ = fuse_contrib_ops(onnx.load(args.int8))
         onnx.save(fused8, tmp / "int8_mha.onnx")
         models["ort-int8-mha"] = str(tmp / "int8_mha.onnx")
-    from dtd_runtime.openvino_backend import openvino_version
+    from dtd_runtime.backends.openvino import openvino_version
 
     if openvino_version():  # optional extra [openvino]
-        from dtd_runtime.openvino_backend import ENCODER_OUTPUTS
+        from dtd_runtime.contract import ENCODER_OUTPUTS
 
         models["ov-fp32"] = models["ov-bf16"] = models["ort-fp32-mha"]
         if set(ENCODER_OUTPUTS) <= {o for node in fused.graph.node for o in node.output}:

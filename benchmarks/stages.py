@@ -163,10 +163,10 @@ def profile_openvino(path: str, *, threads: int = 2, runs: int = 3, warmup: int 
     """Mean seconds per stage from OpenVINO's per-node counters (``PERF_COUNT``), in execution order."""
     import openvino as ov
 
-    from dtd_runtime.openvino_backend import PRECISIONS, compile_config
+    from dtd_runtime.backends.openvino import PRECISION_HINTS, compile_config
 
     stage_of, _ = graph_stages(onnx.load(path))
-    compiled = ov.Core().compile_model(path, "CPU", compile_config(PRECISIONS[precision][0], threads, PERF_COUNT=True))
+    compiled = ov.Core().compile_model(path, "CPU", compile_config(PRECISION_HINTS[precision][0], threads, PERF_COUNT=True))
     request = compiled.create_infer_request()
     feeds = {i.get_any_name(): np.random.default_rng(k).random(list(i.get_shape()), dtype=np.float32)
              for k, i in enumerate(compiled.inputs)}

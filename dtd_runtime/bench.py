@@ -107,7 +107,7 @@ def machine_slug() -> str:
 def machine_info() -> dict[str, Any]:
     import onnxruntime
 
-    from dtd_runtime.openvino_backend import openvino_version
+    from dtd_runtime.backends.openvino import openvino_version
 
     return {
         "cpu": cpu_model(),

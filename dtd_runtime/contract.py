@@ -30,6 +30,19 @@ PREFIX = "dtd."
 
 INPUT_NAMES = ("left", "right")
 OUTPUT_NAMES = ("disparity", "mask")
+#: the encoder's two features (coarse, fine) where the head reads them; dtd-export names these
+#: tensors so a runtime can split the graph there (OpenVINO's ``bf16-encoder``)
+ENCODER_OUTPUTS = ("encoder_coarse", "encoder_fine")
+
+#: precisions a model file holds (``dtd.precision``)
+MODEL_PRECISIONS = ("fp32", "int8")
+#: runtime precisions (``StereoDepth(precision=...)``, ``--precision``) -> what each means;
+#: :data:`dtd_runtime.backends.BACKENDS` says which backend runs which
+PRECISIONS = {
+    "fp32": "the model file's own precision (fp32, or int8 for a quantized file)",
+    "bf16": "OpenVINO on CPUs with native bf16 (AMX): products, attention and element-wise ops in bf16",
+    "bf16-encoder": "OpenVINO: the ViT encoder in bf16, the head (mask ... refinement) in fp32",
+}
 
 KEY_CONTRACT_VERSION = PREFIX + "contract_version"
 KEY_CONFIG = PREFIX + "config"
@@ -73,7 +86,7 @@ class ModelContract:
     input_width: int
     weights: str  # "trained" or "random"
     package_version: str
-    precision: str  # "fp32" or "int8"
+    precision: str  # one of MODEL_PRECISIONS
     export_date: str = ""
     source_sha256: dict[str, str] = field(default_factory=dict)
     quantization_deviation: dict[str, Any] = field(default_factory=dict)
@@ -214,8 +227,8 @@ def parse_contract(meta: Mapping[str, str], *, source: str = "model",
     if not isinstance(weights, str) or weights not in ("trained", "random"):
         raise ModelError(f"{source}: weights={_short(weights)}, expected 'trained' or 'random'")
     precision = meta[KEY_PRECISION]
-    if not isinstance(precision, str) or precision not in ("fp32", "int8"):
-        raise ModelError(f"{source}: precision={_short(precision)}, expected 'fp32' or 'int8'")
+    if not isinstance(precision, str) or precision not in MODEL_PRECISIONS:
+        raise ModelError(f"{source}: precision={_short(precision)}, expected {' or '.join(map(repr, MODEL_PRECISIONS))}")
     export_date = meta.get(KEY_EXPORT_DATE, "")
     return ModelContract(
         contract_version=version,

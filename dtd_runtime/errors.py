@@ -45,6 +45,17 @@ class OutputError(DTDError):
     exit_code = 6
 
 
+def first_line(exc: BaseException, limit: int | None = None) -> str:
+    """The first non-empty line of ``str(exc)`` (the exception's class name when it has no message).
+
+    What an error line quotes of a third-party exception (onnxruntime, OpenVINO, onnx, torch),
+    whose messages run over many lines; ``limit``: at most that many characters.
+    """
+    lines = str(exc).strip().splitlines()
+    line = lines[0].strip() if lines else type(exc).__name__
+    return line if limit is None else line[:limit]
+
+
 #: exit codes of the CLIs, documented in README.md
 EXIT_CODES = {
     "ok": 0,

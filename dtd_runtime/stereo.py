@@ -9,7 +9,7 @@ Pipeline of :meth:`StereoDepth.predict`:
    a uint16 pair shares one bit depth);
 4. crop the bottom ``crop_bottom`` fraction of rows (e.g. 0.2 drops a car
    bonnet, as the DTD authors keep the top 4/5 of RobotCar frames);
-5. network (onnxruntime or OpenVINO): resize to the model's input size, run, scale disparity by
+5. network (a :mod:`dtd_runtime.backends` backend: onnxruntime or OpenVINO): resize to the model's input size, run, scale disparity by
    (cropped width / network width) and resize it back with valid-normalised
    interpolation; SGM: match at full resolution;
 6. cropped rows get disparity 0 and mask False; depth = fx * B / (d + doffs),
@@ -26,20 +26,18 @@ import os
 import time
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import TYPE_CHECKING, Mapping
+from typing import Mapping
 
 import cv2
 import numpy as np
 
+from dtd_runtime.backends import backend_info, new_backend, resolve_precision
+from dtd_runtime.backends.base import NetworkBackend
 from dtd_runtime.calibration import StereoCalibration
 from dtd_runtime.errors import InputError, UsageError
 from dtd_runtime.geometry import disparity_to_depth, resize_disparity
 from dtd_runtime.image import DEFAULT_MAX_PIXELS, check_image, to_float_rgb, uint16_bits
 from dtd_runtime.sgm import SGMParams, sgm_disparity
-
-if TYPE_CHECKING:
-    from dtd_runtime.onnx_backend import OnnxBackend
-    from dtd_runtime.openvino_backend import OpenVinoBackend
 
 #: smallest image side accepted, px
 MIN_SIDE = 32
@@ -76,10 +74,6 @@ def _readonly(a: np.ndarray | None) -> np.ndarray | None:
     return a
 
 
-#: backends that run an exported DTD model
-NETWORK_BACKENDS = ("onnx", "openvino")
-
-
 class StereoDepth:
     """Stereo depth with an exported DTD ONNX model (``model=PATH``) or OpenCV SGM (``backend="sgm"``).
 
@@ -87,7 +81,7 @@ class StereoDepth:
     file on OpenVINO's CPU plugin, optional extra ``[openvino]``) or "sgm".
     ``precision``: "fp32" (default) or, with backend "openvino", "bf16" (AMX) or
     "bf16-encoder" (ViT in bf16, head in fp32); both approximations, see
-    :mod:`dtd_runtime.openvino_backend`.
+    :mod:`dtd_runtime.backends.openvino`.
     ``calibration``: a :class:`StereoCalibration` or a path to a calibration
     file; without one, depth is None. ``color_order``: "rgb" (default) or
     "bgr" (arrays from ``cv2.imread``) for 3/4-channel inputs. ``threads``:
@@ -100,17 +94,13 @@ class StereoDepth:
                  calibration: StereoCalibration | str | os.PathLike | None = None, threads: int = 2,
                  color_order: str = "rgb", crop_bottom: float = 0.0, sgm_params: SGMParams | None = None,
                  max_pixels: int = DEFAULT_MAX_PIXELS, bits: int | None = None, precision: str = "fp32") -> None:
-        if backend not in (None, *NETWORK_BACKENDS, "sgm"):
-            raise UsageError(f"backend={backend!r}, expected 'onnx', 'openvino' or 'sgm'")
+        if backend is not None:
+            backend_info(backend)
         if model is not None and backend == "sgm":
             raise UsageError("give either model=PATH or backend='sgm', not both")
         if model is None and backend != "sgm":
             raise UsageError("no model: pass model=PATH (an exported DTD .onnx) or backend='sgm'")
-        if precision not in ("fp32", "bf16", "bf16-encoder"):
-            raise UsageError(f"precision={precision!r}, expected 'fp32', 'bf16' or 'bf16-encoder'")
-        if precision != "fp32" and backend != "openvino":
-            raise UsageError(f"precision={precision!r} needs backend='openvino' (onnxruntime and SGM run the "
-                             f"model's own precision)")
+        precision = resolve_precision(backend or "onnx", precision)
         if color_order not in ("rgb", "bgr"):
             raise UsageError(f"color_order={color_order!r}, expected 'rgb' or 'bgr'")
         if not isinstance(crop_bottom, numbers.Real) or isinstance(crop_bottom, bool) or not 0.0 <= crop_bottom < 0.9:
@@ -136,23 +126,14 @@ class StereoDepth:
         self.max_pixels = int(max_pixels)
         self.bits = None if bits is None else int(bits)
         self.sgm_params = sgm_params or SGMParams()
-        #: the network backend (None for SGM): OnnxBackend or OpenVinoBackend
-        self.network: "OnnxBackend | OpenVinoBackend | None" = None
-        if backend == "openvino":
-            from dtd_runtime.openvino_backend import OpenVinoBackend
-
-            self.network = OpenVinoBackend(model, threads=threads, precision=precision)
-            self.backend = "openvino"
-        elif model is not None:
-            from dtd_runtime.onnx_backend import OnnxBackend
-
-            self.network = OnnxBackend(model, threads=threads)
-            self.backend = "onnx"
-        else:
-            self.backend = "sgm"
+        #: the network backend (None for SGM), from :func:`dtd_runtime.backends.new_backend`
+        self.network: NetworkBackend | None = None
+        if model is not None:
+            self.network = new_backend(backend or "onnx", model, threads=threads, precision=precision)
+        #: the registry name of the backend that runs: one of dtd_runtime.backends.BACKENDS
+        self.backend = "sgm" if self.network is None else self.network.name
         #: "fp32"/"int8" (the model file's, onnxruntime), "fp32"/"bf16"/"bf16-encoder" (OpenVINO) or "classical" (SGM)
-        self.precision = ("classical" if self.network is None else
-                          precision if backend == "openvino" else self.network.contract.precision)
+        self.precision = "classical" if self.network is None else self.network.precision
 
     def _check_pair(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         left, right = check_image(left, "left image"), check_image(right, "right image")

@@ -19,7 +19,7 @@ from typing import Any, Mapping
 
 import torch
 
-from dtd_runtime.errors import ModelError, UsageError
+from dtd_runtime.errors import ModelError, UsageError, first_line
 from dtd_runtime.io import atomic_output
 from export.config import DTDConfig
 
@@ -49,7 +49,7 @@ def read_weights_file(path: str | os.PathLike) -> tuple[Any, str]:
     try:
         obj = torch.load(p, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        first = first_line(exc)
         raise ModelError(
             f"checkpoint {str(p)!r} refused: it is not a plain tensor file (weights_only load failed: {first})"
         ) from None

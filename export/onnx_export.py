@@ -35,7 +35,7 @@ from torch import nn
 
 from dtd_runtime import __version__
 from dtd_runtime.contract import INPUT_NAMES, OUTPUT_NAMES, build_metadata
-from dtd_runtime.errors import ModelError, OutputError, UsageError
+from dtd_runtime.errors import ModelError, OutputError, UsageError, first_line
 from dtd_runtime.io import write_bytes_atomic
 from export import LoadedModel
 from export.model import DTDNet
@@ -197,7 +197,7 @@ def finalize(proto: onnx.ModelProto, metadata: Mapping[str, str], *, doc: str = 
     try:
         onnx.checker.check_model(proto, full_check=True)
     except onnx.checker.ValidationError as exc:
-        raise ModelError(f"exported model fails onnx.checker (full_check): {str(exc).splitlines()[0]}") from None
+        raise ModelError(f"exported model fails onnx.checker (full_check): {first_line(exc)}") from None
     return proto.SerializeToString()
 
 
@@ -278,7 +278,7 @@ def ort_session(model: str | os.PathLike | bytes, threads: int | None = None):
         return ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
     except Exception as exc:  # onnxruntime raises its own Fail/InvalidGraph/... types
         where = "model bytes" if isinstance(model, (bytes, bytearray)) else repr(str(model))
-        raise ModelError(f"onnxruntime cannot load {where}: {str(exc).splitlines()[0][:300]}") from None
+        raise ModelError(f"onnxruntime cannot load {where}: {first_line(exc, 300)}") from None
 
 
 def run_session(session, left: Any, right: Any) -> dict[str, np.ndarray]:
@@ -330,5 +330,5 @@ def read_metadata(path: str | os.PathLike) -> dict[str, str]:
     try:
         proto = onnx.load(str(path), load_external_data=False)
     except Exception as exc:  # protobuf DecodeError, OSError, ...: one line at this boundary
-        raise ModelError(f"cannot read ONNX model {str(path)!r}: {str(exc).splitlines()[0][:200]}") from None
+        raise ModelError(f"cannot read ONNX model {str(path)!r}: {first_line(exc, 200)}") from None
     return {p.key: p.value for p in proto.metadata_props}

@@ -29,7 +29,7 @@ import numpy as np
 import onnx
 
 from dtd_runtime.contract import build_metadata, parse_contract
-from dtd_runtime.errors import InputError, ModelError, UsageError
+from dtd_runtime.errors import InputError, ModelError, UsageError, first_line
 from dtd_runtime.io import write_bytes_atomic
 from export.onnx_export import check_output_path, finalize, ort_session, read_metadata, run_session
 
@@ -232,7 +232,7 @@ def quantize_int8(fp32_path: str | os.PathLike, out_path: str | os.PathLike, *,
         try:
             qpath = _quantize(fp32_path, Path(tmp), mode, calibration, scope)
         except (OSError, RuntimeError, ValueError, TypeError, onnx.checker.ValidationError) as exc:
-            raise ModelError(f"int8 quantization of {str(fp32_path)!r} failed: {str(exc).splitlines()[0]}") from exc
+            raise ModelError(f"int8 quantization of {str(fp32_path)!r} failed: {first_line(exc)}") from exc
         deviation = measure_deviation(fp32_path, qpath, pairs, data=data)
         deviation["mode"] = (f"{mode}: {scope} weight MatMuls u8s8 (weights int8 per tensor, activations uint8 "
                              "per call), Conv fp32" if mode == "dynamic" else

@@ -13,7 +13,7 @@ import sys
 from typing import Sequence
 
 from dtd_runtime.bench import BenchReport, benchmark
-from dtd_runtime.cli.common import ArgumentParser, run_cli
+from dtd_runtime.cli.common import ArgumentParser, add_backend_arguments, run_cli
 from dtd_runtime.errors import UsageError
 from dtd_runtime.io import write_bytes_atomic
 
@@ -21,11 +21,7 @@ from dtd_runtime.io import write_bytes_atomic
 def build_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(prog="dtd-bench", description=__doc__.split("\n\n")[0])
     p.add_argument("--model", help="exported DTD .onnx")
-    p.add_argument("--backend", choices=("onnx", "openvino", "sgm"),
-                   help="onnx (default with --model), openvino (the model on OpenVINO, extra [openvino]) or sgm")
-    p.add_argument("--precision", choices=("fp32", "bf16", "bf16-encoder"), default="fp32",
-                   help="with --backend openvino: bf16 (AMX) or bf16-encoder (ViT bf16, head fp32); "
-                   "approximations, default fp32")
+    add_backend_arguments(p)
     p.add_argument("--threads", type=int, default=2, help="inference threads (default 2)")
     p.add_argument("--runs", type=int, default=10, help="timed runs (default 10)")
     p.add_argument("--warmup", type=int, default=2, help="untimed warm-up runs (default 2)")

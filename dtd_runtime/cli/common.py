@@ -14,6 +14,8 @@ import sys
 import traceback
 from typing import Callable, Iterator, Sequence
 
+from dtd_runtime.backends import BACKENDS
+from dtd_runtime.contract import PRECISIONS
 from dtd_runtime.errors import DTDError, UsageError
 
 
@@ -22,6 +24,15 @@ class ArgumentParser(argparse.ArgumentParser):
 
     def error(self, message: str) -> None:
         raise UsageError(message)
+
+
+def add_backend_arguments(p: argparse.ArgumentParser) -> None:
+    """``--backend`` and ``--precision``, as dtd-infer and dtd-bench take them (names from the registry)."""
+    p.add_argument("--backend", choices=tuple(BACKENDS),
+                   help="; ".join(f"{b.name}: {b.summary}" for b in BACKENDS.values()))
+    p.add_argument("--precision", choices=tuple(PRECISIONS), default="fp32",
+                   help="; ".join(f"{name}: {what}" for name, what in PRECISIONS.items()) + " (default fp32; "
+                   "the bf16 modes are approximations)")
 
 
 @contextlib.contextmanager

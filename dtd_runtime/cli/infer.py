@@ -30,12 +30,12 @@ from typing import Iterator, Sequence
 import numpy as np
 
 from dtd_runtime.calibration import StereoCalibration
-from dtd_runtime.cli.common import ArgumentParser, run_cli
+from dtd_runtime.backends import NETWORK_BACKENDS, find_model
+from dtd_runtime.cli.common import ArgumentParser, add_backend_arguments, run_cli
 from dtd_runtime.errors import DTDError, InputError, OutputError, UsageError
 from dtd_runtime.image import (DEFAULT_MAX_PIXELS, encode_disparity_png16, encode_mask_png, encode_npy,
                                encode_ply, encode_preview_png, point_cloud, read_image, to_float_rgb, check_image)
 from dtd_runtime.io import write_files_atomic
-from dtd_runtime.onnx_backend import find_model
 from dtd_runtime.progress import Progress
 from dtd_runtime.sgm import SGMParams
 from dtd_runtime.stereo import StereoDepth, StereoResult
@@ -58,11 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pairs", metavar="LIST", help="text file, one 'LEFT RIGHT' pair per line")
     p.add_argument("--demo", action="store_true", help="run offline on scikit-image's motorcycle pair and print its error")
     p.add_argument("--model", help="exported DTD .onnx (default: $DTD_MODEL, then the user cache file)")
-    p.add_argument("--backend", choices=("onnx", "openvino", "sgm"),
-                   help="force a backend (openvino: the same model on OpenVINO, extra [openvino])")
-    p.add_argument("--precision", choices=("fp32", "bf16", "bf16-encoder"), default="fp32",
-                   help="with --backend openvino: bf16 (AMX) or bf16-encoder (ViT bf16, head fp32); "
-                   "approximations, default fp32")
+    add_backend_arguments(p)
     p.add_argument("--calib", metavar="FILE", help="OpenCV YAML/XML, ROS (left camera) or Kalibr camchain YAML, "
                    "KITTI, Middlebury or RobotCar calibration")
     p.add_argument("--calib-right", metavar="FILE",
@@ -250,7 +246,7 @@ def _engine(args: argparse.Namespace, calibration: StereoCalibration | None,
             num_disparities: int = SGMParams.num_disparities) -> StereoDepth:
     model = None if args.backend == "sgm" else find_model(args.model)
     if model is None:
-        if args.backend in ("onnx", "openvino"):
+        if args.backend in NETWORK_BACKENDS:
             raise UsageError(f"--backend {args.backend} needs a model (--model, $DTD_MODEL or the user cache file)")
         if args.backend != "sgm":
             print("dtd-infer: no model configured (--model, $DTD_MODEL, user cache); using the SGM backend",

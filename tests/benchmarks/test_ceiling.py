@@ -13,7 +13,7 @@ from onnx import helper, numpy_helper
 from benchmarks.ceiling import (ceiling, graph_constants, one_node_model, signature, time_onnxruntime,
                                 time_openvino, timers)
 from benchmarks.stages import GROUPS, graph_shapes, graph_stages, node_flops
-from dtd_runtime.openvino_backend import openvino_version
+from dtd_runtime.backends.openvino import openvino_version
 from tests.export.onnx_tiny import export_tiny_model
 
 

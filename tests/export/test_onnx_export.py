@@ -85,7 +85,7 @@ def test_parity_with_torch_eval(full_none, i):
 def test_openvino_runs_the_same_file_within_1e3_px(full_none, reference, i):
     """The default export (MultiHeadAttention, BiasGelu) on OpenVINO fp32 matches onnxruntime; bf16 really differs."""
     pytest.importorskip("openvino")
-    from dtd_runtime.openvino_backend import OpenVinoBackend
+    from dtd_runtime.backends.openvino import OpenVinoBackend
 
     feeds = {"left": reference[f"input_left_{i}"], "right": reference[f"input_right_{i}"]}
     ort_disp, ort_mask = ort_session(full_none["path"]).run(list(OUTPUT_NAMES), feeds)
@@ -94,7 +94,7 @@ def test_openvino_runs_the_same_file_within_1e3_px(full_none, reference, i):
     assert (ov_mask != ort_mask).mean() <= 1e-3
     import openvino
 
-    from dtd_runtime.openvino_backend import native_bf16
+    from dtd_runtime.backends.openvino import native_bf16
 
     if native_bf16(openvino.Core()):
         for precision in ("bf16", "bf16-encoder"):
@@ -104,7 +104,7 @@ def test_openvino_runs_the_same_file_within_1e3_px(full_none, reference, i):
 
 def test_encoder_outputs_are_named_and_split_exactly(tiny_onnx, monkeypatch):
     """dtd-export names the encoder/head boundary; OpenVINO's split there is the same maths."""
-    from export.optimize import ENCODER_OUTPUTS
+    from dtd_runtime.contract import ENCODER_OUTPUTS
 
     model = onnx.load(str(tiny_onnx))
     shapes = {vi.name: [d.dim_value for d in vi.type.tensor_type.shape.dim] for vi in model.graph.value_info}
@@ -113,13 +113,12 @@ def test_encoder_outputs_are_named_and_split_exactly(tiny_onnx, monkeypatch):
     consumers = [n for n in model.graph.node if set(n.input) & set(ENCODER_OUTPUTS)]
     assert consumers and all("'net.encoder'" not in str(n.metadata_props) for n in consumers)
     pytest.importorskip("openvino")
-    from dtd_runtime import openvino_backend
+    from dtd_runtime.backends import openvino as openvino_backend
 
-    assert openvino_backend.ENCODER_OUTPUTS == ENCODER_OUTPUTS
     left, right = (t.numpy() for t in _pair())
     feeds = {"left": left, "right": right}
     whole = openvino_backend.OpenVinoBackend(tiny_onnx).run_graph(feeds)
-    monkeypatch.setitem(openvino_backend.PRECISIONS, "fp32-split", ("f32", "f32"))
+    monkeypatch.setitem(openvino_backend.PRECISION_HINTS, "fp32-split", ("f32", "f32"))
     split = openvino_backend.OpenVinoBackend(tiny_onnx, precision="fp32-split")
     assert split.head is not None
     for a, b in zip(split.run_graph(feeds), whole):

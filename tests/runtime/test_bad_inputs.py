@@ -28,7 +28,7 @@ from dtd_runtime.errors import (EXIT_CODES, CalibrationError, DTDError, InputErr
 from dtd_runtime.gt import decode_gt, read_gt
 from dtd_runtime.image import decode_image, read_image, to_float_rgb
 from dtd_runtime.io import read_pfm
-from dtd_runtime.onnx_backend import OnnxBackend
+from dtd_runtime.backends.onnxruntime import OnnxBackend
 from dtd_runtime.sgm import SGMParams
 from dtd_runtime.stereo import StereoDepth
 

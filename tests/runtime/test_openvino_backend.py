@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 
 from tests.runtime.onnx_fixtures import build_model, contract_metadata, write_model
-from dtd_runtime import openvino_backend
+from dtd_runtime.backends import openvino as openvino_backend
 from dtd_runtime.calibration import StereoCalibration
 from dtd_runtime.errors import ModelError, UsageError
-from dtd_runtime.onnx_backend import model_metadata
+from dtd_runtime.backends.model_file import model_metadata
 from dtd_runtime.stereo import StereoDepth
 
 ov = pytest.importorskip("openvino")
-from dtd_runtime.openvino_backend import OpenVinoBackend  # noqa: E402
+from dtd_runtime.backends.openvino import OpenVinoBackend  # noqa: E402
 
 CALIB = StereoCalibration.from_focal_baseline(400.0, 0.2)
 

@@ -10,7 +10,9 @@ import pytest
 from tests.runtime.onnx_fixtures import build_model, contract_metadata, with_external_data, write_model
 from dtd_runtime.calibration import StereoCalibration
 from dtd_runtime.errors import InputError, ModelError, UsageError
-from dtd_runtime.onnx_backend import OnnxBackend, external_data_locations, find_model, user_cache_model_path
+from dtd_runtime.backends import find_model, user_cache_model_path
+from dtd_runtime.backends.model_file import external_data_locations
+from dtd_runtime.backends.onnxruntime import OnnxBackend
 from dtd_runtime.stereo import StereoDepth, StereoResult
 
 CALIB = StereoCalibration.from_focal_baseline(500.0, 0.2)

@@ -1,10 +1,9 @@
-"""Run an exported DTD ONNX model with OpenVINO's CPU plugin (optional: ``pip install "dtd-runtime[openvino]"``).
+"""Backend ``openvino``: an exported DTD model on OpenVINO's CPU plugin (optional: ``pip install "dtd-runtime[openvino]"``).
 
-The same ``.onnx`` file as :class:`dtd_runtime.onnx_backend.OnnxBackend`, the
-same checks before loading (file, external-data locations, the metadata
-contract, read here from the protobuf without onnxruntime), the same
-``run`` contract. OpenVINO reads the com.microsoft MultiHeadAttention /
-BiasGelu / Gelu nodes of the default export itself.
+The same ``.onnx`` file as :class:`dtd_runtime.backends.onnxruntime.OnnxBackend`, the
+same checks before loading and the same ``run`` contract
+(:class:`dtd_runtime.backends.base.NetworkBackend`). OpenVINO reads the com.microsoft
+MultiHeadAttention / BiasGelu / Gelu nodes of the default export itself.
 
 ``precision``:
 
@@ -35,19 +34,17 @@ from __future__ import annotations
 import os
 import threading
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
-from dtd_runtime.contract import INPUT_NAMES, OUTPUT_NAMES, ModelContract, parse_contract
+from dtd_runtime.backends.base import NetworkBackend, Port
+from dtd_runtime.contract import ENCODER_OUTPUTS, OUTPUT_NAMES, PRECISIONS
 from dtd_runtime.errors import ModelError, UsageError
-from dtd_runtime.onnx_backend import _first_line, model_metadata, network_feeds, network_outputs, read_model_file
 
-#: precision name -> OpenVINO INFERENCE_PRECISION_HINT of (encoder, head); head None: one graph
-PRECISIONS: dict[str, tuple[str, str | None]] = {"fp32": ("f32", None), "bf16": ("bf16", None),
-                                                 "bf16-encoder": ("bf16", "f32")}
-#: the encoder features where the head reads them, named so by dtd-export (export.optimize.ENCODER_OUTPUTS)
-ENCODER_OUTPUTS = ("encoder_coarse", "encoder_fine")
+#: precision -> OpenVINO INFERENCE_PRECISION_HINT of (encoder, head); head None: one graph
+PRECISION_HINTS: dict[str, tuple[str, str | None]] = dict(zip(
+    PRECISIONS, (("f32", None), ("bf16", None), ("bf16", "f32")), strict=True))
 
 
 def import_openvino() -> Any:
@@ -113,86 +110,53 @@ def split_at_encoder(ov: Any, core: Any, path: Path) -> tuple[Any, Any]:
     return encoder, head
 
 
-class OpenVinoBackend:
+class OpenVinoBackend(NetworkBackend):
     """An exported DTD model on OpenVINO's CPU plugin; see the module docstring."""
 
+    name = "openvino"
+    load_failure = "OpenVINO cannot load it"
+
     def __init__(self, path: str | os.PathLike, *, threads: int = 2, precision: str = "fp32") -> None:
-        if precision not in PRECISIONS:
-            raise UsageError(f"precision={precision!r}, expected one of {', '.join(map(repr, PRECISIONS))}")
-        p, data = read_model_file(path, threads)
-        self.path: Path = p
-        self.precision = precision
-        try:
-            meta = model_metadata(data)
-        except ValueError as exc:
-            raise ModelError(f"{p}: not a valid ONNX file ({exc})") from None
-        del data
-        self.contract: ModelContract = parse_contract(meta, source=str(path))
-        enc_hint, head_hint = PRECISIONS[precision]
+        if precision not in PRECISION_HINTS:
+            raise UsageError(f"precision={precision!r}, expected one of {', '.join(map(repr, PRECISION_HINTS))}")
+        self._idle: list[Any] = []
+        self._lock = threading.Lock()
+        super().__init__(path, threads=threads, precision=precision)
+
+    def _load(self) -> None:
+        enc_hint, head_hint = PRECISION_HINTS[self.precision]
         uses_bf16 = "bf16" in (enc_hint, head_hint)
         if uses_bf16 and self.contract.precision != "fp32":
-            raise UsageError(f"precision={precision!r} needs an fp32 model; {p} is {self.contract.precision}")
+            raise UsageError(f"precision={self.precision!r} needs an fp32 model; {self.path} is {self.contract.precision}")
         ov = import_openvino()
         core = ov.Core()
         if uses_bf16 and not native_bf16(core):
             caps = list(core.get_property("CPU", "OPTIMIZATION_CAPABILITIES"))
-            raise UsageError(f"precision={precision!r}: this CPU has no native bf16 (OpenVINO capabilities {caps})")
+            raise UsageError(f"precision={self.precision!r}: this CPU has no native bf16 (OpenVINO capabilities {caps})")
+        self._f32 = ov.Type.f32
+        if head_hint is None:
+            self.compiled = core.compile_model(str(self.path), "CPU", compile_config(enc_hint, self.threads))
+            self.head = None
+        else:
+            encoder, head = split_at_encoder(ov, core, self.path)
+            self.compiled = core.compile_model(encoder, "CPU", compile_config(enc_hint, self.threads))
+            self.head = core.compile_model(head, "CPU", compile_config(head_hint, self.threads))
 
-        try:
-            if head_hint is None:
-                self.compiled = core.compile_model(str(p), "CPU", compile_config(enc_hint, threads))
-                self.head = None
-            else:
-                encoder, head = split_at_encoder(ov, core, p)
-                self.compiled = core.compile_model(encoder, "CPU", compile_config(enc_hint, threads))
-                self.head = core.compile_model(head, "CPU", compile_config(head_hint, threads))
-        except ModelError:
-            raise
-        except Exception as exc:  # OpenVINO raises RuntimeError subclasses of its own
-            raise ModelError(f"model {str(path)!r}: OpenVINO cannot load it ({_first_line(exc)})") from None
-        self._check_graph(ov.Type.f32, self.compiled.inputs, self.head.outputs if self.head else self.compiled.outputs)
-        self._idle: list[Any] = []
-        self._lock = threading.Lock()
-
-    def _check_graph(self, f32: Any, input_ports: Any, output_ports: Any) -> None:
-        inputs = {next(iter(i.get_names())): i for i in input_ports}
-        outputs = {n for o in output_ports for n in o.get_names()}
-        if set(inputs) != set(INPUT_NAMES):
-            raise ModelError(f"{self.path}: inputs {sorted(inputs)}, expected {list(INPUT_NAMES)}")
-        missing = [n for n in OUTPUT_NAMES if n not in outputs]
-        if missing:
-            raise ModelError(f"{self.path}: outputs {sorted(outputs)} lack {', '.join(missing)}")
-        want = [1, 3, self.contract.input_height, self.contract.input_width]
-        for name, port in inputs.items():
-            shape = port.get_partial_shape()
-            dims = [d.get_length() if d.is_static else None for d in shape]
-            if port.get_element_type() != f32 or len(dims) != 4 or any(
-                    d is not None and d != w for d, w in zip(dims, want)):
-                raise ModelError(f"{self.path}: input {name!r} is {port.get_element_type()} of shape {dims}, "
-                                 f"expected float32 {want}")
+    def _graph_io(self) -> tuple[Sequence[Port], set[str]]:
+        inputs = []
+        for port in self.compiled.inputs:
+            dims = [d.get_length() if d.is_static else None for d in port.get_partial_shape()]
+            inputs.append(Port(next(iter(port.get_names())), port.get_element_type() == self._f32,
+                               str(port.get_element_type()), dims))
+        outputs = (self.head or self.compiled).outputs
+        return inputs, {n for o in outputs for n in o.get_names()}
 
     def _new_request(self) -> Any:
         if self.head is None:
             return self.compiled.create_infer_request()
         return self.compiled.create_infer_request(), self.head.create_infer_request()
 
-    @property
-    def input_size(self) -> tuple[int, int]:
-        """(width, height) of the network input."""
-        return self.contract.input_width, self.contract.input_height
-
-    def run(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Run on float32 RGB [0, 1] images of shape (H, W, 3) at the network input size.
-
-        Returns what :meth:`dtd_runtime.onnx_backend.OnnxBackend.run` returns: (disparity
-        float32 (H, W) in pixels of the network input, positive, left-referenced, 0 where
-        invalid; valid bool (H, W); feature_mask bool (H, W)).
-        """
-        disp, mask = self.run_graph(network_feeds(left, right))
-        return network_outputs(self.path, disp, mask, *left.shape[:2])
-
-    def run_graph(self, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
-        """Bare inference: ``feeds`` {"left", "right"} of shape (1, 3, H, W) -> [disparity, mask], each (1, 1, H, W)."""
+    def _run_graph(self, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
         with self._lock:
             request = self._idle.pop() if self._idle else self._new_request()
         try:
@@ -203,8 +167,6 @@ class OpenVinoBackend:
             enc.infer(feeds)
             head.infer({**feeds, **{name: enc.get_tensor(name).data for name in ENCODER_OUTPUTS}})
             return [np.array(head.get_tensor(name).data, copy=True) for name in OUTPUT_NAMES]
-        except Exception as exc:  # OpenVINO's own exception types
-            raise ModelError(f"{self.path}: inference failed ({_first_line(exc)})") from None
         finally:
             with self._lock:
                 self._idle.append(request)

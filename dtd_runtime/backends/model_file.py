@@ -1,17 +1,10 @@
-"""Run an exported DTD ONNX model with onnxruntime (the graph contract is in :mod:`dtd_runtime.contract`).
+"""The model file, read without onnxruntime or onnx: discovery, checks, metadata.
 
-Loading refuses, with :class:`ModelError`: a missing or empty file, a file
-that is not ONNX or is truncated (onnxruntime's parse error), a model without
-the DTD metadata contract (or from an incompatible package version), inputs
-other than ``left``/``right`` of shape (1, 3, H, W) or outputs lacking
-``disparity``/``mask``, and external-data tensors whose ``location`` is
-absolute or escapes the model's folder. The last check is done here, without
-the ``onnx`` package, by walking the protobuf wire format of the model's
-graph (initializers, sparse initializers and subgraphs of node attributes);
-onnxruntime >= 1.19 also refuses such paths itself, older versions did not.
-
-One ``InferenceSession`` per instance, ``intra_op_num_threads`` set
-explicitly, ``inter_op_num_threads = 1``; ``run`` is thread-safe.
+:func:`read_model_file` refuses, with :class:`ModelError`, a missing or empty file, a file
+that is not ONNX or is truncated, and external-data tensors whose ``location`` is absolute or
+escapes the model's folder. That check walks the protobuf wire format of the model's graph
+(initializers, sparse initializers and subgraphs of node attributes); onnxruntime >= 1.19 also
+refuses such paths itself, older versions did not, and OpenVINO reads them unchecked.
 """
 
 from __future__ import annotations
@@ -20,10 +13,6 @@ import numbers
 import os
 from pathlib import Path, PurePosixPath, PureWindowsPath
 
-import numpy as np
-import onnxruntime as ort
-
-from dtd_runtime.contract import INPUT_NAMES, OUTPUT_NAMES, ModelContract, parse_contract
 from dtd_runtime.errors import ModelError, UsageError
 from dtd_runtime.io import checked_path
 
@@ -139,11 +128,6 @@ def _check_external_data(path: Path, data: bytes) -> None:
             raise ModelError(f"{path}: external data location {loc!r} points outside the model folder {str(folder)!r}")
 
 
-def _first_line(exc: BaseException) -> str:
-    lines = str(exc).strip().splitlines()
-    return lines[0] if lines else type(exc).__name__
-
-
 def user_cache_model_path() -> Path:
     """``$XDG_CACHE_HOME/dtd-runtime/model.onnx``, with XDG_CACHE_HOME defaulting to ``~/.cache``."""
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
@@ -165,10 +149,10 @@ def find_model(explicit: str | os.PathLike | None = None) -> Path | None:
     return cached if cached.is_file() else None
 
 
-def read_model_file(path: str | os.PathLike, threads: int) -> tuple[Path, bytes]:
-    """Checked path and bytes of a model file: exists, non-empty, external data inside its folder.
+def read_model_file(path: str | os.PathLike, threads: int) -> tuple[Path, dict[str, str]]:
+    """Checked path and ``metadata_props`` of a model file: exists, non-empty, external data inside its folder.
 
-    Shared by the onnxruntime and OpenVINO backends; raises ModelError / UsageError.
+    ``threads`` is checked too (an integer >= 1). Raises ModelError / UsageError.
     """
     p = checked_path(path, "model", ModelError)
     if not p.is_file():
@@ -182,79 +166,7 @@ def read_model_file(path: str | os.PathLike, threads: int) -> tuple[Path, bytes]
     if not data:
         raise ModelError(f"model {str(path)!r}: file is empty")
     _check_external_data(p, data)
-    return p, data
-
-
-def network_feeds(left: np.ndarray, right: np.ndarray) -> dict[str, np.ndarray]:
-    """Images of shape (H, W, 3) float RGB [0, 1] -> the graph's inputs, each of shape (1, 3, H, W) float32."""
-    return {"left": np.ascontiguousarray(left.transpose(2, 0, 1)[None], np.float32),  # [1, 3, H, W]
-            "right": np.ascontiguousarray(right.transpose(2, 0, 1)[None], np.float32)}  # [1, 3, H, W]
-
-
-def network_outputs(path: Path, disp: np.ndarray, mask: np.ndarray,
-                    h: int, w: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The graph's ``disparity`` and ``mask`` (each of shape (1, 1, H, W)) -> what ``run`` returns."""
-    if disp.size != h * w or mask.size != h * w:
-        raise ModelError(f"{path}: outputs of shape {disp.shape} / {mask.shape}, expected (1, 1, {h}, {w})")
-    disp = disp.reshape(h, w).astype(np.float32)  # [H, W]
-    valid = np.isfinite(disp) & (disp > 0)  # [H, W]
-    return np.where(valid, disp, 0).astype(np.float32), valid, mask.reshape(h, w) > 0.5
-
-
-class OnnxBackend:
-    """An exported DTD model; see the module docstring for what loading checks."""
-
-    def __init__(self, path: str | os.PathLike, *, threads: int = 2) -> None:
-        p, data = read_model_file(path, threads)
-        self.path = p
-        del data
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = int(threads)
-        opts.inter_op_num_threads = 1
-        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        opts.log_severity_level = 3
-        try:
-            self.session = ort.InferenceSession(str(p), sess_options=opts, providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own pybind exception types
-            raise ModelError(f"model {str(path)!r}: not a loadable ONNX model ({_first_line(exc)})") from None
-        self.contract: ModelContract = parse_contract(self.session.get_modelmeta().custom_metadata_map, source=str(path))
-        self._check_graph()
-
-    def _check_graph(self) -> None:
-        inputs = {i.name: i for i in self.session.get_inputs()}
-        outputs = {o.name for o in self.session.get_outputs()}
-        if set(inputs) != set(INPUT_NAMES):
-            raise ModelError(f"{self.path}: inputs {sorted(inputs)}, expected {list(INPUT_NAMES)}")
-        missing = [n for n in OUTPUT_NAMES if n not in outputs]
-        if missing:
-            raise ModelError(f"{self.path}: outputs {sorted(outputs)} lack {', '.join(missing)}")
-        want = (1, 3, self.contract.input_height, self.contract.input_width)
-        for name, info in inputs.items():
-            shape = list(info.shape)
-            if info.type != "tensor(float)" or len(shape) != 4 or any(
-                    isinstance(s, int) and s != w for s, w in zip(shape, want)):
-                raise ModelError(f"{self.path}: input {name!r} is {info.type} of shape {shape}, expected float32 {list(want)}")
-
-    @property
-    def input_size(self) -> tuple[int, int]:
-        """(width, height) of the network input."""
-        return self.contract.input_width, self.contract.input_height
-
-    def run(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Run on float32 RGB [0, 1] images of shape (H, W, 3) at the network input size.
-
-        Returns (disparity float32 (H, W) in pixels of the network input, positive,
-        left-referenced, 0 where invalid; valid bool (H, W): finite and positive;
-        feature_mask bool (H, W): the network's feature-distance mask). The DTD disparity
-        is dense: propagation fills the positions the feature mask rejects, so the
-        feature mask does not invalidate pixels.
-        """
-        disp, mask = self.run_graph(network_feeds(left, right))
-        return network_outputs(self.path, disp, mask, *left.shape[:2])
-
-    def run_graph(self, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
-        """Bare inference: ``feeds`` {"left", "right"} of shape (1, 3, H, W) -> [disparity, mask], each (1, 1, H, W)."""
-        try:
-            return self.session.run(list(OUTPUT_NAMES), feeds)
-        except Exception as exc:  # onnxruntime's own exception types
-            raise ModelError(f"{self.path}: inference failed ({_first_line(exc)})") from None
+    try:
+        return p, model_metadata(data)
+    except ValueError as exc:  # a malformed metadata entry
+        raise ModelError(f"{p}: not a valid ONNX file ({exc})") from None

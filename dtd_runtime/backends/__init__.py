@@ -1,0 +1,104 @@
+"""The backends by name: which exist, which are installed, and one way to make one.
+
+    from dtd_runtime.backends import new_backend, available_backends
+    net = new_backend("onnx", "dtd.onnx", threads=2)           # a NetworkBackend
+    disp, valid, feature_mask = net.run(left, right)           # float RGB [0, 1] at net.input_size
+
+:data:`BACKENDS` lists every name the CLIs' ``--backend`` and ``StereoDepth(backend=...)``
+accept. ``onnx`` and ``openvino`` run an exported model (:mod:`dtd_runtime.backends.onnxruntime`,
+:mod:`dtd_runtime.backends.openvino`, both :class:`~dtd_runtime.backends.base.NetworkBackend`);
+``sgm`` is OpenCV's semi-global matching, run by :class:`dtd_runtime.stereo.StereoDepth` itself.
+A backend module is imported only when one is made, so naming them costs nothing.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import os
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from dtd_runtime.backends.model_file import find_model, read_model_file, user_cache_model_path
+from dtd_runtime.contract import PRECISIONS
+from dtd_runtime.errors import UsageError
+
+if TYPE_CHECKING:
+    from dtd_runtime.backends.base import NetworkBackend
+
+
+@dataclass(frozen=True)
+class BackendInfo:
+    """One entry of :data:`BACKENDS`."""
+
+    name: str
+    #: one line for ``--help``
+    summary: str
+    #: "module:Class" of the NetworkBackend; "" for SGM (no model)
+    target: str
+    #: runtime precisions it runs (names of :data:`dtd_runtime.contract.PRECISIONS`)
+    precisions: tuple[str, ...]
+    #: packages it needs at run time
+    requires: tuple[str, ...]
+
+
+BACKENDS: dict[str, BackendInfo] = {b.name: b for b in (
+    BackendInfo("onnx", "the model on onnxruntime (default with a model)",
+                "dtd_runtime.backends.onnxruntime:OnnxBackend", ("fp32",), ("onnxruntime",)),
+    BackendInfo("openvino", "the model on OpenVINO's CPU plugin (extra [openvino])",
+                "dtd_runtime.backends.openvino:OpenVinoBackend", tuple(PRECISIONS), ("openvino",)),
+    BackendInfo("sgm", "OpenCV semi-global matching, no model", "", ("fp32",), ("cv2",)),
+)}
+#: names of the backends that run an exported model
+NETWORK_BACKENDS = tuple(name for name, b in BACKENDS.items() if b.target)
+
+
+def available_backends() -> tuple[str, ...]:
+    """Names of the backends whose packages are installed (found, not imported)."""
+    return tuple(name for name, b in BACKENDS.items() if all(importlib.util.find_spec(r) for r in b.requires))
+
+
+def backend_info(name: str) -> BackendInfo:
+    """The registry entry of ``name``; UsageError naming the known ones."""
+    if not isinstance(name, str) or name not in BACKENDS:
+        known = ", ".join(map(repr, BACKENDS))
+        raise UsageError(f"backend={name!r}, expected one of {known}")
+    return BACKENDS[name]
+
+
+def resolve_precision(backend: str, precision: str) -> str:
+    """The concrete precision ``backend`` runs for the requested ``precision``; UsageError if none.
+
+    Every construction path (``new_backend``, ``StereoDepth``, the CLIs) goes through here: this
+    is where a symbolic precision that picks a configuration per backend and machine (the fast
+    mode's ``"fast"``, not implemented yet) resolves to one of :data:`PRECISIONS`.
+    """
+    info = backend_info(backend)
+    if not isinstance(precision, str) or precision not in PRECISIONS:
+        raise UsageError(f"precision={precision!r}, expected one of {', '.join(map(repr, PRECISIONS))}")
+    if precision not in info.precisions:
+        which = " or ".join(repr(n) for n, b in BACKENDS.items() if precision in b.precisions)
+        raise UsageError(f"precision={precision!r} needs backend={which} (backend {backend!r} has no precision "
+                         f"modes: it runs what the model file holds)")
+    return precision
+
+
+def new_backend(name: str, path: str | os.PathLike, *, threads: int = 2, precision: str = "fp32") -> "NetworkBackend":
+    """Load the exported model at ``path`` on backend ``name`` (one of :data:`NETWORK_BACKENDS`).
+
+    ``threads``: inference threads; ``precision``: one of :data:`PRECISIONS` that the backend
+    runs (:func:`resolve_precision`). Raises UsageError for a bad argument, ModelError for a
+    bad model file.
+    """
+    info = backend_info(name)
+    if not info.target:
+        raise UsageError(f"backend {name!r} runs no model; use StereoDepth(backend={name!r})")
+    precision = resolve_precision(name, precision)
+    module, cls_name = info.target.split(":")
+    cls = getattr(importlib.import_module(module), cls_name)
+    kwargs = {"precision": precision} if len(info.precisions) > 1 else {}
+    return cls(path, threads=threads, **kwargs)
+
+
+__all__ = ["BACKENDS", "NETWORK_BACKENDS", "BackendInfo", "available_backends", "backend_info", "find_model",
+           "new_backend", "read_model_file", "resolve_precision", "user_cache_model_path"]
