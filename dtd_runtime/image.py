@@ -1,4 +1,4 @@
-"""Image reading with size limits, normalisation for the network, and output writers.
+"""Image reading with size limits, normalisation for the network, and resizing.
 
 Reading: the file is read with numpy (so paths with spaces or non-ASCII
 characters work everywhere) and decoded with ``cv2.imdecode``. Only PNG,
@@ -18,25 +18,23 @@ sensor stored in uint16 maps to [0, 1] like an 8-bit one); floats must be
 finite and are clipped to [0, 1]. Alpha is dropped; gray is replicated to 3
 channels.
 
-Every writer goes through :func:`dtd_runtime.io.atomic_output`.
+Resizing: :func:`resize_bilinear` (OpenCV's bilinear sampling in numpy, float maps).
+
+Output encoders (PNG16, preview, PLY, PFM, ...): :mod:`dtd_runtime.outputs`.
 """
 
 from __future__ import annotations
 
-import io
 import os
 import struct
 
 import cv2
 import numpy as np
 
-from dtd_runtime.errors import InputError, OutputError
-from dtd_runtime.io import checked_path, write_bytes_atomic
+from dtd_runtime.errors import InputError
+from dtd_runtime.io import checked_path
+from dtd_runtime.limits import DEFAULT_MAX_PIXELS, MAX_IMAGE_FILE_BYTES
 
-#: default limit on decoded image size (pixels), checked before decoding
-DEFAULT_MAX_PIXELS = 50_000_000
-#: image files larger than this are refused unread
-MAX_FILE_BYTES = 1 << 30
 _BIT_DEPTHS = (8, 10, 12, 14, 16)
 
 
@@ -195,8 +193,8 @@ def read_image(path: str | os.PathLike, *, max_pixels: int = DEFAULT_MAX_PIXELS)
     try:
         if not p.is_file():
             raise InputError(f"{str(path)!r}: no such file" if not p.exists() else f"{str(path)!r}: not a file")
-        if p.stat().st_size > MAX_FILE_BYTES:
-            raise InputError(f"{str(path)!r}: file larger than {MAX_FILE_BYTES} bytes")
+        if p.stat().st_size > MAX_IMAGE_FILE_BYTES:
+            raise InputError(f"{str(path)!r}: file larger than {MAX_IMAGE_FILE_BYTES} bytes")
         data = np.fromfile(p, np.uint8).tobytes()
     except OSError as exc:
         raise InputError(f"cannot read {str(path)!r}: {exc.strerror or exc}") from None
@@ -246,135 +244,31 @@ def to_float_rgb(image: np.ndarray, *, bits: int | None = None, color_order: str
     return np.ascontiguousarray(out)
 
 
-# ---- encoders and writers ---------------------------------------------------
-def _float_map(array: object, what: str) -> np.ndarray:
-    """A numeric (H, W) array as float64; :class:`OutputError` otherwise (these are outputs being written)."""
-    try:
-        arr = np.asarray(array, np.float64)
-    except (TypeError, ValueError):
-        raise OutputError(f"{what}: expected a numeric (H, W) array, got {type(array).__name__}") from None
-    if arr.ndim != 2:
-        raise OutputError(f"{what}: expected shape (H, W), got {arr.shape}")
-    return arr
+def _axis_weights(n_in: int, n_out: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Source indices and weights of a 1-D bilinear resize with half-pixel centres (OpenCV's)."""
+    x = (np.arange(n_out, dtype=np.float64) + 0.5) * (n_in / n_out) - 0.5
+    x = np.clip(x, 0.0, n_in - 1)
+    i0 = np.floor(x).astype(np.intp)
+    i1 = np.minimum(i0 + 1, n_in - 1)
+    return i0, i1, x - i0
 
 
-def _encode(ext: str, image: np.ndarray) -> bytes:
-    if image.ndim not in (2, 3) or image.size == 0:
-        raise OutputError(f"cannot encode an image of shape {image.shape} as {ext} (expected (H, W) or (H, W, C))")
-    try:
-        ok, buf = cv2.imencode(ext, image)
-    except cv2.error:
-        ok = False
-    if not ok:
-        raise OutputError(f"cannot encode a {image.dtype} image of shape {image.shape} as {ext}")
-    return buf.tobytes()
+def resize_bilinear(array: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Resize a float map of shape (h, w) to ``shape`` = (H, W), bilinear, values not rescaled.
 
-
-def encode_disparity_png16(disp: np.ndarray, mask: np.ndarray | None = None) -> bytes:
-    """KITTI convention: uint16 = round(px * 256), clipped to [1, 65535] where valid, 0 where invalid."""
-    d = _float_map(disp, "disparity")
-    valid = np.isfinite(d) & (d > 0)
-    if mask is not None:
-        valid &= np.asarray(mask, bool)
-    out = np.zeros(d.shape, np.uint16)
-    out[valid] = np.clip(np.round(d[valid] * 256.0), 1, 65535).astype(np.uint16)
-    return _encode(".png", out)
-
-
-def encode_mask_png(mask: np.ndarray) -> bytes:
-    """uint8 PNG, 255 where valid, 0 elsewhere."""
-    return _encode(".png", np.asarray(mask, bool).astype(np.uint8) * 255)
-
-
-def colorize_disparity(disp: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """BGR uint8 preview: MAGMA over disparity (proportional to inverse depth), near = bright.
-
-    Scaled between the 2nd and 98th percentiles of the valid disparities;
-    invalid pixels are black.
+    Same sampling as ``cv2.resize(..., interpolation=cv2.INTER_LINEAR)`` (half-pixel centres,
+    edge clamp), to float32 rounding. Returns float32 of shape (H, W).
     """
-    d = _float_map(disp, "disparity").astype(np.float32)
-    if np.shape(mask) != d.shape:
-        raise OutputError(f"mask of shape {np.shape(mask)} does not match the disparity's {d.shape}")
-    m = np.asarray(mask, bool) & np.isfinite(d)
-    lo, hi = np.percentile(d[m], [2, 98]) if m.any() else (0.0, 1.0)
-    scaled = np.clip((np.where(m, d, lo) - lo) / max(hi - lo, 1e-6), 0, 1)
-    img = cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_MAGMA)  # [H, W, 3] BGR
-    img[~m] = 0
-    return img
-
-
-def encode_preview_png(disp: np.ndarray, mask: np.ndarray) -> bytes:
-    """Colour-mapped preview PNG, see :func:`colorize_disparity`."""
-    return _encode(".png", colorize_disparity(disp, mask))
-
-
-def encode_npy(array: np.ndarray) -> bytes:
-    """``.npy`` bytes (no pickles)."""
-    buf = io.BytesIO()
-    np.save(buf, np.asarray(array), allow_pickle=False)
-    return buf.getvalue()
-
-
-def point_cloud(depth: np.ndarray, fx: float, cx: float, cy: float,
-                colors: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
-    """Points (N, 3) float32 in metres (x right, y down, z forward) of the pixels with depth > 0.
-
-    ``colors``: float RGB [0, 1] of shape (H, W, 3) -> (N, 3) uint8, else None.
-    """
-    v, u = np.nonzero(depth > 0)
-    z = depth[v, u].astype(np.float32)
-    pts = np.stack([(u - cx) * z / fx, (v - cy) * z / fx, z], axis=1).astype(np.float32)  # [N, 3]
-    rgb = None if colors is None else np.clip(colors[v, u] * 255 + 0.5, 0, 255).astype(np.uint8)  # [N, 3]
-    return pts, rgb
-
-
-def encode_ply(points: np.ndarray, colors: np.ndarray | None = None, *, binary: bool = True) -> bytes:
-    """PLY bytes (binary little-endian or ASCII) with float x, y, z and optional uchar red, green, blue."""
-    points = np.asarray(points, np.float32)
-    n = len(points)
-    if points.ndim != 2 or points.shape[1] != 3 or (colors is not None and np.shape(colors) != (n, 3)):
-        raise OutputError(f"PLY needs points (N, 3) and colours (N, 3), got {points.shape} and "
-                          f"{None if colors is None else np.shape(colors)}")
-    props = ["property float x", "property float y", "property float z"]
-    if colors is not None:
-        props += ["property uchar red", "property uchar green", "property uchar blue"]
-    fmt = "binary_little_endian" if binary else "ascii"
-    header = "\n".join(["ply", f"format {fmt} 1.0", f"element vertex {n}", *props, "end_header"]) + "\n"
-    if binary:
-        fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
-        if colors is not None:
-            fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
-        rec = np.empty(n, dtype=fields)
-        rec["x"], rec["y"], rec["z"] = points[:, 0], points[:, 1], points[:, 2]
-        if colors is not None:
-            rec["red"], rec["green"], rec["blue"] = colors[:, 0], colors[:, 1], colors[:, 2]
-        return header.encode("ascii") + rec.tobytes()
-    rows = [" ".join(f"{v:.6g}" for v in p) + ("" if colors is None else " %d %d %d" % tuple(colors[i]))
-            for i, p in enumerate(points)]
-    return (header + "".join(r + "\n" for r in rows)).encode("ascii")
-
-
-def write_disparity_png16(path: str | os.PathLike, disp: np.ndarray, mask: np.ndarray | None = None) -> None:
-    """Write :func:`encode_disparity_png16` atomically."""
-    write_bytes_atomic(path, encode_disparity_png16(disp, mask))
-
-
-def write_mask_png(path: str | os.PathLike, mask: np.ndarray) -> None:
-    """Write :func:`encode_mask_png` atomically."""
-    write_bytes_atomic(path, encode_mask_png(mask))
-
-
-def write_preview_png(path: str | os.PathLike, disp: np.ndarray, mask: np.ndarray) -> None:
-    """Write :func:`encode_preview_png` atomically."""
-    write_bytes_atomic(path, encode_preview_png(disp, mask))
-
-
-def write_npy(path: str | os.PathLike, array: np.ndarray) -> None:
-    """Write :func:`encode_npy` atomically."""
-    write_bytes_atomic(path, encode_npy(array))
-
-
-def write_ply(path: str | os.PathLike, points: np.ndarray, colors: np.ndarray | None = None, *,
-              binary: bool = True) -> None:
-    """Write :func:`encode_ply` atomically."""
-    write_bytes_atomic(path, encode_ply(points, colors, binary=binary))
+    arr = np.asarray(array)
+    if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] < 1:
+        raise InputError(f"resize_bilinear: expected a 2-D map, got shape {arr.shape}")
+    height, width = int(shape[0]), int(shape[1])
+    if height < 1 or width < 1:
+        raise InputError(f"resize_bilinear: target size {shape} must be positive")
+    if arr.shape == (height, width):
+        return arr.astype(np.float32, copy=False)
+    y0, y1, fy = _axis_weights(arr.shape[0], height)
+    x0, x1, fx = _axis_weights(arr.shape[1], width)
+    src = arr.astype(np.float64, copy=False)
+    rows = src[y0] * (1.0 - fy)[:, None] + src[y1] * fy[:, None]  # [H, w]
+    return (rows[:, x0] * (1.0 - fx) + rows[:, x1] * fx).astype(np.float32)  # [H, W]

@@ -17,10 +17,9 @@ from typing import Iterator
 import numpy as np
 
 from dtd_runtime.errors import DTDError, InputError, OutputError
+from dtd_runtime.limits import MAX_PFM_PIXELS
 
 _PFM_HEADER = re.compile(rb"^(PF|Pf)\s+(\d+)\s+(\d+)\s+([-+0-9.eE]+)\s", re.ASCII)
-#: largest PFM accepted (pixels), checked from the header before allocating
-MAX_PFM_PIXELS = 100_000_000
 
 
 def checked_path(path: object, what: str, error: type[DTDError]) -> Path:
@@ -122,24 +121,6 @@ def read_pfm(path: str | os.PathLike) -> np.ndarray:
     except OSError as exc:
         raise InputError(f"cannot read {str(path)!r}: {exc.strerror or exc}") from None
     return decode_pfm(data, source=str(path))
-
-
-def encode_pfm(array: np.ndarray) -> bytes:
-    """Encode float32 (H, W) or (H, W, 3) as little-endian PFM bytes."""
-    arr = np.asarray(array, dtype=np.float32)
-    if arr.ndim == 2:
-        kind = b"Pf"
-    elif arr.ndim == 3 and arr.shape[2] == 3:
-        kind = b"PF"
-    else:
-        raise InputError(f"PFM holds (H, W) or (H, W, 3) arrays, got shape {arr.shape}")
-    header = kind + b"\n%d %d\n-1.0\n" % (arr.shape[1], arr.shape[0])
-    return header + np.flipud(arr).astype("<f4").tobytes()
-
-
-def write_pfm(path: str | os.PathLike, array: np.ndarray) -> None:
-    """Write ``array`` as PFM atomically."""
-    write_bytes_atomic(path, encode_pfm(array))
 
 
 def write_files_atomic(files: "dict[Path, bytes]") -> None:

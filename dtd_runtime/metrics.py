@@ -49,6 +49,8 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from dtd_runtime.errors import InputError, UsageError
+from dtd_runtime.image import resize_bilinear
+from dtd_runtime.robotcar import AUTHORS_SCALE_FACTOR  # the authors' depth = 23.998 / (disp + 1e-6)
 
 #: order of the metrics in every array this module returns
 METRIC_NAMES = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
@@ -58,8 +60,6 @@ DISPARITY_METRIC_NAMES = ("epe", "bad1", "bad3")
 LOWER_IS_BETTER = frozenset({"abs_rel", "sq_rel", "rmse", "rmse_log"})
 #: weighted aggregations, see the module docstring
 AGGREGATIONS = ("dataset-bins", "per-image")
-#: the authors' disparity-to-depth factor for their RobotCar predictions (depth = s / (disp + 1e-6))
-AUTHORS_SCALE_FACTOR = 23.998
 #: the epsilon the authors add to the disparity before inverting it
 AUTHORS_DISP_EPS = 1e-6
 
@@ -129,36 +129,6 @@ def compute_errors(gt: np.ndarray, pred: np.ndarray) -> np.ndarray:
         ],
         dtype=np.float64,
     )
-
-
-def _axis_weights(n_in: int, n_out: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Source indices and weights of a 1-D bilinear resize with half-pixel centres (OpenCV's)."""
-    x = (np.arange(n_out, dtype=np.float64) + 0.5) * (n_in / n_out) - 0.5
-    x = np.clip(x, 0.0, n_in - 1)
-    i0 = np.floor(x).astype(np.intp)
-    i1 = np.minimum(i0 + 1, n_in - 1)
-    return i0, i1, x - i0
-
-
-def resize_bilinear(array: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """Resize a float map of shape (h, w) to ``shape`` = (H, W), bilinear, values not rescaled.
-
-    Same sampling as ``cv2.resize(..., interpolation=cv2.INTER_LINEAR)`` (half-pixel centres,
-    edge clamp), to float32 rounding. Returns float32 of shape (H, W).
-    """
-    arr = np.asarray(array)
-    if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] < 1:
-        raise InputError(f"resize_bilinear: expected a 2-D map, got shape {arr.shape}")
-    height, width = int(shape[0]), int(shape[1])
-    if height < 1 or width < 1:
-        raise InputError(f"resize_bilinear: target size {shape} must be positive")
-    if arr.shape == (height, width):
-        return arr.astype(np.float32, copy=False)
-    y0, y1, fy = _axis_weights(arr.shape[0], height)
-    x0, x1, fx = _axis_weights(arr.shape[1], width)
-    src = arr.astype(np.float64, copy=False)
-    rows = src[y0] * (1.0 - fy)[:, None] + src[y1] * fy[:, None]  # [H, w]
-    return (rows[:, x0] * (1.0 - fx) + rows[:, x1] * fx).astype(np.float32)  # [H, W]
 
 
 def fill_invalid(depth: np.ndarray) -> np.ndarray:

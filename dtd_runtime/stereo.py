@@ -36,7 +36,8 @@ from dtd_runtime.backends.base import NetworkBackend
 from dtd_runtime.calibration import StereoCalibration
 from dtd_runtime.errors import InputError, UsageError
 from dtd_runtime.geometry import disparity_to_depth, resize_disparity
-from dtd_runtime.image import DEFAULT_MAX_PIXELS, check_image, to_float_rgb, uint16_bits
+from dtd_runtime.image import check_image, to_float_rgb, uint16_bits
+from dtd_runtime.limits import DEFAULT_MAX_PIXELS
 from dtd_runtime.sgm import SGMParams, sgm_disparity
 
 #: smallest image side accepted, px
@@ -58,6 +59,8 @@ class StereoResult:
     ``feature_mask``: bool, the DTD network's feature-distance mask (True where the feature is
     distinctive enough to be matched directly, False where the disparity comes from
     propagation); None for SGM.
+    ``left_rgb``: float32 RGB in [0, 1] of shape (H, W, 3), the rectified, normalised left image
+    the disparity refers to (uncropped), for outputs that need colours (the PLY point cloud).
     """
 
     disparity: np.ndarray
@@ -66,6 +69,7 @@ class StereoResult:
     timings: Mapping[str, float] = field(default_factory=dict)
     backend: str = ""
     feature_mask: np.ndarray | None = None
+    left_rgb: np.ndarray | None = None
 
 
 def _readonly(a: np.ndarray | None) -> np.ndarray | None:
@@ -161,11 +165,11 @@ class StereoDepth:
         bits = self.bits
         if left.dtype == np.uint16 and bits is None:
             bits = uint16_bits(left, right)
-        left_f = to_float_rgb(left, bits=bits, color_order=self.color_order)  # [H, W, 3]
+        left_rgb = _readonly(to_float_rgb(left, bits=bits, color_order=self.color_order))  # [H, W, 3], kept in the result
         right_f = to_float_rgb(right, bits=bits, color_order=self.color_order)  # [H, W, 3]
-        h, w = left_f.shape[:2]
+        h, w = left_rgb.shape[:2]
         keep = h - int(round(h * self.crop_bottom))
-        left_f, right_f = left_f[:keep], right_f[:keep]
+        left_f, right_f = left_rgb[:keep], right_f[:keep]
         if self.network is not None:
             net_w, net_h = self.network.input_size
             if keep * MAX_UPSAMPLING < net_h or w * MAX_UPSAMPLING < net_w:
@@ -205,4 +209,4 @@ class StereoDepth:
         timings["total"] = t5 - t0
         return StereoResult(disparity=_readonly(disp), depth=_readonly(depth), mask=_readonly(mask),
                             timings=MappingProxyType(timings), backend=self.backend,
-                            feature_mask=_readonly(feature_mask))
+                            feature_mask=_readonly(feature_mask), left_rgb=left_rgb)

@@ -13,6 +13,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
+from dtd_runtime import robotcar
 from dtd_runtime.errors import UsageError
 
 #: ImageNet statistics DINO was trained with (train.py feeds them; test.py does not)
@@ -54,8 +55,8 @@ class DTDConfig:
     input_height: int = 192  # network input height (export bakes this size)
     input_width: int = 320  # network input width
     disparity_units: str = "reference"  # "reference": authors' units (px / reference_px_per_unit); "pixels"
-    reference_focal_px: float = 245.761  # fx at input_width in the authors' warp (983.044 / 4 at 320 px)
-    reference_depth_scale: float = 100.0  # authors: depth = 100 / disparity with a unit baseline
+    reference_focal_px: float = robotcar.REFERENCE_FOCAL_PX  # 245.761: fx at input_width in the authors' warp (983.044 / 4 at 320 px)
+    reference_depth_scale: float = robotcar.REFERENCE_DEPTH_SCALE  # 100: authors' depth = 100 / disparity, unit baseline
     extra: Mapping[str, Any] = field(default_factory=dict)  # free-form notes, never read by the model
 
     def __post_init__(self) -> None:
@@ -81,7 +82,7 @@ class DTDConfig:
         """DINOv2 ViT-S/14 with stride 7 (392x672 input keeps the windows integral)."""
         base = dict(encoder="dinov2_vits14", patch_size=14, patch_stride=7, pretrain_grid=37,
                     layer_scale=True, input_height=392, input_width=672, normalization="imagenet",
-                    reference_focal_px=983.044 * 672 / 1280)
+                    reference_focal_px=robotcar.FX_PX_ROUNDED * 672 / robotcar.WIDTH)
         base.update(overrides)
         return cls(**base)
 

@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 import torch
 
+from dtd_runtime import robotcar
 from dtd_runtime.errors import CalibrationError, InputError, UsageError
 from export.losses import reference_intrinsics
 
@@ -33,8 +34,8 @@ log = logging.getLogger(__name__)
 #: COLOR_BayerGB2RGB would swap red and blue. Checked on a synthetic mosaic in the tests.
 GBRG_TO_RGB = cv2.COLOR_BayerGR2RGB
 
-ROBOTCAR_RAW_SIZE = (960, 1280)  # (H, W) of a raw Bumblebee XB3 frame
-ROBOTCAR_KEEP_ROWS = 768  # the authors keep the top 768 rows; the car bonnet fills the rest
+ROBOTCAR_RAW_SIZE = robotcar.RAW_SIZE  # (H, W) of a raw Bumblebee XB3 frame
+ROBOTCAR_KEEP_ROWS = robotcar.KEEP_ROWS  # the authors keep the top 768 rows; the car bonnet fills the rest
 DEFAULT_SIZE = (192, 320)  # (H, W) the network runs at
 MAX_LOGGED = 20  # bad entries logged one by one; the rest are counted in one line
 

@@ -27,19 +27,20 @@ from collections.abc import Sequence
 import torch
 import torch.nn.functional as F
 
+from dtd_runtime import robotcar
 from dtd_runtime.errors import InputError, UsageError
 
 #: the two disparity-unit conventions a loss (and a checkpoint) can be trained in
 UNITS = ("reference", "pixels")
 
-# RobotCar Bumblebee XB3 wide pair at 1280x960, as the authors' RobotCar loader hard-codes it
-ROBOTCAR_FX = 983.044006  # px, fx = fy
-ROBOTCAR_CX = 643.646973  # px
-ROBOTCAR_CY = 493.378998  # px at 960 rows; the loader multiplies it by 4/5 for the 768 kept rows
-ROBOTCAR_SIZE = (768, 1280)  # (H, W) after keeping the top 768 rows
+# RobotCar Bumblebee XB3 wide pair at 1280x960 (dtd_runtime.robotcar), as the authors' RobotCar loader hard-codes it
+ROBOTCAR_FX = robotcar.FX_PX  # px, fx = fy
+ROBOTCAR_CX = robotcar.CX_PX  # px
+ROBOTCAR_CY = robotcar.CY_PX  # px at 960 rows; the loader multiplies it by 4/5 for the 768 kept rows
+ROBOTCAR_SIZE = robotcar.CROPPED_SIZE  # (H, W) after keeping the top 768 rows
 
 #: depth = DEPTH_SCALE / (disp + DISP_EPS) in the reference convention
-DEPTH_SCALE = 100.0
+DEPTH_SCALE = robotcar.REFERENCE_DEPTH_SCALE  # 100
 DISP_EPS = 1e-6
 PROJECT_EPS = 1e-7  # added to z before the perspective division (authors' Project3D)
 DISTANCE_EPS = 1e-6  # inside the log of the distance regulariser
@@ -59,7 +60,7 @@ def reference_intrinsics(height: int, width: int, batch: int = 1, *, dtype=torch
     sy = height / ROBOTCAR_SIZE[0]
     sx = width / ROBOTCAR_SIZE[1]
     k = torch.tensor([[ROBOTCAR_FX * sx, 0.0, ROBOTCAR_CX * sx],
-                      [0.0, ROBOTCAR_FX * sy, ROBOTCAR_CY * 0.8 * sy],
+                      [0.0, ROBOTCAR_FX * sy, ROBOTCAR_CY * robotcar.KEEP_FRACTION * sy],
                       [0.0, 0.0, 1.0]], dtype=torch.float64)  # computed in float64, as numpy does
     return k.to(dtype=dtype, device=device).expand(batch, 3, 3).clone()  # [B, 3, 3]
 

@@ -41,7 +41,7 @@ from torch.utils.data import DataLoader, Dataset, Subset
 from torch.utils.data.distributed import DistributedSampler
 
 from dtd_runtime.errors import OutputError, UsageError
-from dtd_runtime.progress import Progress
+from dtd_runtime.progress import progress_bar
 from export.checkpoints import (head_state_from, load_encoder_for_checkpoint, load_head_weights,
                                 read_package_checkpoint, read_weights_file, save_checkpoint)
 from export.config import DTDConfig
@@ -510,7 +510,7 @@ def _train(model_cfg, train_cfg: TrainConfig, dataset, val_dataset, dino_weights
                         pin_memory=ctx.device.type == "cuda")
     if rank0 and step == 0 and train_cfg.val_at_start and val_set is not None:
         validate()
-    bar = Progress(total_steps, "train", enabled=train_cfg.progress if rank0 else False)
+    bar = progress_bar(total_steps, "train", enabled=train_cfg.progress if rank0 else False)
     bar.update(min(step, total_steps))
     last_loss = None
     t_run = time.perf_counter()
@@ -555,8 +555,8 @@ def _train(model_cfg, train_cfg: TrainConfig, dataset, val_dataset, dino_weights
                         runlog.write({"kind": "train", "step": step, "epoch": epoch, "lr": train_cfg.lr,
                                       "pairs_per_s": pairs_per_s, "time": time.time(),
                                       "elapsed_s": time.perf_counter() - t_run, **rec})
-                    bar.label = (f"loss {rec['total']:.4f} (photo {rec['photo_sum']:.4f} dist {rec['distance']:.4f} "
-                                 f"smooth {rec['smooth_sum']:.4f}) {pairs_per_s:.1f} pairs/s")
+                    bar.set_description_str(f"loss {rec['total']:.4f} (photo {rec['photo_sum']:.4f} dist {rec['distance']:.4f} "
+                                            f"smooth {rec['smooth_sum']:.4f}) {pairs_per_s:.1f} pairs/s", refresh=False)
                     bar.update()
                     if train_cfg.val_every and step % train_cfg.val_every == 0:
                         validate()

@@ -33,10 +33,12 @@ from dtd_runtime.calibration import StereoCalibration
 from dtd_runtime.backends import NETWORK_BACKENDS, find_model
 from dtd_runtime.cli.common import ArgumentParser, add_backend_arguments, run_cli
 from dtd_runtime.errors import DTDError, InputError, OutputError, UsageError
-from dtd_runtime.image import (DEFAULT_MAX_PIXELS, encode_disparity_png16, encode_mask_png, encode_npy,
-                               encode_ply, encode_preview_png, point_cloud, read_image, to_float_rgb, check_image)
+from dtd_runtime.image import read_image
+from dtd_runtime.limits import DEFAULT_MAX_PIXELS
+from dtd_runtime.outputs import (encode_disparity_png16, encode_mask_png, encode_npy, encode_ply, encode_preview_png,
+                                 point_cloud)
 from dtd_runtime.io import write_files_atomic
-from dtd_runtime.progress import Progress
+from dtd_runtime.progress import progress_bar, progress_write
 from dtd_runtime.sgm import SGMParams
 from dtd_runtime.stereo import StereoDepth, StereoResult
 
@@ -175,9 +177,9 @@ def _out_dir(path: str) -> tuple[Path, bool]:
     return out, True
 
 
-def encode_outputs(stem: str, result: StereoResult, left_rgb: np.ndarray | None, save: Sequence[str],
-                   calibration: StereoCalibration | None, *, ply_binary: bool = True) -> dict[str, bytes]:
-    """File name -> bytes for the requested outputs of one pair."""
+def encode_outputs(stem: str, result: StereoResult, save: Sequence[str], calibration: StereoCalibration | None,
+                   *, ply_binary: bool = True) -> dict[str, bytes]:
+    """File name -> bytes for the requested outputs of one pair (PLY colours: ``result.left_rgb``)."""
     files: dict[str, bytes] = {}
     if "npy" in save:
         files[f"{stem}_disparity.npy"] = encode_npy(result.disparity)
@@ -193,7 +195,7 @@ def encode_outputs(stem: str, result: StereoResult, left_rgb: np.ndarray | None,
         h, w = result.depth.shape
         cx = calibration.cx if calibration.cx is not None else (w - 1) / 2
         cy = calibration.cy if calibration.cy is not None else (h - 1) / 2
-        pts, rgb = point_cloud(result.depth, calibration.fx, cx, cy, left_rgb)
+        pts, rgb = point_cloud(result.depth, calibration.fx, cx, cy, result.left_rgb)
         files[f"{stem}_points.ply"] = encode_ply(pts, rgb, binary=ply_binary)
     return files
 
@@ -233,11 +235,7 @@ def _run_pair(engine: StereoDepth, pair: Pair, out: Path, save: Sequence[str], a
         left = read_image(pair.left, max_pixels=args.max_pixels)
         right = read_image(pair.right, max_pixels=args.max_pixels)
     result = engine.predict(left, right)
-    rgb = None
-    if "ply" in save:  # colours of the rectified left image
-        rect = engine.rectifier(left, right)[0] if engine.rectifier is not None else left
-        rgb = to_float_rgb(check_image(rect, "left image"))
-    files = encode_outputs(pair.left.stem, result, rgb, save, engine.calibration, ply_binary=not args.ply_ascii)
+    files = encode_outputs(pair.left.stem, result, save, engine.calibration, ply_binary=not args.ply_ascii)
     write_files_atomic({out / name: data for name, data in files.items()})
     return summary(pair.left.name, result)
 
@@ -271,7 +269,7 @@ def run_demo(args: argparse.Namespace, save: Sequence[str]) -> int:
     out, created = _out_dir(args.out_dir or "dtd-demo")
     try:
         result = engine.predict(left, right)
-        files = encode_outputs("motorcycle", result, to_float_rgb(left), save, calib, ply_binary=not args.ply_ascii)
+        files = encode_outputs("motorcycle", result, save, calib, ply_binary=not args.ply_ascii)
         write_files_atomic({out / name: data for name, data in files.items()})
     except BaseException:
         _remove_if_empty(out, created)
@@ -296,7 +294,7 @@ def _remove_if_empty(out: Path, created: bool) -> None:
 def _run_batch(engine: StereoDepth, pairs: Sequence[Pair], out: Path, save: Sequence[str], args: argparse.Namespace,
                errors: list[tuple[str, DTDError]]) -> None:
     """Run every pair; a failed pair of a batch is appended to ``errors`` and the batch goes on."""
-    with Progress(len(pairs), "dtd-infer", enabled=False if args.no_progress or len(pairs) == 1 else None) as bar:
+    with progress_bar(len(pairs), "dtd-infer", enabled=False if args.no_progress or len(pairs) == 1 else None) as bar:
         for pair in pairs:
             try:
                 line = _run_pair(engine, pair, out, save, args)
@@ -306,9 +304,9 @@ def _run_batch(engine: StereoDepth, pairs: Sequence[Pair], out: Path, save: Sequ
                 if args.debug:
                     traceback.print_exc()
                 errors.append((str(pair.left), exc))
-                bar.write(f"dtd-infer: {pair.left}: {exc}", sys.stderr)
+                progress_write(f"dtd-infer: {pair.left}: {exc}", sys.stderr)
             else:
-                bar.write(line, sys.stdout)
+                progress_write(line, sys.stdout)
             bar.update()
 
 

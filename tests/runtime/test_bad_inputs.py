@@ -336,7 +336,7 @@ def test_interrupt_exits_130(tmp_path, capsys, monkeypatch):
 
 # ---------------------------------------------------------------- library boundaries (each raised a stray error before)
 def _stray_cases(tmp: Path) -> dict:
-    from dtd_runtime import geometry, image, io as dio, sgm
+    from dtd_runtime import geometry, io as dio, outputs, sgm
 
     rgb = np.zeros((64, 200, 3), np.float32)
     return {
@@ -347,9 +347,9 @@ def _stray_cases(tmp: Path) -> dict:
             lambda: geometry.resize_disparity(np.ones((4, 4)), np.ones((3, 4), bool), (8, 8)), InputError),
         "SGMParams(num_disparities='x')": (lambda: SGMParams(num_disparities="x"), InputError),
         "sgm_disparity of different sizes": (lambda: sgm.sgm_disparity(rgb, rgb[:, :150]), InputError),
-        "encode_disparity_png16 of a string": (lambda: image.encode_disparity_png16("x"), OutputError),
-        "encode_preview_png of an empty map": (lambda: image.encode_preview_png(np.ones((0, 0)), np.ones((0, 0))), OutputError),
-        "encode_ply of (N, 2) points": (lambda: image.encode_ply(np.ones((3, 2))), OutputError),
+        "encode_disparity_png16 of a string": (lambda: outputs.encode_disparity_png16("x"), OutputError),
+        "encode_preview_png of an empty map": (lambda: outputs.encode_preview_png(np.ones((0, 0)), np.ones((0, 0))), OutputError),
+        "encode_ply of (N, 2) points": (lambda: outputs.encode_ply(np.ones((3, 2))), OutputError),
         "write_bytes_atomic onto a folder": (lambda: dio.write_bytes_atomic(tmp, b"x"), OutputError),
         "OnnxBackend(threads='x')": (lambda: OnnxBackend(write_model(tmp / "m.onnx"), threads="x"), UsageError),
         "StereoCalibration(doffs=None)": (lambda: StereoCalibration.from_focal_baseline(500, 0.1, None), CalibrationError),

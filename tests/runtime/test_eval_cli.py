@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import json
+import sys
 
 import cv2
 import numpy as np
 import pytest
 
 from dtd_runtime.cli.eval import main
-from dtd_runtime.errors import EXIT_CODES
+from dtd_runtime.errors import EXIT_CODES, UsageError
 from dtd_runtime.metrics import DISPARITY_METRIC_NAMES, METRIC_NAMES
 from tests.fixtures import require_fixture
 
@@ -204,3 +205,33 @@ def test_disparity_prediction_at_half_width_is_rescaled(tmp_path, capsys):
     err = np.abs(gt_width_pred - 10.0)
     assert m["disparity"]["epe"] == pytest.approx(err.mean(), rel=1e-5)
     assert m["disparity"]["bad3"] == pytest.approx(100 * np.mean(err > 3), rel=1e-9)
+
+
+def test_plot_without_matplotlib_is_a_usage_error_naming_the_extra(dataset, tmp_path, capsys, monkeypatch):
+    data, good, _ = dataset
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib now raises ImportError
+    out_json = tmp_path / "r.json"
+    code = main(["--data", str(data), "--pred", str(good), "--json", str(out_json), "--plot", str(tmp_path / "r.png")])
+    captured = capsys.readouterr()
+    assert code == EXIT_CODES["usage"]
+    assert 'pip install "dtd-runtime[plot]"' in captured.err and "Traceback" not in captured.err
+    assert captured.out == "" and not out_json.exists()  # refused before evaluating, nothing written
+
+
+def test_evaluate_from_python_matches_the_cli(dataset, tmp_path, capsys):
+    from dtd_runtime.evaluation import Method, evaluate
+    from dtd_runtime.reporting import format_table, render_plot, report_dict
+
+    data, good, noisy = dataset
+    result = evaluate([Method.from_predictions(good), Method.from_predictions(noisy)], data, aggregation="per-image")
+    assert [m.method for m in result.report.methods] == ["good", "noisy"]
+    assert result.report.aggregation == "per-image" and result.other.aggregation == "dataset-bins"
+    out = tmp_path / "r.json"
+    assert main(["--data", str(data), "--pred", str(good), "--pred", str(noisy), "--aggregation", "per-image", "--json", str(out)]) == 0
+    assert json.loads(out.read_text()) == json.loads(json.dumps(report_dict(result.report, result.other)))
+    assert format_table(result.report) in capsys.readouterr().out
+    assert render_plot(result.report)[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(UsageError, match="nothing to evaluate"):
+        evaluate([], data)
+    with pytest.raises(UsageError, match="exactly one"):
+        Method("x")

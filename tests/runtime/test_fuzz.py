@@ -37,7 +37,8 @@ from dtd_runtime.contract import REQUIRED_KEYS, build_metadata, parse_contract
 from dtd_runtime.errors import DTDError
 from dtd_runtime.gt import decode_gt
 from dtd_runtime.image import decode_image
-from dtd_runtime.io import decode_pfm, encode_pfm
+from dtd_runtime.io import decode_pfm
+from dtd_runtime.outputs import encode_pfm
 
 EXAMPLES = int(os.environ.get("DTD_FUZZ_EXAMPLES", "60"))
 FUZZ = settings(max_examples=EXAMPLES, deadline=None, database=None, derandomize=EXAMPLES <= 100,

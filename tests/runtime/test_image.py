@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from dtd_runtime.errors import InputError
-from dtd_runtime.image import (colorize_disparity, decode_image, encode_disparity_png16, encode_ply, header_size,
-                               point_cloud, read_image, to_float_rgb, uint16_bits, write_npy)
+from dtd_runtime.image import decode_image, header_size, read_image, to_float_rgb, uint16_bits
+from dtd_runtime.io import write_bytes_atomic
+from dtd_runtime.outputs import colorize_disparity, encode_disparity_png16, encode_npy, encode_ply, point_cloud
 
 
 def _png_header_only(w: int, h: int) -> bytes:
@@ -148,5 +149,5 @@ def test_ply(binary):
 
 def test_npy_round_trip(tmp_path):
     arr = np.arange(6, dtype=np.float32).reshape(2, 3)
-    write_npy(tmp_path / "a b.npy", arr)
+    write_bytes_atomic(tmp_path / "a b.npy", encode_npy(arr))
     np.testing.assert_array_equal(np.load(tmp_path / "a b.npy"), arr)

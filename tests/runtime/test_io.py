@@ -6,14 +6,15 @@ import numpy as np
 import pytest
 
 from dtd_runtime.errors import InputError, OutputError
-from dtd_runtime.io import atomic_output, decode_pfm, encode_pfm, read_pfm, write_pfm
+from dtd_runtime.io import atomic_output, decode_pfm, read_pfm, write_bytes_atomic
+from dtd_runtime.outputs import encode_pfm
 
 
 @pytest.mark.parametrize("shape", [(4, 5), (3, 7, 3), (1, 1)])
 def test_pfm_round_trip(tmp_path, shape):
     arr = np.random.default_rng(0).normal(size=shape).astype(np.float32)
     arr.flat[0] = np.inf
-    write_pfm(tmp_path / "x.pfm", arr)
+    write_bytes_atomic(tmp_path / "x.pfm", encode_pfm(arr))
     back = read_pfm(tmp_path / "x.pfm")
     np.testing.assert_array_equal(back, arr)
 

@@ -23,10 +23,10 @@ from dtd_runtime.metrics import (
     disparity_errors,
     evaluate_authors,
     fill_invalid,
-    resize_bilinear,
     score_disparity,
     score_image,
 )
+from dtd_runtime.image import resize_bilinear
 from tests.fixtures import require_fixture
 
 REL = 1e-6

@@ -1,4 +1,4 @@
-"""The stderr progress bar draws only on a TTY (or when asked) and keeps printed lines intact."""
+"""The stderr progress bar (tqdm) draws only on a TTY (or when asked) and keeps printed lines intact."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import io
 
 import pytest
 
-from dtd_runtime.progress import Progress
+from dtd_runtime.progress import progress_bar, progress_write
 
 
 class FakeTTY(io.StringIO):
@@ -18,15 +18,20 @@ class FakeTTY(io.StringIO):
                                                          (FakeTTY, False, False), (io.StringIO, True, True)])
 def test_progress_enabled(stream_cls, enabled, drawn, capsys):
     stream = stream_cls()
-    with Progress(3, "x", enabled=enabled, stream=stream) as bar:
+    with progress_bar(3, "x", enabled=enabled, stream=stream) as bar:
         for i in range(3):
-            bar.write(f"line {i}")
+            progress_write(f"line {i}")
             bar.update()
     assert ("3/3" in stream.getvalue()) is drawn
+    assert (stream.getvalue() == "") is not drawn  # a disabled bar writes nothing at all
     assert capsys.readouterr().out.splitlines() == ["line 0", "line 1", "line 2"]
 
 
-def test_progress_counts_clamped():
-    bar = Progress(2, enabled=False)
-    bar.update(5)
-    assert bar.done == 2
+def test_progress_write_to_stderr_and_label(capsys):
+    stream = FakeTTY()
+    with progress_bar(2, "dtd-eval", stream=stream) as bar:
+        progress_write("warn", stream=io.StringIO())
+        bar.update(2)
+    assert "dtd-eval" in stream.getvalue() and "2/2" in stream.getvalue()
+    progress_write("to stderr", __import__("sys").stderr)
+    assert capsys.readouterr().err == "to stderr\n"
