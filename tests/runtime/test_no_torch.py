@@ -16,6 +16,7 @@ SCRIPT = textwrap.dedent("""
     import numpy as np
     import dtd_runtime, dtd_runtime.calibration, dtd_runtime.geometry, dtd_runtime.image, dtd_runtime.io
     import dtd_runtime.backends.onnxruntime, dtd_runtime.progress, dtd_runtime.sgm, dtd_runtime.stereo, dtd_runtime.cli.infer
+    import dtd_runtime.datasets, dtd_runtime.evaluation, dtd_runtime.outputs, dtd_runtime.reporting, dtd_runtime.cli.eval
     from dtd_runtime.stereo import StereoDepth
     from dtd_runtime.calibration import StereoCalibration
     rng = np.random.default_rng(0)
