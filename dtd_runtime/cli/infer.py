@@ -5,6 +5,8 @@
     dtd-infer --pairs LIST [options]          one "LEFT RIGHT" pair per line (tab or
                                               shell quoting for spaces; relative to LIST)
     dtd-infer --demo [options]                scikit-image's Middlebury motorcycle, offline
+    dtd-infer --bag IN --left-topic T --right-topic T --out-bag OUT [options]
+                                              a ROS bag's stereo topics (dtd_runtime.cli.bag)
 
 Model: ``--model``, else ``$DTD_MODEL``, else the user cache file
 (``$XDG_CACHE_HOME/dtd-runtime/model.onnx``, default ``~/.cache/...``), else
@@ -31,6 +33,7 @@ import numpy as np
 
 from dtd_runtime.calibration import StereoCalibration
 from dtd_runtime.backends import NETWORK_BACKENDS, find_model
+from dtd_runtime.cli.bag import add_bag_arguments, check_bag_arguments, run_bag
 from dtd_runtime.cli.common import ArgumentParser, add_backend_arguments, run_cli
 from dtd_runtime.errors import DTDError, InputError, OutputError, UsageError
 from dtd_runtime.image import read_image
@@ -80,6 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-pixels", type=int, default=DEFAULT_MAX_PIXELS, help="largest image accepted")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--debug", action="store_true", help="tracebacks and debug logging")
+    add_bag_arguments(p)
     return p
 
 
@@ -311,6 +315,9 @@ def _run_batch(engine: StereoDepth, pairs: Sequence[Pair], out: Path, save: Sequ
 
 
 def run(args: argparse.Namespace) -> int:
+    check_bag_arguments(args)
+    if args.bag is not None:
+        return run_bag(args, _calibration(args), lambda: _engine(args, None))
     if args.demo:
         return run_demo(args, _parse_save(args.save, True))
     calibration = _calibration(args)

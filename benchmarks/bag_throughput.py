@@ -1,0 +1,150 @@
+"""Bag throughput: pairs/s through ``process_bag`` against the same pairs as image files and as bare inference.
+
+    python -m benchmarks.bag_throughput [--model dtd.onnx ...] [--pairs 8] [--repeats 3]
+                                        [--out benchmarks/results/bag_throughput_<machine>_<date>.json]
+
+The pairs are raw (distorted) 640x480 mono8 views of the synthetic rig of tests/runtime/synthetic.py,
+with the CameraInfo pair camera_calibration would publish. For SGM and for every ``--model``, three
+paths over the same ``--pairs`` pairs, each timed ``--repeats`` times (interleaved; the minimum
+is kept, as the machine may be shared):
+
+* ``inference``: ``StereoDepth.predict`` on the decoded arrays (rectification and depth included);
+* ``files``: the pairs as PNG files, read with ``read_image``, ``predict``, and the disparity,
+  depth and mask written atomically (``--save npy,depth,mask`` of dtd-infer);
+* ``bag``: ``process_bag`` over an MCAP bag of the pairs (scan, pairing, decoding, ``predict``, the
+  four output messages serialised and written, the output bag renamed into place).
+
+The goal is ``bag / inference - 1 <= 5 %`` (``overhead_bag_vs_inference``); exit code 1 otherwise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from dtd_runtime.bench import machine_info, machine_slug
+from dtd_runtime.calibration import StereoCalibration
+from dtd_runtime.image import read_image
+from dtd_runtime.io import write_bytes_atomic, write_files_atomic
+from dtd_runtime.rosbag import process_bag
+from dtd_runtime.stereo import StereoDepth
+from tests.runtime import synthetic
+from tests.runtime.rosbag_fixtures import LEFT, MS, RIGHT, camera_infos, stereo_messages, write_bag
+
+GOAL = 0.05
+
+
+def _npy(array: np.ndarray) -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    np.save(buf, array, allow_pickle=False)
+    return buf.getvalue()
+
+
+def run_inference(engine: StereoDepth, pairs: list[tuple[np.ndarray, np.ndarray]]) -> float:
+    t0 = time.perf_counter()
+    for left, right in pairs:
+        engine.predict(left, right)
+    return time.perf_counter() - t0
+
+
+def run_files(engine: StereoDepth, files: list[tuple[Path, Path]], out: Path) -> float:
+    t0 = time.perf_counter()
+    for left, right in files:
+        result = engine.predict(read_image(left), read_image(right))
+        mask_png = cv2.imencode(".png", np.where(result.mask, 255, 0).astype(np.uint8))[1].tobytes()
+        write_files_atomic({out / f"{left.stem}_disparity.npy": _npy(result.disparity),
+                            out / f"{left.stem}_depth.npy": _npy(result.depth),
+                            out / f"{left.stem}_mask.png": mask_png})
+    return time.perf_counter() - t0
+
+
+def run_bag(engine: StereoDepth, bag: Path, out: Path) -> float:
+    shutil.rmtree(out, ignore_errors=True)
+    t0 = time.perf_counter()
+    summary = process_bag(bag, out, engine, LEFT, RIGHT, progress=False)
+    elapsed = time.perf_counter() - t0
+    assert summary.pairs_done and not summary.skipped, summary.lines()
+    return elapsed
+
+
+def prepare(folder: Path, n: int):
+    """The rig's raw pair n times: arrays, PNG files, an MCAP bag with camera_info, the calibration."""
+    rig = synthetic.default_rig()
+    left, right = synthetic.render_pair(rig)
+    infos = camera_infos(rig)
+    calib = StereoCalibration.from_camera_info(*[dict(i, distortion_model="plumb_bob", width=rig.size[0],
+                                                      height=rig.size[1]) for i in infos])
+    files = []
+    for i in range(n):
+        for side, img in (("left", left), ("right", right)):
+            (folder / side).mkdir(exist_ok=True)
+            write_bytes_atomic(folder / side / f"{i:04d}.png", cv2.imencode(".png", img)[1].tobytes())
+        files.append((folder / "left" / f"{i:04d}.png", folder / "right" / f"{i:04d}.png"))
+    stamps = [1_700_000_000 * 1_000_000_000 + i * 100 * MS for i in range(n)]
+    bag = write_bag(folder / "in", "mcap", stereo_messages(left, right, infos, rig.size, stamps))
+    return [(left, right)] * n, files, bag, calib
+
+
+def measure(name: str, make_engine, calib, pairs, files, bag, folder: Path, repeats: int) -> dict:
+    calibrated, plain = make_engine(calib), make_engine(None)  # plain: the bag's camera_info calibrates
+    calibrated.predict(*pairs[0])  # warm-up (first onnxruntime run, SGBM allocation)
+    times: dict[str, list[float]] = {"inference": [], "files": [], "bag": []}
+    (folder / "files_out").mkdir(exist_ok=True)
+    for _ in range(repeats):
+        times["inference"].append(run_inference(calibrated, pairs))
+        times["files"].append(run_files(calibrated, files, folder / "files_out"))
+        times["bag"].append(run_bag(plain, bag, folder / "out"))
+    best = {k: min(v) for k, v in times.items()}
+    n = len(pairs)
+    row = {"engine": name, "backend": calibrated.backend, "precision": calibrated.precision, "pairs": n,
+           "seconds_min": best, "seconds_all": times,
+           "pairs_per_s": {k: n / v for k, v in best.items()},
+           "overhead_bag_vs_inference": best["bag"] / best["inference"] - 1,
+           "overhead_files_vs_inference": best["files"] / best["inference"] - 1,
+           "overhead_bag_vs_files": best["bag"] / best["files"] - 1}
+    print(f"{name}: inference {n / best['inference']:.2f} pairs/s, files {n / best['files']:.2f}, bag "
+          f"{n / best['bag']:.2f}; bag overhead {row['overhead_bag_vs_inference'] * 100:+.1f} % over inference, "
+          f"{row['overhead_bag_vs_files'] * 100:+.1f} % over files")
+    return row
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--model", action="append", default=[], help="exported DTD .onnx (repeatable)")
+    p.add_argument("--pairs", type=int, default=8)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--note", default="", help="free text kept in the JSON (e.g. that the machine was shared)")
+    p.add_argument("--out", help="results JSON (default benchmarks/results/bag_throughput_<machine>_<date>.json)")
+    args = p.parse_args(argv)
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="bag_throughput_") as tmp:
+        folder = Path(tmp)
+        pairs, files, bag, calib = prepare(folder, args.pairs)
+        engines = [("sgm", lambda c: StereoDepth(backend="sgm", calibration=c))]
+        engines += [(m, lambda c, m=m: StereoDepth(model=m, calibration=c, threads=args.threads)) for m in args.model]
+        for name, make in engines:
+            rows.append(measure(name, make, calib, pairs, files, bag, folder, args.repeats))
+    out = Path(args.out or f"benchmarks/results/bag_throughput_{machine_slug()}_{dt.date.today().isoformat()}.json")
+    command = " ".join(["python -m benchmarks.bag_throughput", *(argv if argv is not None else sys.argv[1:])])
+    report = {"benchmark": "bag_throughput", "command": command,
+              "machine": machine_info(), "note": args.note, "image_size": [640, 480], "goal_overhead": GOAL,
+              "results": rows}
+    write_bytes_atomic(out, (json.dumps(report, indent=2) + "\n").encode())
+    print(f"-> {out}")
+    return 0 if all(r["overhead_bag_vs_inference"] <= GOAL for r in rows) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
