@@ -48,8 +48,9 @@ PROGRESS_LABEL = "dtd-eval"
 
 @dataclass(frozen=True)
 class Method:
-    """One method to score: exactly one of ``model`` (an exported DTD ``.onnx``), ``backend``
-    ("sgm") or ``predictions`` (a folder of ``*_depth.npy`` / ``*_disparity.npy``)."""
+    """One method to score: ``predictions`` (a folder of ``*_depth.npy`` / ``*_disparity.npy``), or a
+    run of :class:`~dtd_runtime.stereo.StereoDepth` with ``model`` (an exported DTD ``.onnx``) and/or
+    ``backend`` (``"sgm"``, or a network backend name for the model), checked by StereoDepth."""
 
     name: str
     model: str | os.PathLike | None = None
@@ -58,9 +59,9 @@ class Method:
     threads: int = 2  # CPU threads of a model / backend
 
     def __post_init__(self) -> None:
-        given = [v for v in (self.model, self.backend, self.predictions) if v is not None]
-        if len(given) != 1:
-            raise UsageError(f"method {self.name!r}: give exactly one of model, backend or predictions")
+        runs = self.model is not None or self.backend is not None
+        if runs == (self.predictions is not None):
+            raise UsageError(f"method {self.name!r}: give exactly one of predictions or model/backend")
 
     @classmethod
     def from_model(cls, path: str | os.PathLike, *, threads: int = 2, name: str | None = None) -> "Method":

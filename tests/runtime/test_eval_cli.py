@@ -233,5 +233,6 @@ def test_evaluate_from_python_matches_the_cli(dataset, tmp_path, capsys):
     assert render_plot(result.report)[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(UsageError, match="nothing to evaluate"):
         evaluate([], data)
-    with pytest.raises(UsageError, match="exactly one"):
-        Method("x")
+    for bad in ({}, {"backend": "sgm", "predictions": good}, {"model": "m.onnx", "predictions": good}):
+        with pytest.raises(UsageError, match="exactly one"):
+            Method("x", **bad)
