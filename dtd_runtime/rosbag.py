@@ -241,21 +241,26 @@ class _Topics:
 
 
 def _find_topics(reader: Any, path: str, left: str, right: str, left_info: str | None, right_info: str | None,
-                 need_info: bool) -> _Topics:
+                 need_info: bool, copy_input: bool) -> _Topics:
+    """The topics read; camera_info ones when they calibrate, or (if present) to be copied with ``copy_input``."""
     topics = reader.topics
     listing = ", ".join(f"{n} ({i.msgtype})" for n, i in sorted(topics.items())) or "no topics"
     if left == right:
         raise UsageError(f"left and right topics are both {left!r}")
     names = {"left": left, "right": right}
+    if (left_info is None) != (right_info is None):
+        raise UsageError("give both --left-info-topic and --right-info-topic (or --calib FILE)")
+    explicit = left_info is not None
+    if not explicit:  # the camera_info next to each image topic, as image_transport publishes it
+        left_info, right_info = (t.rsplit("/", 1)[0] + "/camera_info" if "/" in t else "camera_info"
+                                 for t in (left, right))
+    if not need_info and copy_input:  # copied along when the bag has them, not used
+        names.update({r: t for r, t in (("left_info", left_info), ("right_info", right_info))
+                      if topics.get(t) is not None and topics[t].msgtype == ros.CAMERA_INFO_TYPE})
     if need_info:
-        if (left_info is None) != (right_info is None):
-            raise UsageError("give both --left-info-topic and --right-info-topic (or --calib FILE)")
-        if left_info is None:
-            left_info, right_info = (t.rsplit("/", 1)[0] + "/camera_info" if "/" in t else "camera_info"
-                                     for t in (left, right))
-            if left_info not in topics or right_info not in topics:
-                raise CalibrationError(f"{path}: no calibration: the bag has no {left_info} / {right_info}; give "
-                                       f"--left-info-topic and --right-info-topic or --calib FILE (topics: {listing})")
+        if not explicit and (left_info not in topics or right_info not in topics):
+            raise CalibrationError(f"{path}: no calibration: the bag has no {left_info} / {right_info}; give "
+                                   f"--left-info-topic and --right-info-topic or --calib FILE (topics: {listing})")
         names.update(left_info=left_info, right_info=right_info)
     for role, topic in names.items():
         if topic not in topics:
@@ -660,7 +665,7 @@ def process_bag(in_path: str | os.PathLike, out_path: str | os.PathLike, engine:
     """Run ``engine`` over the stereo pairs of a bag and write the results to a new bag (module docstring).
 
     ``calibration`` (or a calibration file path) overrides the bag's camera_info; so does a
-    StereoDepth built with one. ``copy_input`` also copies the image and camera_info topics read.
+    StereoDepth built with one. ``copy_input`` also copies the image topics and their camera_info topics.
     ``progress``: None draws a bar on stderr when it is a terminal. Raises :class:`InputError`,
     :class:`CalibrationError`, :class:`OutputError` or :class:`UsageError` with nothing written
     at ``out_path``; pairs with an undecodable message are skipped and listed in the summary.
@@ -671,7 +676,8 @@ def process_bag(in_path: str | os.PathLike, out_path: str | os.PathLike, engine:
     _check_output(out, kind)
     need_info = calibration is None and engine.calibration is None
     with _open_reader(in_path) as reader:
-        topics = _find_topics(reader, src, left_topic, right_topic, left_info_topic, right_info_topic, need_info)
+        topics = _find_topics(reader, src, left_topic, right_topic, left_info_topic, right_info_topic, need_info,
+                              copy_input)
         connections = [c for c in reader.connections if c.topic in topics.names.values()]
         scan = _scan(reader, connections, topics, src, progress)
         plan = _plan(scan, topics, src, int(round(float(sync_tolerance_ms) * 1e6)), need_info)

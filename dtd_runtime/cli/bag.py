@@ -31,10 +31,10 @@ def add_bag_arguments(parser: argparse.ArgumentParser) -> None:
                    help="left CameraInfo topic (default: camera_info next to the image topic)")
     g.add_argument("--right-info-topic", metavar="T", help="right CameraInfo topic")
     g.add_argument("--out-bag", metavar="OUT", help="output bag (same kind and storage as IN), must not exist")
-    g.add_argument("--output-ns", default="/dtd", help="namespace of the output topics (default /dtd)")
-    g.add_argument("--sync-tolerance-ms", type=float, default=5.0,
+    g.add_argument("--output-ns", default="/dtd", metavar="NS", help="namespace of the output topics (default /dtd)")
+    g.add_argument("--sync-tolerance-ms", type=float, default=5.0, metavar="MS",
                    help="largest left/right header stamp difference of a pair, ms (default 5)")
-    g.add_argument("--copy-input", action="store_true", help="copy the image and camera_info topics read too")
+    g.add_argument("--copy-input", action="store_true", help="also copy the image topics and their camera_info")
 
 
 def check_bag_arguments(args: argparse.Namespace) -> None:

@@ -22,12 +22,13 @@ pytest.importorskip("rosbags")
 
 from dtd_runtime import ros  # noqa: E402
 from dtd_runtime.cli.infer import main as infer_main  # noqa: E402
+from dtd_runtime.calibration import StereoCalibration  # noqa: E402
 from dtd_runtime.errors import InputError  # noqa: E402
 from dtd_runtime.rosbag import bag_kind, match_stamps, process_bag  # noqa: E402
 from dtd_runtime.sgm import SGMParams  # noqa: E402
 from dtd_runtime.stereo import StereoDepth  # noqa: E402
 from tests.runtime import synthetic  # noqa: E402
-from tests.runtime.rosbag_fixtures import (LEFT, LEFT_INFO, MS, RIGHT, camera_infos, compressed_msg,  # noqa: E402
+from tests.runtime.rosbag_fixtures import (LEFT, LEFT_INFO, MS, RIGHT, RIGHT_INFO, camera_infos, compressed_msg,  # noqa: E402
                                            image_msg, read_bag, stereo_messages, write_bag)
 
 KINDS = ("mcap", "sqlite3", "ros1")
@@ -160,17 +161,31 @@ def test_compressed_padded_16_bit_and_bayer_inputs(tmp_path, scene, encode, gray
     check_outputs(tmp_path / "out", scene, stamps, gray=gray)
 
 
-def test_calib_file_overrides_and_copy_input(tmp_path, scene):
-    """--calib FILE instead of camera_info (the bag has none); --copy-input makes the output bag self-contained."""
+@pytest.mark.parametrize("kind", ["ros1", "mcap"])
+def test_calib_file_overrides_camera_info_and_copy_input(tmp_path, scene, kind):
+    """--calib FILE wins over the bag's (here wrong: fx 5 % off) camera_info; --copy-input makes the output self-contained."""
     stamps = [T0, T0 + 50 * MS]
-    bag = write_bag(tmp_path / "in", "ros1", messages(scene, stamps, infos=False))
+    bag = write_bag(tmp_path / "in", kind, messages(scene, stamps, info_scale={0: 1.05, 1: 1.05}))
     calib = tmp_path / "rig.yml"
     synthetic.write_opencv_yaml(calib, scene.rig)
-    out = tmp_path / "out.bag"
+    out = tmp_path / ("out.bag" if kind == "ros1" else "out")
     assert run_cli(bag, out, "--calib", str(calib), "--copy-input", "--output-ns", "/depth_net") == 0
     topics = check_outputs(out, scene, stamps, ns="/depth_net")
-    assert [m[1] for m in topics[LEFT]] == [m[1] for m in read_bag(bag)[LEFT]]
-    assert len(topics[RIGHT]) == 2
+    copied = read_bag(bag)
+    for topic in (LEFT, RIGHT, LEFT_INFO, RIGHT_INFO):
+        assert [(m[0], m[1]) for m in topics[topic]] == [(m[0], m[1]) for m in copied[topic]]
+
+
+def test_engine_with_its_own_calibration(tmp_path, scene):
+    """A StereoDepth built with a calibration needs no camera_info (library call)."""
+    stamps = [T0]
+    bag = write_bag(tmp_path / "in", "sqlite3", messages(scene, stamps, infos=False))
+    calib = StereoCalibration.from_camera_info(*[dict(i, distortion_model="plumb_bob", width=320, height=240)
+                                                 for i in scene.infos])
+    eng = StereoDepth(backend="sgm", sgm_params=SGMParams(num_disparities=48), calibration=calib)
+    summary = process_bag(bag, tmp_path / "out", eng, LEFT, RIGHT, progress=False)
+    assert summary.pairs_done == 1 and summary.calibration == calib.source
+    check_outputs(tmp_path / "out", scene, stamps)
 
 
 def test_no_camera_info_and_no_calib_is_a_calibration_error(tmp_path, scene, capsys):
@@ -260,6 +275,17 @@ def _bad(encoding_or_size):
     return make
 
 
+def _compressed_size_mismatch(tmp_path, scene):
+    enc = lambda img, t, f: compressed_msg(img if f == "left_optical" else img[:200], "png", t, f)  # noqa: E731
+    return write_bag(tmp_path / "in", "mcap", messages(scene, [T0], encode=enc)), []
+
+
+def _calib_for_another_size(tmp_path, scene):
+    synthetic.write_opencv_yaml(tmp_path / "rig640.yml", synthetic.default_rig())  # 640x480, the bag is 320x240
+    bag = write_bag(tmp_path / "in", "ros1", messages(scene, [T0], infos=False))
+    return bag, ["--calib", str(tmp_path / "rig640.yml")]
+
+
 def _bag_with(extra):
     def make(tmp_path, scene):
         return write_bag(tmp_path / "in", "mcap", messages(scene, [T0])), extra
@@ -280,13 +306,21 @@ def _not_a_bag(tmp_path, scene):
     (_bag_with(["--left-topic", LEFT_INFO]), 3, f"topic {LEFT_INFO} holds sensor_msgs/msg/CameraInfo, not "
      "sensor_msgs/msg/Image or sensor_msgs/msg/CompressedImage"),
     (_bad("size"), 3, f"left {LEFT} is 320x240 but right {RIGHT} is 320x200"),
+    (_compressed_size_mismatch, 3, f"left {LEFT} is 320x240 but right {RIGHT} is 320x200; they must match"),
+    (_calib_for_another_size, 4, f"rig640.yml: calibration is for 640x480 images but {LEFT} is 320x240"),
     (_bad("yuv422"), 3, f"{LEFT}: image encoding 'yuv422' is not supported"),
     (_bad("32FC1"), 3, "image encoding '32FC1' is not supported"),
     (_bag_with(["--sync-tolerance-ms", "-1"]), 2, "sync tolerance -1.0 ms must be in [0, 1e6)"),
     (_bag_with(["--left-info-topic", LEFT_INFO]), 2, "give both --left-info-topic and --right-info-topic"),
+    (_bag_with(["--left-info-topic", LEFT_INFO, "--right-info-topic", "/right/info"]), 3,
+     "no topic '/right/info' (right info); the bag has: "),
+    (_bag_with(["--left-info-topic", LEFT_INFO, "--right-info-topic", RIGHT]), 3,
+     f"topic {RIGHT} holds sensor_msgs/msg/Image, not sensor_msgs/msg/CameraInfo"),
     (_bag_with(["--out-dir", "x"]), 2, "--bag writes a bag (--out-bag); drop --out-dir"),
-], ids=["truncated", "not a bag", "missing topic", "non-image topic", "size mismatch", "encoding yuv422",
-        "encoding 32FC1", "negative tolerance", "one info topic", "out-dir"])
+], ids=["truncated", "not a bag", "missing topic", "non-image topic", "size mismatch", "compressed size mismatch",
+        "calibration size mismatch", "encoding yuv422",
+        "encoding 32FC1", "negative tolerance", "one info topic", "missing info topic", "info topic not CameraInfo",
+        "out-dir"])
 def test_bad_bags_one_line_exit_code_no_output(tmp_path, scene, capsys, make, code, message):
     bag, extra = make(tmp_path, scene)
     before = sorted(os.listdir(tmp_path))
