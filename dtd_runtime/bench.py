@@ -14,7 +14,7 @@ import statistics
 import time
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -143,6 +143,7 @@ class BenchReport:
     session: Timing | None
     peak_rss_mb: float
     machine: dict[str, Any] = field(default_factory=dict)
+    provider: str = ""  # onnxruntime execution provider that ran ("" for OpenVINO and SGM)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -150,16 +151,16 @@ class BenchReport:
 
 def benchmark(model: str | None, *, backend: str | None = None, threads: int = 2, runs: int = 10, warmup: int = 2,
               left: np.ndarray | None = None, right: np.ndarray | None = None,
-              precision: str = "fp32") -> BenchReport:
+              precision: str = "fp32", providers: Sequence[Any] | None = None) -> BenchReport:
     """Time ``StereoDepth.predict`` (and, for a network backend, its bare inference call) on one pair.
 
-    ``backend``/``precision`` as for :class:`dtd_runtime.stereo.StereoDepth`.
+    ``backend``/``precision``/``providers`` as for :class:`dtd_runtime.stereo.StereoDepth`.
 
     Without images, a synthetic pair at the network's input size (SGM: 320x192) is used.
     """
     from dtd_runtime.stereo import StereoDepth
 
-    engine = StereoDepth(model=model, backend=backend, threads=threads, precision=precision)
+    engine = StereoDepth(model=model, backend=backend, threads=threads, precision=precision, providers=providers)
     if engine.network is not None:
         net_w, net_h = engine.network.input_size
     else:
@@ -175,4 +176,5 @@ def benchmark(model: str | None, *, backend: str | None = None, threads: int = 2
         session = time_calls(lambda: network.run_graph(feeds), runs=runs, warmup=warmup)
     return BenchReport(model=str(model) if model else "", backend=engine.backend, precision=engine.precision,
                        threads=threads, input_size=(net_w, net_h), image_size=(left.shape[1], left.shape[0]),
-                       predict=predict, session=session, peak_rss_mb=peak_rss_mb(), machine=machine_info())
+                       predict=predict, session=session, peak_rss_mb=peak_rss_mb(), machine=machine_info(),
+                       provider=engine.provider)

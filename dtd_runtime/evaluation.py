@@ -57,6 +57,8 @@ class Method:
     backend: str | None = None
     predictions: str | os.PathLike | None = None
     threads: int = 2  # CPU threads of a model / backend
+    #: onnxruntime execution providers of a model (StereoDepth's ``providers``); None: the CPU provider
+    providers: tuple | None = None
 
     def __post_init__(self) -> None:
         runs = self.model is not None or self.backend is not None
@@ -64,8 +66,10 @@ class Method:
             raise UsageError(f"method {self.name!r}: give exactly one of predictions or model/backend")
 
     @classmethod
-    def from_model(cls, path: str | os.PathLike, *, threads: int = 2, name: str | None = None) -> "Method":
-        return cls(name or Path(path).stem, model=path, threads=threads)
+    def from_model(cls, path: str | os.PathLike, *, threads: int = 2, name: str | None = None,
+                   providers: Sequence | None = None) -> "Method":
+        return cls(name or Path(path).stem, model=path, threads=threads,
+                   providers=None if providers is None else tuple(providers))
 
     @classmethod
     def sgm(cls, *, threads: int = 2, name: str = "sgm") -> "Method":
@@ -185,7 +189,8 @@ class _Runner:
             raise InputError(f"case {case.name!r}: no calibration to run a model on it")
         if key not in self._engines:
             m = self.method
-            self._engines[key] = self._cls(model=m.model, backend=m.backend, calibration=make(), threads=m.threads)
+            self._engines[key] = self._cls(model=m.model, backend=m.backend, calibration=make(), threads=m.threads,
+                                           providers=m.providers)
         return self._engines[key].predict(left, right)
 
 

@@ -26,13 +26,14 @@ import os
 import time
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Mapping
+from typing import Mapping, Sequence
 
 import cv2
 import numpy as np
 
-from dtd_runtime.backends import backend_info, new_backend, resolve_precision
+from dtd_runtime.backends import backend_info, check_providers, new_backend, resolve_precision
 from dtd_runtime.backends.base import NetworkBackend
+from dtd_runtime.backends.providers import ProviderSpec
 from dtd_runtime.calibration import StereoCalibration
 from dtd_runtime.errors import InputError, UsageError
 from dtd_runtime.geometry import disparity_to_depth, resize_disparity
@@ -61,6 +62,8 @@ class StereoResult:
     propagation); None for SGM.
     ``left_rgb``: float32 RGB in [0, 1] of shape (H, W, 3), the rectified, normalised left image
     the disparity refers to (uncropped), for outputs that need colours (the PLY point cloud).
+    ``provider``: the onnxruntime execution provider that ran the network (e.g.
+    "CUDAExecutionProvider"); "" for OpenVINO and SGM.
     """
 
     disparity: np.ndarray
@@ -70,6 +73,7 @@ class StereoResult:
     backend: str = ""
     feature_mask: np.ndarray | None = None
     left_rgb: np.ndarray | None = None
+    provider: str = ""
 
 
 def _readonly(a: np.ndarray | None) -> np.ndarray | None:
@@ -86,6 +90,10 @@ class StereoDepth:
     ``precision``: "fp32" (default) or, with backend "openvino", "bf16" (AMX) or
     "bf16-encoder" (ViT in bf16, head in fp32); both approximations, see
     :mod:`dtd_runtime.backends.openvino`.
+    ``providers``: with backend "onnx", onnxruntime execution providers in order of preference
+    (``["cuda", "cpu"]``, full names, or (name, options) pairs such as
+    ``("tensorrt", {"trt_fp16_enable": True})``); default the CPU provider; no silent fallback,
+    see :mod:`dtd_runtime.backends.providers`.
     ``calibration``: a :class:`StereoCalibration` or a path to a calibration
     file; without one, depth is None. ``color_order``: "rgb" (default) or
     "bgr" (arrays from ``cv2.imread``) for 3/4-channel inputs. ``threads``:
@@ -97,7 +105,8 @@ class StereoDepth:
     def __init__(self, model: str | os.PathLike | None = None, backend: str | None = None,
                  calibration: StereoCalibration | str | os.PathLike | None = None, threads: int = 2,
                  color_order: str = "rgb", crop_bottom: float = 0.0, sgm_params: SGMParams | None = None,
-                 max_pixels: int = DEFAULT_MAX_PIXELS, bits: int | None = None, precision: str = "fp32") -> None:
+                 max_pixels: int = DEFAULT_MAX_PIXELS, bits: int | None = None, precision: str = "fp32",
+                 providers: Sequence[ProviderSpec] | None = None) -> None:
         if backend is not None:
             backend_info(backend)
         if model is not None and backend == "sgm":
@@ -105,6 +114,7 @@ class StereoDepth:
         if model is None and backend != "sgm":
             raise UsageError("no model: pass model=PATH (an exported DTD .onnx) or backend='sgm'")
         precision = resolve_precision(backend or "onnx", precision)
+        check_providers(backend or "onnx", providers)
         if color_order not in ("rgb", "bgr"):
             raise UsageError(f"color_order={color_order!r}, expected 'rgb' or 'bgr'")
         if not isinstance(crop_bottom, numbers.Real) or isinstance(crop_bottom, bool) or not 0.0 <= crop_bottom < 0.9:
@@ -133,11 +143,14 @@ class StereoDepth:
         #: the network backend (None for SGM), from :func:`dtd_runtime.backends.new_backend`
         self.network: NetworkBackend | None = None
         if model is not None:
-            self.network = new_backend(backend or "onnx", model, threads=threads, precision=precision)
+            self.network = new_backend(backend or "onnx", model, threads=threads, precision=precision,
+                                       providers=providers)
         #: the registry name of the backend that runs: one of dtd_runtime.backends.BACKENDS
         self.backend = "sgm" if self.network is None else self.network.name
         #: "fp32"/"int8" (the model file's, onnxruntime), "fp32"/"bf16"/"bf16-encoder" (OpenVINO) or "classical" (SGM)
         self.precision = "classical" if self.network is None else self.network.precision
+        #: the onnxruntime execution provider that runs the network ("" for OpenVINO and SGM)
+        self.provider = "" if self.network is None else self.network.provider
 
     def _check_pair(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         left, right = check_image(left, "left image"), check_image(right, "right image")
@@ -209,4 +222,4 @@ class StereoDepth:
         timings["total"] = t5 - t0
         return StereoResult(disparity=_readonly(disp), depth=_readonly(depth), mask=_readonly(mask),
                             timings=MappingProxyType(timings), backend=self.backend,
-                            feature_mask=_readonly(feature_mask), left_rgb=left_rgb)
+                            feature_mask=_readonly(feature_mask), left_rgb=left_rgb, provider=self.provider)

@@ -17,7 +17,7 @@ import importlib
 import importlib.util
 import os
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, Sequence
 
 from dtd_runtime.backends.model_file import find_model, read_model_file, user_cache_model_path
 from dtd_runtime.contract import PRECISIONS
@@ -40,11 +40,13 @@ class BackendInfo:
     precisions: tuple[str, ...]
     #: packages it needs at run time
     requires: tuple[str, ...]
+    #: whether it takes onnxruntime execution providers (``providers=``)
+    providers: bool = False
 
 
 BACKENDS: dict[str, BackendInfo] = {b.name: b for b in (
     BackendInfo("onnx", "the model on onnxruntime (default with a model)",
-                "dtd_runtime.backends.onnxruntime:OnnxBackend", ("fp32",), ("onnxruntime",)),
+                "dtd_runtime.backends.onnxruntime:OnnxBackend", ("fp32",), ("onnxruntime",), providers=True),
     BackendInfo("openvino", "the model on OpenVINO's CPU plugin (extra [openvino])",
                 "dtd_runtime.backends.openvino:OpenVinoBackend", tuple(PRECISIONS), ("openvino",)),
     BackendInfo("sgm", "OpenCV semi-global matching, no model", "", ("fp32",), ("cv2",)),
@@ -83,22 +85,45 @@ def resolve_precision(backend: str, precision: str) -> str:
     return precision
 
 
-def new_backend(name: str, path: str | os.PathLike, *, threads: int = 2, precision: str = "fp32") -> "NetworkBackend":
+def check_providers(backend: str, providers: Sequence[Any] | None) -> None:
+    """UsageError when ``providers`` are given to a backend that takes none (all but ``onnx``)."""
+    if providers is not None and not backend_info(backend).providers:
+        takes = " or ".join(repr(n) for n, b in BACKENDS.items() if b.providers)
+        raise UsageError(f"providers={providers!r} need backend={takes} (onnxruntime execution providers); "
+                         f"backend {backend!r} takes none")
+
+
+def backend_label(backend: str, provider: str = "") -> str:
+    """What summary lines print: ``onnx (cuda)`` (backend and short provider name), or the backend alone."""
+    if not provider:
+        return backend
+    from dtd_runtime.backends.providers import short_name
+
+    return f"{backend} ({short_name(provider)})"
+
+
+def new_backend(name: str, path: str | os.PathLike, *, threads: int = 2, precision: str = "fp32",
+                providers: Sequence[Any] | None = None) -> "NetworkBackend":
     """Load the exported model at ``path`` on backend ``name`` (one of :data:`NETWORK_BACKENDS`).
 
     ``threads``: inference threads; ``precision``: one of :data:`PRECISIONS` that the backend
-    runs (:func:`resolve_precision`). Raises UsageError for a bad argument, ModelError for a
-    bad model file.
+    runs (:func:`resolve_precision`); ``providers``: onnxruntime execution providers, backend
+    ``onnx`` only (:mod:`dtd_runtime.backends.providers`; None: the CPU provider). Raises
+    UsageError for a bad argument, ModelError for a bad model file.
     """
     info = backend_info(name)
     if not info.target:
         raise UsageError(f"backend {name!r} runs no model; use StereoDepth(backend={name!r})")
     precision = resolve_precision(name, precision)
+    check_providers(name, providers)
     module, cls_name = info.target.split(":")
     cls = getattr(importlib.import_module(module), cls_name)
-    kwargs = {"precision": precision} if len(info.precisions) > 1 else {}
+    kwargs: dict[str, Any] = {"precision": precision} if len(info.precisions) > 1 else {}
+    if info.providers:
+        kwargs["providers"] = providers
     return cls(path, threads=threads, **kwargs)
 
 
-__all__ = ["BACKENDS", "NETWORK_BACKENDS", "BackendInfo", "available_backends", "backend_info", "find_model",
-           "new_backend", "read_model_file", "resolve_precision", "user_cache_model_path"]
+__all__ = ["BACKENDS", "NETWORK_BACKENDS", "BackendInfo", "available_backends", "backend_info", "backend_label",
+           "check_providers", "find_model", "new_backend", "read_model_file", "resolve_precision",
+           "user_cache_model_path"]

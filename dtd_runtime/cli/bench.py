@@ -2,6 +2,7 @@
 
     dtd-bench --model M.onnx [--threads 2] [--runs 10] [--warmup 2] [--left L --right R] [--json out.json]
     dtd-bench --model M.onnx --backend openvino [--precision bf16] [...]
+    dtd-bench --model M.onnx --providers tensorrt,cuda [--trt-fp16] [--trt-cache DIR] [...]
     dtd-bench --backend sgm [...]
 """
 
@@ -13,7 +14,8 @@ import sys
 from typing import Sequence
 
 from dtd_runtime.bench import BenchReport, benchmark
-from dtd_runtime.cli.common import ArgumentParser, add_backend_arguments, run_cli
+from dtd_runtime.backends import backend_label
+from dtd_runtime.cli.common import ArgumentParser, add_backend_arguments, providers_from_args, run_cli
 from dtd_runtime.errors import UsageError
 from dtd_runtime.io import write_bytes_atomic
 
@@ -40,11 +42,11 @@ def _line(name: str, t) -> str:
 def _runtime(r: BenchReport) -> str:
     if r.backend == "openvino":
         return f"openvino {r.machine.get('openvino')}"
-    return f"onnxruntime {r.machine.get('onnxruntime')}"
+    return f"onnxruntime {r.machine.get('onnxruntime')}" + (f" on {r.provider}" if r.provider else "")
 
 
 def format_report(r: BenchReport) -> str:
-    lines = [f"dtd-bench: {r.backend} {r.precision} {r.model or ''}".rstrip(),
+    lines = [f"dtd-bench: {backend_label(r.backend, r.provider)} {r.precision} {r.model or ''}".rstrip(),
              f"  network input {r.input_size[0]}x{r.input_size[1]}, image {r.image_size[0]}x{r.image_size[1]}, "
              f"{r.threads} threads, {_runtime(r)}, CPU {r.machine.get('cpu')}",
              "  " + _line("predict", r.predict)]
@@ -67,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
 
         left, right = read_image(args.left), read_image(args.right)
     report = benchmark(args.model, backend=args.backend, threads=args.threads, runs=args.runs, warmup=args.warmup,
-                       left=left, right=right, precision=args.precision)
+                       left=left, right=right, precision=args.precision, providers=providers_from_args(args))
     print(format_report(report))
     if args.json:
         write_bytes_atomic(args.json, (json.dumps(report.to_dict(), indent=2) + "\n").encode())

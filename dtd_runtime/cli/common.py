@@ -15,6 +15,7 @@ import traceback
 from typing import Callable, Iterator, Sequence
 
 from dtd_runtime.backends import BACKENDS
+from dtd_runtime.backends.providers import PROVIDER_NAMES, providers_from_cli
 from dtd_runtime.contract import PRECISIONS
 from dtd_runtime.errors import DTDError, UsageError
 
@@ -27,12 +28,29 @@ class ArgumentParser(argparse.ArgumentParser):
 
 
 def add_backend_arguments(p: argparse.ArgumentParser) -> None:
-    """``--backend`` and ``--precision``, as dtd-infer and dtd-bench take them (names from the registry)."""
+    """``--backend``, ``--precision`` and the provider options, as dtd-infer and dtd-bench take them."""
     p.add_argument("--backend", choices=tuple(BACKENDS),
                    help="; ".join(f"{b.name}: {b.summary}" for b in BACKENDS.values()))
     p.add_argument("--precision", choices=tuple(PRECISIONS), default="fp32",
                    help="; ".join(f"{name}: {what}" for name, what in PRECISIONS.items()) + " (default fp32; "
                    "the bf16 modes are approximations)")
+    add_provider_arguments(p)
+
+
+def add_provider_arguments(p: argparse.ArgumentParser) -> None:
+    """``--providers LIST``, ``--trt-fp16``, ``--trt-cache DIR`` (onnxruntime execution providers)."""
+    p.add_argument("--providers", metavar="LIST",
+                   help=f"onnxruntime execution providers in order of preference, comma-separated: "
+                   f"{', '.join(PROVIDER_NAMES)} or full names (default cpu); a later one takes over only "
+                   f"where listed (cuda,cpu)")
+    p.add_argument("--trt-fp16", action="store_true", help="with --providers tensorrt: build fp16 engines")
+    p.add_argument("--trt-cache", metavar="DIR",
+                   help="with --providers tensorrt: engine cache folder (the first start builds and saves engines)")
+
+
+def providers_from_args(args: argparse.Namespace) -> list | None:
+    """The ``providers`` list of :func:`add_provider_arguments`' options; None when not given."""
+    return providers_from_cli(args.providers, trt_fp16=args.trt_fp16, trt_cache=args.trt_cache)
 
 
 @contextlib.contextmanager

@@ -19,13 +19,14 @@ exit code of their class (:mod:`dtd_runtime.errors`); ``--debug`` adds traceback
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import sys
 import time
 from pathlib import Path
 from typing import Sequence
 
-from dtd_runtime.cli.common import ArgumentParser, run_cli
+from dtd_runtime.cli.common import ArgumentParser, add_provider_arguments, providers_from_args, run_cli
 from dtd_runtime.errors import UsageError
 from dtd_runtime.evaluation import EvaluationResult, Method, evaluate, evaluate_authors_files, unique_names
 from dtd_runtime.metrics import AGGREGATIONS, AUTHORS_SCALE_FACTOR, EvalSettings
@@ -53,6 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fill-invalid", action="store_true",
                    help="fill invalid predicted pixels along rows (KITTI devkit style) instead of scoring them as max-depth")
     p.add_argument("--threads", type=int, default=2, help="CPU threads for --model / --backend (default %(default)s)")
+    add_provider_arguments(p)
     p.add_argument("--json", metavar="OUT.json", help="write every number as JSON")
     p.add_argument("--csv", metavar="OUT.csv", help="write the U/W rows and the per-bin rows as CSV")
     p.add_argument("--plot", metavar="OUT.png", help='write the GT histogram and per-bin error curves (PNG; pip install "dtd-runtime[plot]")')
@@ -63,11 +65,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 def methods_from_args(args: argparse.Namespace) -> list[Method]:
     """--model, --backend and --pred folders as methods, in that order, names made unique."""
-    specs = [Method.from_model(m, threads=args.threads) for m in args.model]
+    providers = providers_from_args(args)
+    if providers is not None and not args.model:
+        raise UsageError("--providers applies to --model (onnxruntime); SGM and --pred take none")
+    specs = [Method.from_model(m, threads=args.threads, providers=providers) for m in args.model]
     specs += [Method.sgm(threads=args.threads, name=b) for b in args.backend]
     specs += [Method.from_predictions(p) for p in args.pred]
     names = unique_names([m.name for m in specs])
-    return [Method(n, m.model, m.backend, m.predictions, m.threads) for n, m in zip(names, specs)]
+    return [dataclasses.replace(m, name=n) for n, m in zip(names, specs)]
 
 
 def _evaluate(args: argparse.Namespace) -> EvaluationResult:
@@ -77,8 +82,9 @@ def _evaluate(args: argparse.Namespace) -> EvaluationResult:
     if pred_files and args.data is None:
         if args.gt is None:
             raise UsageError("--pred FILE.npy (the authors' format) needs --gt GT.npy")
-        if args.model or args.backend or len(pred_files) != len(args.pred):
-            raise UsageError("the authors' format (--pred FILE.npy --gt GT.npy) takes only .npy predictions, no --model/--backend/folders")
+        if args.model or args.backend or args.providers or len(pred_files) != len(args.pred):
+            raise UsageError("the authors' format (--pred FILE.npy --gt GT.npy) takes only .npy predictions, "
+                             "no --model/--backend/--providers/folders")
         return evaluate_authors_files(pred_files, args.gt, scale_factor=args.scale_factor, **common)
     if args.data is None:
         raise UsageError("give --data DIR (with --model, --backend sgm or --pred DIR), or --pred preds.npy --gt gt.npy")

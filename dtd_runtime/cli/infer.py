@@ -32,9 +32,9 @@ from typing import Iterator, Sequence
 import numpy as np
 
 from dtd_runtime.calibration import StereoCalibration
-from dtd_runtime.backends import NETWORK_BACKENDS, find_model
+from dtd_runtime.backends import NETWORK_BACKENDS, backend_label, find_model
 from dtd_runtime.cli.bag import add_bag_arguments, check_bag_arguments, run_bag
-from dtd_runtime.cli.common import ArgumentParser, add_backend_arguments, run_cli
+from dtd_runtime.cli.common import ArgumentParser, add_backend_arguments, providers_from_args, run_cli
 from dtd_runtime.errors import DTDError, InputError, OutputError, UsageError
 from dtd_runtime.image import read_image
 from dtd_runtime.limits import DEFAULT_MAX_PIXELS
@@ -205,10 +205,11 @@ def encode_outputs(stem: str, result: StereoResult, save: Sequence[str], calibra
 
 
 def summary(name: str, result: StereoResult) -> str:
-    """One line: size, backend, latency, depth range."""
+    """One line: size, backend (and onnxruntime provider: onnx (cuda)), latency, depth range."""
     h, w = result.disparity.shape
     valid = result.mask.mean() * 100
-    line = f"{name}: {w}x{h} {result.backend} {result.timings['total'] * 1000:.0f} ms, {valid:.0f}% valid"
+    line = (f"{name}: {w}x{h} {backend_label(result.backend, result.provider)} "
+            f"{result.timings['total'] * 1000:.0f} ms, {valid:.0f}% valid")
     if result.depth is not None and (result.depth > 0).any():
         d = result.depth[result.depth > 0]
         line += f", depth {d.min():.2f}-{d.max():.2f} m"
@@ -256,7 +257,7 @@ def _engine(args: argparse.Namespace, calibration: StereoCalibration | None,
     sgm = SGMParams(num_disparities=args.num_disparities or num_disparities)
     return StereoDepth(model=model, backend=(args.backend or "onnx") if model else "sgm", calibration=calibration,
                        threads=args.threads, crop_bottom=args.crop_bottom, sgm_params=sgm, max_pixels=args.max_pixels,
-                       precision=args.precision)
+                       precision=args.precision, providers=providers_from_args(args))
 
 
 def run_demo(args: argparse.Namespace, save: Sequence[str]) -> int:
