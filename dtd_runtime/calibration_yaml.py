@@ -80,8 +80,10 @@ def numbers(key: str, value: Any, shape: tuple[int, ...] | None, source: str) ->
     if value is None:
         raise CalibrationError(f"{source}: {key} is missing")
     if isinstance(value, (list, tuple)):
-        flat = [x for row in value for x in row] if value and all(isinstance(r, (list, tuple)) for r in value) \
-            and len(value) <= _MAX_VALUES else value  # rows of a matrix (Kalibr T_cn_cnm1)
+        flat = value
+        if value and len(value) <= _MAX_VALUES and all(isinstance(r, (list, tuple)) for r in value):
+            # rows of a matrix (Kalibr T_cn_cnm1); YAML aliases may repeat a long row: count before copying
+            flat = [x for row in value for x in row] if sum(map(len, value)) <= _MAX_VALUES else value
         if len(flat) > _MAX_VALUES or not all(_is_number(x) for x in flat):
             raise CalibrationError(f"{source}: {key} is not a list of at most {_MAX_VALUES} numbers")
         value = flat
@@ -104,9 +106,9 @@ def _camera(info: Any, source: str) -> _Camera:
     km, model = _get(info, "model", source)
     K, R, P = numbers(kk, K, (3, 3), source), numbers(kr, R, (3, 3), source), numbers(kp, P, (3, 4), source)
     D = numbers(kd, D, None, source).reshape(-1)  # may be empty
-    if model == "" and not D.any():  # rectified streams often leave the model empty
+    if isinstance(model, str) and model == "" and not D.any():  # rectified streams often leave the model empty
         model = "plumb_bob"
-    if model not in ROS_DISTORTION_MODELS:
+    if not isinstance(model, str) or model not in ROS_DISTORTION_MODELS:
         raise CalibrationError(f"{source}: {km}={model!r} is not supported (expected one of "
                                f"{', '.join(ROS_DISTORTION_MODELS)})")
     lens = ROS_DISTORTION_MODELS[model]
@@ -158,22 +160,27 @@ def _pair_baseline(L: _Camera, R: _Camera, source: str, right_source: str) -> fl
                                f"{R.size[0]}x{R.size[1]})")
     if L.lens != R.lens:
         raise CalibrationError(f"{source}: left and right distortion models differ ({L.lens} vs {R.lens})")
-    if not (np.isclose(P1[0, 0], P2[0, 0], rtol=1e-4) and np.isclose(P1[1, 1], P2[1, 1], rtol=1e-4)
-            and abs(P1[1, 2] - P2[1, 2]) <= 0.01):
+    with np.errstate(all="ignore"):  # huge finite entries overflow to inf/nan: refused below, no warning
+        same = (np.isclose(P1[0, 0], P2[0, 0], rtol=1e-4) and np.isclose(P1[1, 1], P2[1, 1], rtol=1e-4)
+                and abs(P1[1, 2] - P2[1, 2]) <= 0.01)
+        vertical = not abs(P2[1, 3] - P1[1, 3]) <= 1e-6 * abs(P2[1, 1])
+        baseline = float(P1[0, 3] / P1[0, 0] - P2[0, 3] / P2[0, 0])
+    if not same:
         raise CalibrationError(f"{source}: left and right {R.p_key} differ in fx, fy or cy "
                                f"({P1[0, 0]:g}, {P1[1, 1]:g}, {P1[1, 2]:g} vs {P2[0, 0]:g}, {P2[1, 1]:g}, "
                                f"{P2[1, 2]:g}); not a rectified horizontal pair")
-    if abs(P2[1, 3] - P1[1, 3]) > 1e-6 * abs(P2[1, 1]):
+    if vertical:
         raise CalibrationError(f"{right_source}: right {R.p_key}[1,3]={P2[1, 3]:g} is not 0: vertical stereo rig; only "
                                "horizontal rigs are supported")
-    baseline = P1[0, 3] / P1[0, 0] - P2[0, 3] / P2[0, 0]
+    if not np.isfinite(baseline):
+        raise CalibrationError(f"{right_source}: baseline from {R.p_key}[0,3] (Tx = -fx * B) is not finite")
     if baseline < 0:
         raise CalibrationError(f"{right_source}: right camera is left of the left camera (right {R.p_key}[0,3]="
                                f"{P2[0, 3]:g} > 0, Tx = -fx * B); swap the images and the cameras")
     if not baseline > 0:
         raise CalibrationError(f"{right_source}: zero baseline (the right {R.p_key}[0,3] = Tx = -fx * B is "
                                f"{P2[0, 3]:g}); is it the right camera's calibration?")
-    return float(baseline)
+    return baseline
 
 
 def from_camera_info(left: Any, right: Any, *, rectified: bool | None = None,
@@ -245,7 +252,7 @@ def _kalibr_camera(data: Mapping, name: str, source: str) -> tuple[np.ndarray, n
     if model != "pinhole":
         raise CalibrationError(f"{source}: {name}.camera_model={model!r} is not supported (expected pinhole)")
     dist = cam.get("distortion_model", "none")
-    if dist not in KALIBR_DISTORTION_MODELS:
+    if not isinstance(dist, str) or dist not in KALIBR_DISTORTION_MODELS:
         raise CalibrationError(f"{source}: {name}.distortion_model={dist!r} is not supported (expected one of "
                                f"{', '.join(KALIBR_DISTORTION_MODELS)})")
     lens = KALIBR_DISTORTION_MODELS[dist]

@@ -73,6 +73,13 @@ def fisheye_rig() -> Rig:
                rig.R, rig.T, fisheye=True)
 
 
+def rational_rig() -> Rig:
+    """The default rig with 8-coefficient (rational polynomial: k1 k2 p1 p2 k3 k4 k5 k6) distortion."""
+    rig = default_rig()
+    return Rig(rig.K1, np.array([-0.08, 0.02, 0.0005, -0.0003, 0.001, 0.02, -0.005, 0.001]), rig.K2,
+               np.array([-0.06, 0.015, -0.0004, 0.0002, 0.0, -0.015, 0.004, 0.0]), rig.R, rig.T)
+
+
 def _rays(K: np.ndarray, D: np.ndarray, size: tuple[int, int], fisheye: bool = False) -> np.ndarray:
     w, h = size
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
@@ -160,7 +167,7 @@ def write_opencv_yaml(path, rig: Rig, *, t_scale: float = 1.0, units: str | None
 def camera_infos(rig: Rig) -> list[dict]:
     """Left/right ROS 2 CameraInfo fields (k, d, r, p, ...) of the raw rig, as camera_calibration computes them."""
     R1, R2, P1, P2 = stereo_rectify(rig)
-    model = "equidistant" if rig.fisheye else "plumb_bob"
+    model = "equidistant" if rig.fisheye else "rational_polynomial" if np.size(rig.D1) == 8 else "plumb_bob"
     return [dict(k=K.ravel().tolist(), d=np.ravel(D).tolist(), r=R.ravel().tolist(), p=P.ravel().tolist(),
                  distortion_model=model, width=rig.size[0], height=rig.size[1])
             for K, D, R, P in ((rig.K1, rig.D1, R1, P1), (rig.K2, rig.D2, R2, P2))]

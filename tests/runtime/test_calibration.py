@@ -236,8 +236,10 @@ def test_camera_info_maps_are_image_procs(rig_scene, monkeypatch):
 
 
 def _rectified_infos(fx=600.0, baseline=0.12, cx=(320.0, 320.0), model="plumb_bob", d=()):
-    return [dict(k=[fx, 0, c, 0, fx, 240.0, 0, 0, 1], d=list(d), r=[1, 0, 0, 0, 1, 0, 0, 0, 1], distortion_model=model, width=640, height=480,
-                 p=[fx, 0, c, -fx * b, 0, fx, 240.0, 0, 0, 0, 1, 0]) for c, b in zip(cx, (0.0, baseline))]
+    """A rectified pair's CameraInfo dicts: R = I, D as given, P = [K | (-fx * B, 0, 0)]."""
+    return [dict(k=[fx, 0, c, 0, fx, 240.0, 0, 0, 1], d=list(d), r=[1, 0, 0, 0, 1, 0, 0, 0, 1], distortion_model=model,
+                 width=640, height=480, p=[fx, 0, c, -fx * b, 0, fx, 240.0, 0, 0, 0, 1, 0])
+            for c, b in zip(cx, (0.0, baseline))]
 
 
 @pytest.mark.parametrize("rectified, expected_raw", [(None, False), (True, False), (False, True)])
@@ -283,6 +285,9 @@ def _info_case(change, side=1):
     (_info_case({"roi": {"x_offset": 10, "y_offset": 0, "width": 100, "height": 100}}), "roi 100x100"),
     ([{k: v for k, v in _rectified_infos()[0].items() if k != "p"}, _rectified_infos()[1]], "lacks p / P"),
     (_info_case({"k": list(range(1000))}), "at most 64 numbers"),
+    (_info_case({"k": [list(range(60))] * 60}), "at most 64 numbers"),  # YAML aliases repeating one long row
+    (_info_case({"distortion_model": ["plumb_bob"]}), r"distortion_model=\['plumb_bob'\] is not supported"),
+    (_info_case({"width": 10 ** 400}), "width/height: image size"),
 ])
 def test_bad_camera_info(infos, match):
     with pytest.raises(CalibrationError, match=match) as info:
@@ -311,10 +316,15 @@ def _load(paths):
 
 
 @pytest.mark.parametrize("fmt, lens", [("ros", "pinhole"), ("ros", "fisheye"), ("kalibr", "pinhole"),
-                                       ("kalibr", "fisheye"), ("camera_info", "fisheye")])
+                                       ("kalibr", "fisheye"), ("camera_info", "fisheye"), ("camera_info", "rational")])
 def test_yaml_rig_depths_within_3_percent(tmp_path, rig_scene, fisheye_scene, monkeypatch, fmt, lens):
-    """ROS YAML pair (plumb_bob / equidistant), Kalibr camchain (radtan / equidistant), equidistant CameraInfo."""
-    rig, left, right, z_true, plane = fisheye_scene if lens == "fisheye" else rig_scene
+    """ROS YAML pair (plumb_bob / equidistant), Kalibr camchain (radtan / equidistant), equidistant and
+    rational_polynomial CameraInfo."""
+    rig, left, right, z_true, plane = fisheye_scene if lens == "fisheye" else \
+        _scene(synthetic.rational_rig()) if lens == "rational" else rig_scene
+    if lens == "rational":
+        assert camera_infos(rig)[0]["distortion_model"] == "rational_polynomial"
+        lens = "pinhole"
     if fmt == "camera_info":
         calib = StereoCalibration.from_camera_info(*camera_infos(rig))
     else:
@@ -506,6 +516,10 @@ BAD_YAML = {
         ", 0.003]", ", 0.0]").replace(", 0.002]", ", 0.0]"), r"cam1.T_cn_cnm1 translation \|t\| \(baseline\)=0.0"),
     "Kalibr unknown distortion model": ("kalibr", "camchain.yaml", _sub("radtan", "fov"),
                                         "cam0.distortion_model='fov' is not supported"),
+    "Kalibr distortion model a list": ("kalibr", "camchain.yaml", _sub("model: radtan", "model: [radtan]"),
+                                       r"cam0.distortion_model=\['radtan'\] is not supported"),
+    "Kalibr 400-digit coefficient": ("kalibr", "camchain.yaml", _sub("coeffs: [-0.08", "coeffs: [" + "1" * 400),
+                                     "cam0.distortion_coeffs is not numeric"),
     "Kalibr omni camera": ("kalibr", "camchain.yaml", _sub("camera_model: pinhole", "camera_model: omni"),
                            "cam0.camera_model='omni' is not supported"),
 }
