@@ -14,9 +14,9 @@ import torch
 
 import export
 from export.config import DTDConfig
-
-PAIRS = (0, 1)
-VARIANTS = ("", "_imnet")  # test.py (no normalisation) and train.py (ImageNet)
+from export.parity import DISPARITIES, FEATURES, PAIRS, RAW_ONLY, VARIANTS, max_abs_diff
+from export.parity import recorded as _ref
+from export.parity import view as _view
 
 
 @pytest.fixture(scope="module")
@@ -40,48 +40,9 @@ def stages(reference_dir, reference):
     return out
 
 
-def _ref(reference, name):
-    """Recorded array and, for channel-subset arrays, the channel indices."""
-    if name in reference.files:
-        return reference[name], None
-    return reference[name + "_chsub"], reference[name + "_chsub_idx"]
-
-
 def _check(reference, name, tensor, tol):
-    ref, idx = _ref(reference, name)
-    got = tensor.detach().numpy()
-    if idx is not None:
-        got = got[:, idx] if got.ndim == 4 else got[..., idx]
-    got = got.reshape(ref.shape)
-    err = float(np.abs(got - ref).max())
+    err = max_abs_diff(reference, name, tensor)
     assert err <= tol, f"{name}: max abs diff {err:.3g} > {tol}"
-
-
-FEATURES = [  # (recorded name, stage key, view index into the 2B batch or tuple, tolerance)
-    ("dino_coarse_left_{i}", "dino_coarse", 0, 1e-5),
-    ("dino_coarse_right_{i}", "dino_coarse", 1, 1e-5),
-    ("dino_fine_left_{i}", "dino_fine", 0, 1e-5),
-    ("dino_fine_right_{i}", "dino_fine", 1, 1e-5),
-    ("proj_coarse_left_{i}", "proj_coarse", 0, 1e-5),
-    ("proj_coarse_right_{i}", "proj_coarse", 1, 1e-5),
-    ("proj_fine_left_{i}", "proj_fine", 0, 1e-5),
-    ("proj_fine_right_{i}", "proj_fine", 1, 1e-5),
-    ("tr_out_coarse_left_{i}", "tr_out_coarse", 0, 1e-4),
-    ("tr_out_coarse_right_{i}", "tr_out_coarse", 1, 1e-4),
-    ("tr_out_fine_left_{i}", "tr_out_fine", 0, 1e-4),
-    ("tr_out_fine_right_{i}", "tr_out_fine", 1, 1e-4),
-]
-
-DISPARITIES = ["disp_coarse_matched", "disp_coarse_propagated", "disp_fine_refined", "disp_fine_propagated",
-               "disp_final"]
-RAW_ONLY = ["global_match_disp", "disp_coarse_up2", "local_match_disp"]
-
-
-def _view(value, view):
-    if isinstance(value, tuple):
-        return value[view]
-    b = value.shape[0] // 2
-    return value[:b] if view == 0 else value[b:]
 
 
 @pytest.mark.parametrize("i", PAIRS)
@@ -90,17 +51,63 @@ def test_features(reference, stages, i, name, key, view, tol):
     _check(reference, name.format(i=i), _view(stages["", i][key], view), tol)
 
 
-@pytest.mark.parametrize("i", PAIRS)
-def test_pos_embedding_and_transformer_inputs(reference, stages, reference_dir, i):
+def test_pos_embedding(reference, reference_dir):
+    """The position embedding actually added: one recording, the same for both pairs."""
     model = export.load_model(reference_dir / "dino_vits8_random_fp16.pth", random_encoder=False)
     from export.encoder import interpolate_pos_embed
 
     pos = interpolate_pos_embed(model.encoder.pos_embed, 47, 79)
     _check(reference, "dino_pos_embed_interp", pos, 1e-5)
-    if i == 0:
-        _check(reference, "tr_in_coarse_left_0", stages["", 0]["tr_in_coarse"][0], 1e-5)
-        _check(reference, "tr_in_fine_left_0", stages["", 0]["tr_in_fine"][0], 1e-5)
-        _check(reference, "warped_right_proj_fine_0", stages["", 0]["warped_right_proj_fine"], 1e-5)
+
+
+def _channels(reference, name, channels):
+    """Recorded array `name` at the given channel indices (axis 1), full or channel-subset."""
+    ref, idx = _ref(reference, name)
+    if idx is None:
+        return ref[:, channels]
+    return ref[:, [int(np.flatnonzero(idx == c)[0]) for c in channels]]
+
+
+def _warp_x(feature, disparity):
+    """Features (C, H, W) sampled at (x - d, y), linear in x, zero outside: UniMatch's flow_warp
+    with a horizontal flow (reproduces the recorded warped_right_proj_fine_0 to ~1e-6)."""
+    w = feature.shape[2]
+    x_src = np.arange(w)[None, :] - disparity  # [H, W]
+    x0 = np.floor(x_src).astype(int)
+    frac = (x_src - x0).astype(np.float32)
+    rows = np.arange(feature.shape[1])[:, None]
+    out = np.zeros_like(feature)
+    for xi, weight in ((x0, 1 - frac), (x0 + 1, frac)):
+        inside = (xi >= 0) & (xi <= w - 1)
+        out += np.where(inside, feature[:, rows, np.clip(xi, 0, w - 1)] * weight, 0)  # [C, H, W]
+    return out
+
+
+@pytest.mark.parametrize("i", PAIRS)
+def test_transformer_inputs(reference, stages, i):
+    """Transformer inputs of both views at both scales: projection (+ warp) + position encoding.
+
+    The reference records them for pair 0 (left view) only. The position encoding does not depend
+    on the image, so it is read off pair 0 (recorded input minus recorded projection); each pair's
+    expected input is then built from its own recorded projections and, for the right fine view,
+    its recorded x2 coarse disparity.
+    """
+    s = stages["", i]
+    for scale in ("coarse", "fine"):
+        ch = reference[f"tr_in_{scale}_left_0_chsub_idx"]
+        pos = reference[f"tr_in_{scale}_left_0_chsub"] - _channels(reference, f"proj_{scale}_left_0", ch)
+        right = _channels(reference, f"proj_{scale}_right_{i}", ch)  # [1, 8, h, w]
+        if scale == "fine":
+            right = _warp_x(right[0], reference[f"disp_coarse_up2_{i}"][0, 0])[None]
+            got = s["warped_right_proj_fine"].numpy()[:, ch]
+            assert np.abs(got - right).max() <= 1e-5, f"warped right fine features, pair {i}"
+        for view, expected in enumerate((_channels(reference, f"proj_{scale}_left_{i}", ch) + pos, right + pos)):
+            err = float(np.abs(s[f"tr_in_{scale}"][view].numpy()[:, ch] - expected).max())
+            assert err <= 1e-5, f"tr_in_{scale} view {view} pair {i}: max abs diff {err:.3g}"
+    if i == 0:  # and directly against the recordings
+        _check(reference, "tr_in_coarse_left_0", s["tr_in_coarse"][0], 1e-5)
+        _check(reference, "tr_in_fine_left_0", s["tr_in_fine"][0], 1e-5)
+        _check(reference, "warped_right_proj_fine_0", s["warped_right_proj_fine"], 1e-5)
 
 
 @pytest.mark.parametrize("variant", VARIANTS)

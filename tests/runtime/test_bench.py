@@ -28,12 +28,13 @@ def test_time_calls_counts_calls():
         time_calls(lambda: None, runs=0, warmup=0)
 
 
-@pytest.mark.parametrize("d", [0.0, 3.0, 8.0])
-def test_synthetic_pair_has_the_stated_disparity(d):
+@pytest.mark.parametrize("d, shift", [(0.0, 0), (3.0, 3), (2.6, 3), (8.0, 8)])
+def test_synthetic_pair_has_the_stated_disparity(d, shift):
+    """Left x matches right x - shift for the stated (rounded) shift and for no other one."""
     left, right = synthetic_pair(64, 32, disparity=d)
     assert left.shape == right.shape == (32, 64, 3) and left.dtype == np.uint8
-    k = int(d)
-    np.testing.assert_array_equal(left[:, k:], right[:, : 64 - k])  # left x matches right x - d
+    matching = [s for s in range(12) if np.array_equal(left[:, s:], right[:, : 64 - s])]
+    assert matching == [shift]
 
 
 def test_cli_sgm_writes_json(tmp_path, capsys):
