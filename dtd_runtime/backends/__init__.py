@@ -2,6 +2,7 @@
 
     from dtd_runtime.backends import new_backend, available_backends
     net = new_backend("onnx", "dtd.onnx", threads=2)           # a NetworkBackend
+    net = new_backend("onnx", "dtd.onnx", providers=["cuda", "cpu"])   # onnxruntime execution providers
     disp, valid, feature_mask = net.run(left, right)           # float RGB [0, 1] at net.input_size
 
 :data:`BACKENDS` lists every name the CLIs' ``--backend`` and ``StereoDepth(backend=...)``
