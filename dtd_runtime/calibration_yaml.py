@@ -283,7 +283,14 @@ def from_kalibr(text: str, source: str) -> StereoCalibration:
     if not np.allclose(T[3], [0, 0, 0, 1]):
         raise CalibrationError(f"{source}: {key} last row is {T[3].tolist()}, expected [0, 0, 0, 1]")
     _rotation(f"{key} rotation", T[:3, :3], source)
+    t = T[:3, 3]  # cam0's origin in cam1 coordinates: x < 0 when cam1 is right of cam0
     with np.errstate(over="ignore"):
-        _positive(f"{key} translation |t| (baseline)", float(np.linalg.norm(T[:3, 3])), source)
+        _positive(f"{key} translation |t| (baseline)", float(np.linalg.norm(t)), source)
+    if abs(t[1]) > abs(t[0]):
+        raise CalibrationError(f"{source}: {key} translation {t.tolist()} is mostly vertical; only horizontal "
+                               "rigs are supported")
+    if t[0] >= 0:
+        raise CalibrationError(f"{source}: {key} translation x={t[0]:g} >= 0: cam1 is left of cam0; cam0 must be "
+                               "the left camera (swap cam0 and cam1)")
     return StereoCalibration.from_rig(K0, D0, K1, D1, T[:3, :3], T[:3, 3], size0, source=source,
                                       distortion_model=lens0)

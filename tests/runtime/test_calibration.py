@@ -514,6 +514,10 @@ BAD_YAML = {
                                      "cam0.intrinsics contains non-finite"),
     "Kalibr zero baseline": ("kalibr", "camchain.yaml", lambda t: t.replace(", -0.2]", ", 0.0]").replace(
         ", 0.003]", ", 0.0]").replace(", 0.002]", ", 0.0]"), r"cam1.T_cn_cnm1 translation \|t\| \(baseline\)=0.0"),
+    "Kalibr swapped cameras": ("kalibr", "camchain.yaml", _sub(", -0.2]", ", 0.2]"),
+                               r"cam1.T_cn_cnm1 translation x=0.2 >= 0: cam1 is left of cam0"),
+    "Kalibr vertical rig": ("kalibr", "camchain.yaml", _sub(", 0.003]", ", -0.5]"),
+                            r"cam1.T_cn_cnm1 translation \[-0.2, -0.5, 0.002\] is mostly vertical"),
     "Kalibr unknown distortion model": ("kalibr", "camchain.yaml", _sub("radtan", "fov"),
                                         "cam0.distortion_model='fov' is not supported"),
     "Kalibr distortion model a list": ("kalibr", "camchain.yaml", _sub("model: radtan", "model: [radtan]"),
