@@ -435,7 +435,7 @@ def _fs_value(node, key: str, source: str, depth: int = 0) -> Any:
     return node.real()
 
 
-#: the OpenCV FileStorage keys the reader uses (all others are ignored, unread)
+#: the OpenCV FileStorage keys the reader uses, first found wins (all others are ignored, unread)
 _FS_KEYS = {
     "K1": ("K1", "M1", "cameraMatrix1", "camera_matrix_left"),
     "K2": ("K2", "M2", "cameraMatrix2", "camera_matrix_right"),
@@ -445,22 +445,30 @@ _FS_KEYS = {
 }
 
 
+def _malformed(exc: BaseException, source: str) -> CalibrationError:
+    msg = str(exc.__cause__ or exc).strip().splitlines()
+    return CalibrationError(f"{source}: malformed OpenCV YAML/XML ({msg[0] if msg else 'parse error'})")
+
+
 def _from_opencv(text: str, source: str) -> StereoCalibration:
-    wanted = {n for names in _FS_KEYS.values() for n in names}
     try:
         fs = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
-        keys = fs.root().keys() if fs.isOpened() else ()
-        values = {k: _fs_value(fs.getNode(k), k, source) for k in keys if k in wanted}
+        keys = set(fs.root().keys()) if fs.isOpened() else set()
     except (cv2.error, SystemError) as exc:
-        msg = str(exc.__cause__ or exc).strip().splitlines()
-        raise CalibrationError(f"{source}: malformed OpenCV YAML/XML ({msg[0] if msg else 'parse error'})") from None
+        raise _malformed(exc, source) from None
     if not keys:
         raise CalibrationError(f"{source}: OpenCV YAML/XML file holds no entries")
 
     def pick(*names: str) -> Any:
+        """The first of ``names`` present and not null; only keys picked are ever read."""
         for n in names:
-            if values.get(n) is not None:
-                return values[n]
+            if n in keys:
+                try:
+                    value = _fs_value(fs.getNode(n), n, source)
+                except (cv2.error, SystemError) as exc:
+                    raise _malformed(exc, source) from None
+                if value is not None:
+                    return value
         return None
 
     K1, K2, R, T = pick(*_FS_KEYS["K1"]), pick(*_FS_KEYS["K2"]), pick("R"), pick("T")

@@ -460,6 +460,7 @@ _ND = "!!opencv-nd-matrix\n   sizes: [ {s} ]\n   dt: d\n   data: [ {d} ]\n"
     (lambda t: t.replace("image_size: [640, 480]", "image_size:\n   width: 640\n   height: 480"),
      "image_size is a map of width, height, expected a matrix"),
     (lambda t: t + "per_view_errors: " + _ND.format(s="x", d="1") + "extra:\n   a: 1\n", None),  # unused: ignored
+    (lambda t: t + "size:\n   board: 1\nwidth: [ ]\n", None),  # aliases after a key found are never read
 ])
 def test_opencv_malformed_matrix_names_its_key(tmp_path, edit, match):
     path = tmp_path / "calib.yml"
