@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     fp32 = args.fp32
     if fp32 is None:
         loaded = export.load_model(args.reference / "dino_vits8_random_fp16.pth",
-                                   args.reference / "dtd_head_random.pth", config=DTDConfig(), details=True)
+                                   args.reference / "dtd_head_random.pth", config=DTDConfig())
         fp32 = work / "dtd_fp32.onnx"
         rep = export_onnx(loaded, fp32, height=192, width=320)
         result["fp32_export"] = {"seconds": rep.seconds, "size_bytes": rep.size_bytes, "opset": rep.opset}

@@ -71,7 +71,7 @@ def worker(kind: str, path: str, threads: int, runs: int, warmup: int, pair_file
         import export
 
         torch.set_num_threads(threads)
-        model = export.load_model(dino, checkpoint)
+        model = export.load_model(dino, checkpoint).model
         lt, rt = torch.from_numpy(left), torch.from_numpy(right)
 
         def fn():

@@ -32,7 +32,7 @@ SCOPES = {"projector": "projection", "distance_mask": "mask", "transformer": "tr
           "global_matching": "global matching", "feature_flow_attn": "propagation",
           "refinement": "refinement (upsample, warp)", "local_matching": "local matching",
           "upsampler": "convex upsampling"}
-#: stages grouped as the issue's breakdown
+#: the reported rows: encoder halves, then the head's stages in forward order
 GROUPS = {
     "encoder blocks 1-6": ["encoder patch + pos", "encoder blocks 1-6"],
     "encoder blocks 7-12": ["encoder blocks 7-12"],

@@ -1,7 +1,7 @@
 """CPU convergence of the trainer: a small DTD trained from scratch on synthetic stereo.
 
-A ``DTDConfig.tiny`` network (random encoder, trained too: ``freeze_encoder=False``, the
-"reduced encoder" the issue allows) is trained self-supervised with :func:`export.train.train`
+A ``DTDConfig.tiny`` network (a reduced, random encoder in place of the pretrained ViT-S/8,
+trained too: ``freeze_encoder=False``) is trained self-supervised with :func:`export.train.train`
 (pixel units, exact warp) on rendered pairs with known disparity. The end-point error (mean
 |disparity - gt| in pixels over the valid pixels) of held-back pairs, rendered from another
 seed and never trained on, is measured before training and every ``--val-every`` steps; the run

@@ -53,12 +53,16 @@ KEY_INPUT_LAYOUT = PREFIX + "input_layout"
 KEY_DISPARITY_UNITS = PREFIX + "disparity_units"
 KEY_WEIGHTS = PREFIX + "weights"
 KEY_SOURCE_SHA256 = PREFIX + "source_sha256"
+KEY_SOURCES = PREFIX + "sources"
 KEY_PACKAGE_VERSION = PREFIX + "package_version"
 KEY_EXPORT_DATE = PREFIX + "export_date"
 KEY_PRECISION = PREFIX + "precision"
 KEY_QUANT_DEVIATION = PREFIX + "quantization_deviation"
 
 INPUT_LAYOUT = "NCHW float32 RGB in [0, 1]"
+#: what ``dtd.weights`` may say of the head: trained, random, or "unknown" when the checkpoint
+#: cannot tell (the authors' flat layout); files written before "unknown" existed say one of the others
+WEIGHTS = ("trained", "random", "unknown")
 DISPARITY_UNITS = "pixels of the network input, positive, left-referenced"
 
 REQUIRED_KEYS = (
@@ -84,12 +88,14 @@ class ModelContract:
     zeta: float
     input_height: int
     input_width: int
-    weights: str  # "trained" or "random"
+    weights: str  # one of WEIGHTS
     package_version: str
     precision: str  # one of MODEL_PRECISIONS
     export_date: str = ""
     source_sha256: dict[str, str] = field(default_factory=dict)
     quantization_deviation: dict[str, Any] = field(default_factory=dict)
+    #: where the encoder and head weights came from (files, sha256, checkpoint layout); {} in older files
+    sources: dict[str, Any] = field(default_factory=dict)
 
 
 #: largest network input side accepted from metadata, px
@@ -146,6 +152,7 @@ def build_metadata(
     export_date: str,
     source_sha256: Mapping[str, str] | None = None,
     quantization_deviation: Mapping[str, Any] | None = None,
+    sources: Mapping[str, Any] | None = None,
 ) -> dict[str, str]:
     """Return the metadata_props dict (all values strings) for an exported model."""
     meta = {
@@ -164,6 +171,8 @@ def build_metadata(
     }
     if quantization_deviation is not None:
         meta[KEY_QUANT_DEVIATION] = json.dumps(dict(quantization_deviation), sort_keys=True)
+    if sources:
+        meta[KEY_SOURCES] = json.dumps(dict(sources), sort_keys=True)
     return meta
 
 
@@ -224,8 +233,8 @@ def parse_contract(meta: Mapping[str, str], *, source: str = "model",
     if not (0.0 <= zeta <= 2.0):
         raise ModelError(f"{source}: zeta={zeta} outside [0, 2] (distance of unit vectors)")
     weights = meta[KEY_WEIGHTS]
-    if not isinstance(weights, str) or weights not in ("trained", "random"):
-        raise ModelError(f"{source}: weights={_short(weights)}, expected 'trained' or 'random'")
+    if not isinstance(weights, str) or weights not in WEIGHTS:
+        raise ModelError(f"{source}: weights={_short(weights)}, expected {' or '.join(map(repr, WEIGHTS))}")
     precision = meta[KEY_PRECISION]
     if not isinstance(precision, str) or precision not in MODEL_PRECISIONS:
         raise ModelError(f"{source}: precision={_short(precision)}, expected {' or '.join(map(repr, MODEL_PRECISIONS))}")
@@ -242,4 +251,5 @@ def parse_contract(meta: Mapping[str, str], *, source: str = "model",
         export_date=export_date[:64] if isinstance(export_date, str) else _short(export_date),
         source_sha256={str(k): str(v) for k, v in _json(KEY_SOURCE_SHA256, {}).items()},
         quantization_deviation=_json(KEY_QUANT_DEVIATION, {}),
+        sources=_json(KEY_SOURCES, {}),
     )

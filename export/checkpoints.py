@@ -14,6 +14,7 @@ import logging
 import os
 import pickle
 import zipfile
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -142,6 +143,57 @@ def head_state_from(obj: Any, path: str | os.PathLike) -> tuple[dict[str, torch.
             f"DTD checkpoint {str(path)!r}: keys without the authors' {AUTHORS_PREFIX!r} prefix: {_fmt(stray)}"
         )
     return {k[len(AUTHORS_PREFIX):]: v for k, v in state.items()}, None, "authors"
+
+
+#: what a checkpoint says about its head weights (``Checkpoint.weights``)
+TRAINED, UNKNOWN = "trained", "unknown"
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """A DTD checkpoint file, read and hashed once (:meth:`read`).
+
+    ``head_state`` holds the head weights under our key names (no ``encoder.*``);
+    ``config`` is the architecture a package checkpoint carries (None for the authors'
+    flat layout); ``extra`` is a package checkpoint's ``extra`` mapping (the encoder's
+    weights or the sha256 of the DINO file it was trained on, training state), empty
+    for the authors' layout.
+    """
+
+    path: Path
+    sha256: str
+    layout: str  # "package" (ours) or "authors" (flat ``model.*`` state dict)
+    head_state: dict[str, torch.Tensor] = field(repr=False)
+    config: DTDConfig | None = None
+    extra: dict[str, Any] = field(default_factory=dict, repr=False)
+    step: int = 0  # optimizer steps taken by the trainer (package layout)
+
+    @classmethod
+    def read(cls, path: str | os.PathLike) -> Checkpoint:
+        """Load, hash and parse ``path``; ModelError when it is missing, unsafe, corrupt or malformed."""
+        obj, digest = read_weights_file(path)
+        head_state, config, layout = head_state_from(obj, path)
+        extra, step = {}, 0
+        if layout == "package":
+            extra = dict(obj["extra"]) if isinstance(obj.get("extra"), Mapping) else {}
+            step = int(obj["step"]) if isinstance(obj.get("step"), int) else 0
+        log.info("DTD checkpoint %s: %s layout", path, layout)
+        return cls(path=Path(path), sha256=digest, layout=layout, head_state=head_state, config=config,
+                   extra=extra, step=step)
+
+    @property
+    def weights(self) -> str:
+        """What the file says of its head: ``extra["weights"]`` when the writer recorded it, else
+        "trained" for a package checkpoint the trainer wrote after at least one optimizer step,
+        else "unknown" (the authors' flat layout cannot tell trained weights from random ones)."""
+        claim = self.extra.get("weights")
+        if isinstance(claim, str) and claim in (TRAINED, "random"):
+            return claim
+        return TRAINED if self.layout == "package" and self.step > 0 else UNKNOWN
+
+    def describe(self) -> dict[str, Any]:
+        """File name, sha256, layout and weights claim: what export metadata records of this file."""
+        return {"file": self.path.name, "sha256": self.sha256, "layout": self.layout, "weights": self.weights}
 
 
 def save_checkpoint(path: str | os.PathLike, model: torch.nn.Module, config: DTDConfig, *,

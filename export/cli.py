@@ -13,8 +13,12 @@ a flag that contradicts it is a usage error. For the authors' checkpoint (no con
 
 ``--random-init`` keeps the head untrained (a checkpoint, if given, supplies only the
 architecture) and the metadata says ``weights=random``; without ``--dino-weights`` the
-encoder is random too. With ``--quantize int8`` the int8 model is written next to the fp32
-one as ``<name>.int8.onnx``; both appear or neither does.
+encoder is random too. Otherwise the metadata says ``weights=trained`` only when the
+checkpoint says so (:attr:`export.checkpoints.Checkpoint.weights`), else ``unknown``; the
+files used and their sha256 are recorded either way. The checkpoint is read once.
+``--check`` loads the written file in the runtime's onnx backend and compares it with torch.
+With ``--quantize int8`` the int8 model is written next to the fp32 one as
+``<name>.int8.onnx``; both appear or neither does.
 
 Progress goes to stderr; the written paths are printed on stdout. Errors: one line on stderr,
 exit code from :mod:`dtd_runtime.errors` (usage 2, input 3, model 5, output 6).
@@ -30,7 +34,7 @@ from pathlib import Path
 from typing import Sequence
 
 from dtd_runtime.cli.common import ArgumentParser, run_cli
-from dtd_runtime.errors import ModelError, UsageError
+from dtd_runtime.errors import ModelError, OutputError, UsageError
 
 log = logging.getLogger("export.cli")
 PROG = "dtd-export"
@@ -53,7 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="folder of pair folders for the int8 deviation (default: synthetic pairs)")
     p.add_argument("--random-init", action="store_true", help="untrained head (explicit; metadata says random)")
     p.add_argument("--check", action="store_true",
-                   help="compare onnxruntime with torch on a synthetic pair; fail beyond 1e-3 px / 0.1%% mask")
+                   help="load the file in the runtime's onnx backend and compare it with torch on a synthetic pair; "
+                        "fail beyond 1e-3 px / 0.1%% mask")
     p.add_argument("--opset", type=int, default=18, help="ONNX opset (>= 18)")
     p.add_argument("--no-fuse-attention", action="store_true",
                    help="keep the plain ONNX graph (default: ViT attention fused into com.microsoft."
@@ -63,37 +68,30 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _config_for(args: argparse.Namespace):
-    """(config to build, checkpoint config or None); UsageError on contradicting flags."""
-    from export.checkpoints import head_state_from, read_weights_file
+def _config_for(args: argparse.Namespace, checkpoint):
+    """The config to build (the checkpoint's when it carries one); UsageError on contradicting flags."""
     from export.config import DTDConfig
 
-    ckpt_cfg = None
-    if args.checkpoint is not None:
-        obj, _ = read_weights_file(args.checkpoint)
-        _, ckpt_cfg, layout = head_state_from(obj, args.checkpoint)
-        if ckpt_cfg is None and args.random_init:
-            raise UsageError(f"--random-init with {str(args.checkpoint)!r}: the authors' checkpoint carries no "
-                             "config to take the architecture from; drop --checkpoint or --random-init")
+    ckpt_cfg = checkpoint.config if checkpoint is not None else None
+    if checkpoint is not None and ckpt_cfg is None and args.random_init:
+        raise UsageError(f"--random-init with {str(args.checkpoint)!r}: the authors' checkpoint carries no "
+                         "config to take the architecture from; drop --checkpoint or --random-init")
     if ckpt_cfg is not None:
         for flag, value in (("encoder", args.encoder), ("zeta", args.zeta), ("normalization", args.normalization)):
             if value is not None and value != getattr(ckpt_cfg, flag):
                 raise UsageError(f"--{flag} {value} contradicts the checkpoint {str(args.checkpoint)!r}, whose "
                                  f"config has {flag}={getattr(ckpt_cfg, flag)!r}; omit the flag")
-        return ckpt_cfg, ckpt_cfg
+        return ckpt_cfg
     overrides = {k: v for k, v in (("zeta", args.zeta), ("normalization", args.normalization)) if v is not None}
     if args.encoder == "dinov2_vits14":
-        return DTDConfig.dinov2_vits14(**overrides), None
-    return DTDConfig(**overrides), None
+        return DTDConfig.dinov2_vits14(**overrides)
+    return DTDConfig(**overrides)
 
 
-def run(args: argparse.Namespace) -> list[Path]:
-    """Do the export; return the written paths."""
-    import export
-    from dtd_runtime.io import atomic_output
-    from export.checkpoints import sha256_file
-    from export.onnx_export import PARITY_MAX_DISPARITY_PX, PARITY_MAX_MASK_SHARE, check_output_path, export_onnx
-    from export.quantize import quantize_int8, synthetic_pairs
+def _check_args(args: argparse.Namespace) -> tuple[Path, Path | None]:
+    """UsageError/ModelError/OutputError for bad flags or paths, before anything is loaded;
+    returns (fp32 output, int8 output or None)."""
+    from export.onnx_export import check_output_path
 
     if args.checkpoint is None and not args.random_init:
         raise UsageError("--checkpoint is required (or pass --random-init for an untrained head, explicitly)")
@@ -117,39 +115,49 @@ def run(args: argparse.Namespace) -> list[Path]:
         path = getattr(args, flag)
         if path is not None and not path.is_dir():
             raise UsageError(f"--{flag.replace('_', '-')} {str(path)!r} is not a folder")
+    return out, int8_out
 
-    config, ckpt_cfg = _config_for(args)
+
+def _load(args: argparse.Namespace):
+    """(LoadedModel, height, width): the checkpoint read and hashed once, the size checked before weights load."""
+    from export.checkpoints import Checkpoint
+    from export.loading import load_model
+
+    checkpoint = Checkpoint.read(args.checkpoint) if args.checkpoint is not None else None
+    config = _config_for(args, checkpoint)
     height = args.height if args.height is not None else config.input_height
     width = args.width if args.width is not None else config.input_width
     config.check_input_size(height, width)  # before loading any weights
-    if args.random_init:
-        loaded = export.load_model(args.dino_weights, None, config=config, random_encoder=args.dino_weights is None,
-                                   details=True)
-        sources = dict(loaded.sources)
-        if args.checkpoint is not None:  # the architecture came from it
-            sources[args.checkpoint.name] = sha256_file(args.checkpoint)
-        log.info("random-init: head untrained%s", "" if args.dino_weights else ", encoder untrained")
-    else:
-        loaded = export.load_model(args.dino_weights, args.checkpoint, config=None if ckpt_cfg else config,
-                                   details=True)
-        sources = dict(loaded.sources)
-    parity_pairs = None
-    if args.check:
-        _, left, right = synthetic_pairs(height, width, 1)[0]
-        parity_pairs = [(left, right)]
+    if not args.random_init:
+        return load_model(args.dino_weights, checkpoint, config=None if checkpoint.config else config), height, width
+    loaded = load_model(args.dino_weights, None, config=config, random_encoder=args.dino_weights is None)
+    if checkpoint is not None:  # the architecture came from it
+        loaded = loaded.with_architecture_from(checkpoint)
+    log.info("random-init: head untrained%s", "" if args.dino_weights else ", encoder untrained")
+    return loaded, height, width
+
+
+def run(args: argparse.Namespace) -> list[Path]:
+    """Do the export; return the written paths."""
+    from dtd_runtime.io import atomic_output
+    from export.onnx_export import build_onnx
+    from export.quantize import quantize_int8
+
+    out, int8_out = _check_args(args)
+    loaded, height, width = _load(args)
+    data, report = build_onnx(loaded, height=height, width=width, opset=args.opset,
+                              fuse_attention=not args.no_fuse_attention)
     written = []
     with atomic_output(out) as tmp:  # the fp32 model appears only once everything succeeded
-        report = export_onnx(loaded, tmp, height=height, width=width, opset=args.opset,
-                             sources=sources, parity_pairs=parity_pairs, fuse_attention=not args.no_fuse_attention)
-        if report.parity is not None and not report.parity.ok():
-            raise ModelError(f"--check failed: onnxruntime vs torch max |disparity diff| "
-                             f"{report.parity.max_abs_disparity_px:.3g} px (limit {PARITY_MAX_DISPARITY_PX}), mask "
-                             f"disagreement {100 * report.parity.mask_disagreement:.3g}% "
-                             f"(limit {100 * PARITY_MAX_MASK_SHARE}%)")
+        try:
+            Path(tmp).write_bytes(data)
+        except OSError as exc:
+            raise OutputError(f"cannot write {str(out)!r}: {exc.strerror or exc}") from None
         if args.check:
-            _check_runtime_loads(tmp)
+            _check_with_runtime(loaded, Path(tmp), out, height, width)
         if int8_out is not None:
-            q = quantize_int8(tmp, int8_out, calibration_images=args.calibration_images, eval_pairs=args.eval_pairs)
+            q = quantize_int8(tmp, int8_out, calibration_images=args.calibration_images, eval_pairs=args.eval_pairs,
+                              source_name=out.name)
             written.append(q.path)
     written.insert(0, out)
     log.info("exported %s (%.1f MB, %dx%d, %s weights) in %.1f s", out, report.size_bytes / 1e6, height, width,
@@ -157,14 +165,27 @@ def run(args: argparse.Namespace) -> list[Path]:
     return written
 
 
-def _check_runtime_loads(path: Path) -> None:
-    """The written file loads in onnxruntime and its metadata passes the runtime's contract parser."""
-    from dtd_runtime.contract import parse_contract
-    from export.onnx_export import ort_session
+def _check_with_runtime(loaded, path: Path, shown_as: Path, height: int, width: int) -> None:
+    """``--check``: the file at ``path`` (to become ``shown_as``) loads in the runtime's onnx backend
+    (``new_backend("onnx", ...)``, what users run: contract and graph checks), and its outputs on a
+    synthetic pair match torch; ModelError beyond the limits."""
+    from dtd_runtime.backends import new_backend
+    from export.onnx_export import PARITY_MAX_DISPARITY_PX, PARITY_MAX_MASK_SHARE, compare_pairs
+    from export.quantize import synthetic_pairs
 
-    session = ort_session(path)
-    parse_contract(session.get_modelmeta().custom_metadata_map, source=str(path))
-    log.info("check: onnxruntime loads the model and its metadata contract parses")
+    try:
+        backend = new_backend("onnx", path)
+    except ModelError as exc:  # name the file the user asked for, not the temporary one
+        raise ModelError(f"--check: {str(exc).replace(str(path), str(shown_as))}") from None
+    _, left, right = synthetic_pairs(height, width, 1)[0]
+    parity = compare_pairs(loaded, backend, [(left, right)])
+    log.info("check: the runtime's onnx backend loads the model; vs torch: max |disparity diff| %.3g px, "
+             "mask disagreement %.3g%%", parity.max_abs_disparity_px, 100 * parity.mask_disagreement)
+    if not parity.ok():
+        raise ModelError(f"--check failed: onnxruntime vs torch max |disparity diff| "
+                         f"{parity.max_abs_disparity_px:.3g} px (limit {PARITY_MAX_DISPARITY_PX}), mask "
+                         f"disagreement {100 * parity.mask_disagreement:.3g}% "
+                         f"(limit {100 * PARITY_MAX_MASK_SHARE}%)")
 
 
 class _StderrHandler(logging.StreamHandler):

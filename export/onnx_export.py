@@ -14,7 +14,7 @@ are folded after export.
 Exporter: ``torch.onnx.export(..., dynamo=True)`` (torch.export + onnxscript). The legacy
 TorchScript exporter (``dynamo=False``) fails on this network: ``torch.roll`` in the shifted
 windows receives shifts computed from traced sizes, which its symbolic requires constant.
-The dynamo exporter's smallest opset is 18 (the issue asks for >= 17).
+The dynamo exporter's smallest opset is 18 (the contract needs >= 17).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import logging
 import os
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -34,11 +34,12 @@ import torch
 from torch import nn
 
 from dtd_runtime import __version__
-from dtd_runtime.contract import INPUT_NAMES, OUTPUT_NAMES, build_metadata
+from dtd_runtime.contract import INPUT_NAMES, OUTPUT_NAMES, WEIGHTS, build_metadata
 from dtd_runtime.errors import ModelError, OutputError, UsageError, first_line
 from dtd_runtime.io import write_bytes_atomic
-from export import LoadedModel
+from export.loading import LoadedModel
 from export.model import DTDNet
+from export.naming import name_encoder_outputs
 
 log = logging.getLogger(__name__)
 
@@ -48,7 +49,7 @@ MIN_OPSET = 18
 #: (H, W)-only constants (sine encodings, window masks); onnxscript's defaults stop at 8k/256k
 _FOLD_INPUT_LIMIT = 1 << 24
 _FOLD_OUTPUT_LIMIT = 1 << 26
-#: parity thresholds of the issue (``--check`` and the tests)
+#: largest onnxruntime-vs-torch differences ``dtd-export --check`` (and the tests) accept
 PARITY_MAX_DISPARITY_PX = 1e-3
 PARITY_MAX_MASK_SHARE = 1e-3
 
@@ -71,13 +72,13 @@ class ParityReport:
 class ExportReport:
     """What :func:`export_onnx` wrote."""
 
-    path: Path
+    path: Path | None  # None from build_onnx (nothing written yet)
     size_bytes: int
     seconds: float  # wall time of trace + conversion + folding + checks + write
     opset: int
     height: int
     width: int
-    weights: str  # "trained" or "random"
+    weights: str  # "trained", "random" or "unknown" (dtd.weights)
     parity: ParityReport | None = None
 
 
@@ -116,24 +117,27 @@ def check_output_path(path: str | os.PathLike) -> Path:
 
 
 def _resolve(model_or_loaded: DTDNet | LoadedModel, weights: str | None,
-             sources: Mapping[str, str] | None) -> tuple[DTDNet, str, dict[str, str]]:
+             sources: Mapping[str, str] | None) -> tuple[DTDNet, str, dict[str, str], dict[str, Any]]:
+    """(network, weights, {file name: sha256}, provenance) of what is exported."""
+    provenance: dict[str, Any] = {}
     if isinstance(model_or_loaded, LoadedModel):
         net = model_or_loaded.model
-        known = "trained" if model_or_loaded.trained else "random"
+        known = model_or_loaded.weights
         if weights is not None and weights != known:
             raise UsageError(f"weights={weights!r} contradicts the loaded model (its head is {known})")
         weights = known
         sources = dict(model_or_loaded.sources) if sources is None else dict(sources)
+        provenance = dict(model_or_loaded.provenance)
     elif isinstance(model_or_loaded, DTDNet):
         net = model_or_loaded
         if weights is None:
-            raise UsageError("weights must be given ('trained' or 'random') when exporting a bare DTDNet")
+            raise UsageError(f"weights must be given ({', '.join(map(repr, WEIGHTS))}) when exporting a bare DTDNet")
         sources = dict(sources or {})
     else:
         raise UsageError(f"expected a DTDNet or LoadedModel, got {type(model_or_loaded).__name__}")
-    if weights not in ("trained", "random"):
-        raise UsageError(f"weights={weights!r}, expected 'trained' or 'random'")
-    return net, weights, sources
+    if weights not in WEIGHTS:
+        raise UsageError(f"weights={weights!r}, expected one of {', '.join(map(repr, WEIGHTS))}")
+    return net, weights, sources, provenance
 
 
 def _trace(net: DTDNet, height: int, width: int, opset: int) -> onnx.ModelProto:
@@ -201,6 +205,42 @@ def finalize(proto: onnx.ModelProto, metadata: Mapping[str, str], *, doc: str = 
     return proto.SerializeToString()
 
 
+def build_onnx(model_or_loaded: DTDNet | LoadedModel, *, height: int | None = None, width: int | None = None,
+               opset: int = MIN_OPSET, weights: str | None = None, sources: Mapping[str, str] | None = None,
+               fuse_attention: bool = True) -> tuple[bytes, ExportReport]:
+    """The serialized ONNX model of the eval graph and its report (``path`` None, nothing written).
+
+    Arguments as for :func:`export_onnx`. Raises UsageError (bad size, opset, weights), ModelError.
+    """
+    start = time.perf_counter()
+    net, weights, sources, provenance = _resolve(model_or_loaded, weights, sources)
+    cfg = net.config
+    height = cfg.input_height if height is None else int(height)
+    width = cfg.input_width if width is None else int(width)
+    cfg.check_input_size(height, width)
+    if int(opset) < MIN_OPSET:
+        raise UsageError(f"opset {opset} not supported: the dynamo exporter needs opset >= {MIN_OPSET}")
+    log.info("tracing the DTD eval graph at %dx%d (opset %d, %s weights)", height, width, opset, weights)
+    proto = _trace(net, height, width, int(opset))
+    log.info("folding constants (%d nodes)", len(proto.graph.node))
+    proto = fold_constants(proto)
+    proto, _ = name_encoder_outputs(proto)  # the encoder/head boundary, for split runtimes
+    if fuse_attention:
+        from export.optimize import fuse_contrib_ops
+
+        proto, fused = fuse_contrib_ops(proto)
+        log.info("fused %d ViT attention blocks into MultiHeadAttention and %d GELUs into BiasGelu",
+                 fused["attention"], fused["gelu"])
+    check_graph_signature(proto, height, width)
+    meta = build_metadata(config=cfg.to_dict(), zeta=cfg.zeta, input_height=height, input_width=width,
+                          weights=weights, package_version=__version__, precision="fp32",
+                          export_date=utc_now_iso(), source_sha256=sources, sources=provenance)
+    data = finalize(proto, meta, doc=f"Dusk Till Dawn stereo network ({cfg.encoder}), eval path, {height}x{width}")
+    log.info("built the ONNX model (%.1f MB, %d nodes)", len(data) / 1e6, len(proto.graph.node))
+    return data, ExportReport(path=None, size_bytes=len(data), seconds=time.perf_counter() - start,
+                              opset=int(opset), height=height, width=width, weights=weights)
+
+
 def export_onnx(model_or_loaded: DTDNet | LoadedModel, path: str | os.PathLike, *, height: int | None = None,
                 width: int | None = None, opset: int = MIN_OPSET, weights: str | None = None,
                 sources: Mapping[str, str] | None = None,
@@ -209,12 +249,13 @@ def export_onnx(model_or_loaded: DTDNet | LoadedModel, path: str | os.PathLike, 
 
     Args:
         model_or_loaded: a :class:`DTDNet` or the :class:`LoadedModel` from
-            ``export.load_model(..., details=True)`` (which supplies ``weights`` and ``sources``).
+            ``export.load_model(...)`` (which supplies ``weights`` and ``sources``, and the
+            provenance written as ``dtd.sources``).
         path: output file; written atomically (nothing appears there on failure).
         height, width: input size baked into the graph (default: the config's); must satisfy
             ``config.check_input_size``.
         opset: ONNX opset, >= 18 (the dynamo exporter's minimum).
-        weights: "trained" or "random"; required for a bare DTDNet.
+        weights: "trained", "random" or "unknown"; required for a bare DTDNet.
         sources: {file name: sha256} of the weight files, for the metadata.
         parity_pairs: optional (left, right) pairs of shape (1, 3, height, width) in [0, 1];
             each is run through torch and onnxruntime and the report carries the worst case.
@@ -226,42 +267,18 @@ def export_onnx(model_or_loaded: DTDNet | LoadedModel, path: str | os.PathLike, 
     Raises UsageError (bad size, opset, weights), OutputError (unwritable path), ModelError.
     """
     start = time.perf_counter()
-    net, weights, sources = _resolve(model_or_loaded, weights, sources)
-    cfg = net.config
-    height = cfg.input_height if height is None else int(height)
-    width = cfg.input_width if width is None else int(width)
-    cfg.check_input_size(height, width)
-    if int(opset) < MIN_OPSET:
-        raise UsageError(f"opset {opset} not supported: the dynamo exporter needs opset >= {MIN_OPSET}")
     target = check_output_path(path)
-    log.info("tracing the DTD eval graph at %dx%d (opset %d, %s weights)", height, width, opset, weights)
-    proto = _trace(net, height, width, int(opset))
-    log.info("folding constants (%d nodes)", len(proto.graph.node))
-    proto = fold_constants(proto)
-    from export.optimize import name_encoder_outputs
-
-    proto, _ = name_encoder_outputs(proto)  # the encoder/head boundary, for split runtimes
-    if fuse_attention:
-        from export.optimize import fuse_contrib_ops
-
-        proto, fused = fuse_contrib_ops(proto)
-        log.info("fused %d ViT attention blocks into MultiHeadAttention and %d GELUs into BiasGelu",
-                 fused["attention"], fused["gelu"])
-    check_graph_signature(proto, height, width)
-    meta = build_metadata(config=cfg.to_dict(), zeta=cfg.zeta, input_height=height, input_width=width,
-                          weights=weights, package_version=__version__, precision="fp32",
-                          export_date=utc_now_iso(), source_sha256=sources)
-    data = finalize(proto, meta, doc=f"Dusk Till Dawn stereo network ({cfg.encoder}), eval path, {height}x{width}")
+    data, report = build_onnx(model_or_loaded, height=height, width=width, opset=opset, weights=weights,
+                              sources=sources, fuse_attention=fuse_attention)
     write_bytes_atomic(target, data)
     seconds = time.perf_counter() - start
-    log.info("wrote %s (%.1f MB, %d nodes) in %.1f s", target, len(data) / 1e6, len(proto.graph.node), seconds)
+    log.info("wrote %s (%.1f MB) in %.1f s", target, len(data) / 1e6, seconds)
     parity = None
     if parity_pairs:
-        parity = compare_pairs(net, data, parity_pairs)
+        parity = compare_pairs(model_or_loaded, data, parity_pairs)
         log.info("parity vs torch over %d pair(s): max |disparity diff| %.3g px, mask disagreement %.3g%%",
                  parity.pairs, parity.max_abs_disparity_px, 100 * parity.mask_disagreement)
-    return ExportReport(path=target, size_bytes=len(data), seconds=seconds, opset=int(opset), height=height,
-                        width=width, weights=weights, parity=parity)
+    return replace(report, path=target, seconds=seconds, parity=parity)
 
 
 # ---- onnxruntime helpers ----------------------------------------------------------------
@@ -273,6 +290,7 @@ def ort_session(model: str | os.PathLike | bytes, threads: int | None = None):
     if threads:
         options.intra_op_num_threads = int(threads)
     options.inter_op_num_threads = 1
+    options.log_severity_level = 3  # errors only: no graph-cleanup warnings on stderr
     source = model if isinstance(model, (bytes, bytearray)) else str(model)
     try:
         return ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
@@ -282,9 +300,16 @@ def ort_session(model: str | os.PathLike | bytes, threads: int | None = None):
 
 
 def run_session(session, left: Any, right: Any) -> dict[str, np.ndarray]:
-    """Run the contract graph on one pair of shape (1, 3, H, W); returns {"disparity", "mask"}."""
+    """Run the contract graph on one pair of shape (1, 3, H, W); returns {"disparity", "mask"}.
+
+    ``session``: an onnxruntime session, or a runtime backend (``run_graph``, e.g. the
+    :class:`~dtd_runtime.backends.onnxruntime.OnnxBackend` users run).
+    """
     feeds = {"left": _as_numpy(left), "right": _as_numpy(right)}
-    disparity, mask = session.run(list(OUTPUT_NAMES), feeds)
+    if hasattr(session, "run_graph"):
+        disparity, mask = session.run_graph(feeds)[:2]
+    else:
+        disparity, mask = session.run(list(OUTPUT_NAMES), feeds)
     return {"disparity": disparity, "mask": mask}
 
 
@@ -297,7 +322,7 @@ def _as_numpy(x: Any) -> np.ndarray:
 def compare_with_torch(model: DTDNet | LoadedModel, onnx_model: Any, left: Any, right: Any) -> ParityReport:
     """Max abs disparity difference (px) and mask disagreement share, onnxruntime vs torch eval.
 
-    ``onnx_model``: a path, serialized bytes or an existing onnxruntime session;
+    ``onnx_model``: a path, serialized bytes, an onnxruntime session or a runtime backend;
     ``left``, ``right``: arrays or tensors of shape (1, 3, H, W) RGB in [0, 1].
     """
     return compare_pairs(model, onnx_model, [(left, right)])

@@ -59,12 +59,29 @@ class _Graph:
         return default
 
 
+def _names_read(graph: onnx.GraphProto) -> set[str]:
+    """Every tensor name a node of ``graph`` (or of a subgraph in its attributes) reads, and its outputs."""
+    names = {o.name for o in graph.output}
+    for node in graph.node:
+        names.update(node.input)
+        for a in node.attribute:
+            for sub in ([a.g] if a.HasField("g") else []) + list(a.graphs):
+                names |= _names_read(sub)
+    return names
+
+
 def _set_nodes(model: onnx.ModelProto, nodes: list[onnx.NodeProto]) -> None:
-    """Replace the graph's node list (kept in topological order) and import com.microsoft."""
+    """Replace the graph's node list (kept in topological order), import com.microsoft and drop the
+    initializers no node reads any more (the removed nodes' shapes and indices)."""
     del model.graph.node[:]
     model.graph.node.extend(nodes)
     if not any(op.domain == MS_DOMAIN for op in model.opset_import):
         model.opset_import.append(helper.make_opsetid(MS_DOMAIN, 1))
+    read = _names_read(model.graph)
+    kept = [i for i in model.graph.initializer if i.name in read]
+    if len(kept) != len(model.graph.initializer):
+        del model.graph.initializer[:]
+        model.graph.initializer.extend(kept)
 
 
 def _match_block(g: _Graph, transpose: onnx.NodeProto):
@@ -223,52 +240,3 @@ def fuse_contrib_ops(model: onnx.ModelProto) -> tuple[onnx.ModelProto, dict[str,
     model, attention = fuse_encoder_attention(model)
     model, gelu = fuse_gelu(model)
     return model, {"attention": attention, "gelu": gelu}
-
-
-#: names given to the two encoder features where the head reads them (``name_encoder_outputs``)
-ENCODER_OUTPUTS = ("encoder_coarse", "encoder_fine")
-
-
-def _in_encoder(node: onnx.NodeProto) -> bool | None:
-    """True/False from the exporter's name scopes; None for a node without them (added by a rewrite)."""
-    for p in node.metadata_props:
-        if p.key == "pkg.torch.onnx.name_scopes":
-            return "'net.encoder'" in p.value
-    return None
-
-
-def name_encoder_outputs(model: onnx.ModelProto) -> tuple[onnx.ModelProto, tuple[str, ...]]:
-    """Rename the encoder tensors the head consumes to ``ENCODER_OUTPUTS`` (coarse, fine).
-
-    They are the boundary where a runtime can split the graph (OpenVINO's ``bf16-encoder``
-    precision runs the encoder in bf16 and the head in fp32). The coarse feature is the one on
-    the smaller grid. Returns the model and the new names; a graph whose encoder does not end
-    in exactly two such tensors is returned unchanged with ``()``. Same maths, names only.
-    """
-    g = model.graph
-    encoder_out: set[str] = set()
-    for node in g.node:
-        inside = _in_encoder(node)
-        if inside is None:  # a rewrite's node: where its inputs come from
-            inside = any(i in encoder_out for i in node.input)
-        if inside:
-            encoder_out.update(node.output)
-    boundary: list[str] = []
-    for node in g.node:
-        if not any(o in encoder_out for o in node.output):
-            boundary += [i for i in node.input if i in encoder_out and i not in boundary]
-    if len(boundary) != 2:
-        log.warning("encoder/head boundary has %d tensors, expected 2; not named", len(boundary))
-        return model, ()
-    shapes = {vi.name: [d.dim_value for d in vi.type.tensor_type.shape.dim]
-              for vi in onnx.shape_inference.infer_shapes(model).graph.value_info}
-    if any(b not in shapes for b in boundary):
-        return model, ()
-    boundary.sort(key=lambda b: math.prod(shapes[b][2:]))  # [B, C, h, w]: coarse grid first
-    rename = dict(zip(boundary, ENCODER_OUTPUTS))
-    for node in g.node:
-        node.input[:] = [rename.get(i, i) for i in node.input]
-        node.output[:] = [rename.get(o, o) for o in node.output]
-    for vi in list(g.value_info) + list(g.output):
-        vi.name = rename.get(vi.name, vi.name)
-    return model, ENCODER_OUTPUTS

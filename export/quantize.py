@@ -192,7 +192,8 @@ def _quantize(fp32_path: Path, work: Path, mode: str, calibration: Sequence | No
 def quantize_int8(fp32_path: str | os.PathLike, out_path: str | os.PathLike, *,
                   calibration_images: str | os.PathLike | Sequence[tuple[str, np.ndarray, np.ndarray]] | None = None,
                   eval_pairs: str | os.PathLike | Sequence[tuple[str, np.ndarray, np.ndarray]] | None = None,
-                  calibration_limit: int | None = 8, scope: str = "encoder") -> QuantReport:
+                  calibration_limit: int | None = 8, scope: str = "encoder",
+                  source_name: str | None = None) -> QuantReport:
     """Quantize an exported fp32 DTD model to int8 and record its deviation from fp32.
 
     Args:
@@ -204,6 +205,8 @@ def quantize_int8(fp32_path: str | os.PathLike, out_path: str | os.PathLike, *,
             (1, 3, H, W), for the deviation; default: synthetic pairs.
         scope: "encoder" (default: the ViT's MatMuls only; the head's matching features stay
             fp32) or "all" MatMuls.
+        source_name: the fp32 model's name in the int8 model's description (default: the
+            name of ``fp32_path``; ``dtd-export`` passes the final name of its temporary file).
     """
     if scope not in SCOPES:
         raise UsageError(f"scope={scope!r}, expected one of {SCOPES}")
@@ -243,8 +246,8 @@ def quantize_int8(fp32_path: str | os.PathLike, out_path: str | os.PathLike, *,
     new_meta = build_metadata(config=contract.config, zeta=contract.zeta, input_height=h, input_width=w,
                               weights=contract.weights, package_version=contract.package_version, precision="int8",
                               export_date=contract.export_date, source_sha256=contract.source_sha256,
-                              quantization_deviation=deviation)
-    data_bytes = finalize(proto, new_meta, doc=f"int8 ({mode}) of {fp32_path.name}")
+                              quantization_deviation=deviation, sources=contract.sources)
+    data_bytes = finalize(proto, new_meta, doc=f"int8 ({mode}) of {source_name or fp32_path.name}")
     write_bytes_atomic(target, data_bytes)
     seconds = time.perf_counter() - start
     log.info("wrote %s (%.1f MB, %s) in %.1f s: deviation mean %.4f px, > 1 px %.3f%%", target,

@@ -42,8 +42,8 @@ from torch.utils.data.distributed import DistributedSampler
 
 from dtd_runtime.errors import OutputError, UsageError
 from dtd_runtime.progress import progress_bar
-from export.checkpoints import (head_state_from, load_encoder_for_checkpoint, load_head_weights,
-                                read_package_checkpoint, read_weights_file, save_checkpoint)
+from export.checkpoints import (Checkpoint, load_encoder_for_checkpoint, load_head_weights, read_package_checkpoint,
+                                save_checkpoint)
 from export.config import DTDConfig
 from export.losses import DEFAULT_SMOOTH_WEIGHTS, UNITS, compute_losses, reference_intrinsics
 from export.model import DTDNet
@@ -301,19 +301,18 @@ def build_model(model_cfg: DTDConfig | None, train_cfg: TrainConfig, dino_weight
                              f"not {train_cfg.units!r}; resume with the same units")
         cfg, head_state, extra, source = ckpt_cfg, resume_payload["model"], dict(resume_payload.get("extra", {})), resume_path
     elif init_checkpoint is not None:
-        obj, _ = read_weights_file(init_checkpoint)
-        head_state, ckpt_cfg, layout = head_state_from(obj, init_checkpoint)
-        source = init_checkpoint
+        ckpt = init_checkpoint if isinstance(init_checkpoint, Checkpoint) else Checkpoint.read(init_checkpoint)
+        head_state, ckpt_cfg, source = ckpt.head_state, ckpt.config, ckpt.path
         if ckpt_cfg is not None:
             if model_cfg is not None and not _same_architecture(model_cfg, ckpt_cfg):
-                raise UsageError(f"the architecture given differs from the one in {str(init_checkpoint)!r}; "
+                raise UsageError(f"the architecture given differs from the one in {str(source)!r}; "
                                  "the checkpoint's is used, so give none")
             cfg = ckpt_cfg
-            extra = dict(obj.get("extra", {}))
+            extra = dict(ckpt.extra)
             extra.pop("encoder_sha256", None)  # a fine-tune may use any DINO file
         if cfg is not None and cfg.disparity_units != train_cfg.units:
             log.warning("%s was trained in %r units; fine-tuning in %r units rescales its output by %g",
-                        init_checkpoint, cfg.disparity_units, train_cfg.units,
+                        source, cfg.disparity_units, train_cfg.units,
                         cfg.px_per_unit() / cfg.replace(disparity_units=train_cfg.units).px_per_unit())
     cfg = (cfg or DTDConfig()).replace(disparity_units=train_cfg.units)
     with torch.random.fork_rng(devices=[]):

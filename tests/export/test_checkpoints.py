@@ -9,7 +9,8 @@ import torch
 
 import export
 from dtd_runtime.errors import ModelError, UsageError
-from export.checkpoints import PACKAGE_FORMAT, read_package_checkpoint, save_checkpoint
+from export import checkpoints
+from export.checkpoints import PACKAGE_FORMAT, Checkpoint, read_package_checkpoint, save_checkpoint
 from export.config import DTDConfig
 from export.model import DTDNet
 
@@ -35,7 +36,7 @@ def tiny_files(tmp_path):
 
 def test_round_trip_authors_layout(tiny_files):
     model, _, _, d = tiny_files
-    loaded = export.load_model(d / "dino.pth", d / "dtd.pth", config=DTDConfig.tiny())
+    loaded = export.load_model(d / "dino.pth", d / "dtd.pth", config=DTDConfig.tiny()).model
     for k, v in model.head_state_dict().items():
         torch.testing.assert_close(loaded.state_dict()[k], v, rtol=0, atol=0)
     for k, v in model.encoder.state_dict().items():  # fp16 file cast into fp32 parameters
@@ -50,8 +51,8 @@ def test_package_checkpoint_carries_config(tiny_files):
     save_checkpoint(d / "ours.pth", m, cfg, step=7)
     info = read_package_checkpoint(d / "ours.pth")
     assert info["format"] == PACKAGE_FORMAT and info["step"] == 7
-    loaded = export.load_model(d / "dino.pth", d / "ours.pth", details=True)
-    assert loaded.config == cfg and loaded.trained
+    loaded = export.load_model(d / "dino.pth", d / "ours.pth")
+    assert loaded.config == cfg and loaded.weights == "trained"  # step 7: the trainer took optimizer steps
     assert set(loaded.sources) == {"dino.pth", "ours.pth"}
     with pytest.raises(UsageError, match="differs"):
         export.load_model(d / "dino.pth", d / "ours.pth", config=DTDConfig.tiny())
@@ -130,13 +131,15 @@ def test_truncated_checkpoint(tiny_files):
 def test_encoder_required_unless_random():
     with pytest.raises(UsageError, match="dino_weights"):
         export.load_model(config=DTDConfig.tiny())
-    assert isinstance(export.load_model(config=DTDConfig.tiny(), random_encoder=True), DTDNet)
+    loaded = export.load_model(config=DTDConfig.tiny(), random_encoder=True)
+    assert isinstance(loaded, export.LoadedModel) and isinstance(loaded.model, DTDNet)
+    assert not loaded.model.training and loaded.weights == "random" and loaded.sources == {}
+    assert loaded.provenance == {"encoder": "random", "head": "random"}
 
 
 def test_reference_files_load_strictly(reference_dir):
-    loaded = export.load_model(reference_dir / "dino_vits8_random_fp16.pth", reference_dir / "dtd_head_random.pth",
-                               details=True)
-    assert loaded.trained and len(loaded.sources) == 2
+    loaded = export.load_model(reference_dir / "dino_vits8_random_fp16.pth", reference_dir / "dtd_head_random.pth")
+    assert loaded.weights == "unknown" and len(loaded.sources) == 2  # the authors' layout cannot say "trained"
     assert all(len(v) == 64 for v in loaded.sources.values())
 
 
@@ -145,7 +148,7 @@ def test_package_checkpoint_with_its_own_encoder(tiny_files):
     model, _, _, d = tiny_files
     cfg = DTDConfig.tiny()
     save_checkpoint(d / "own.pth", model, cfg, extra={"encoder_state": model.encoder.state_dict()})
-    loaded = export.load_model(checkpoint=d / "own.pth")
+    loaded = export.load_model(checkpoint=d / "own.pth").model
     for k, v in model.state_dict().items():
         torch.testing.assert_close(loaded.state_dict()[k], v, rtol=0, atol=0)
     with pytest.raises(UsageError, match="carries its own encoder"):
@@ -159,3 +162,74 @@ def test_package_checkpoint_names_its_dino_file(tiny_files):
         export.load_model(d / "dino.pth", d / "sha.pth")
     with pytest.raises(UsageError, match="pass that file"):
         export.load_model(checkpoint=d / "sha.pth")
+
+
+@pytest.mark.parametrize("layout,step,extra,weights", [
+    ("authors", 0, None, "unknown"),  # a flat state dict cannot tell trained weights from random ones
+    ("package", 0, None, "unknown"),  # saved, never stepped
+    ("package", 3, None, "trained"),  # the trainer took 3 optimizer steps
+    ("package", 3, {"weights": "random"}, "random"),  # the writer's own claim wins
+    ("package", 0, {"weights": "trained"}, "trained"),
+    ("package", 0, {"weights": "bogus"}, "unknown"),  # an unknown claim is not believed
+])
+def test_checkpoint_says_what_it_knows(tiny_files, layout, step, extra, weights):
+    model, _, _, d = tiny_files
+    path = d / "dtd.pth"
+    if layout == "package":
+        path = d / "ours.pth"
+        save_checkpoint(path, model, model.config, step=step, extra=extra)
+    ckpt = Checkpoint.read(path)
+    assert (ckpt.layout, ckpt.weights, ckpt.step) == (layout, weights, step)
+    assert ckpt.sha256 == checkpoints.sha256_file(path) and ckpt.path == path
+    assert (ckpt.config is None) == (layout == "authors")
+    assert set(ckpt.head_state) == set(model.head_state_dict())
+    assert ckpt.describe() == {"file": path.name, "sha256": ckpt.sha256, "layout": layout, "weights": weights}
+    loaded = export.load_model(d / "dino.pth", ckpt, config=None if ckpt.config else DTDConfig.tiny())
+    assert loaded.weights == weights
+    assert loaded.provenance["checkpoint"] == {**ckpt.describe(), "use": "weights"}
+    assert loaded.provenance["dino_weights"] == {"file": "dino.pth", "sha256": checkpoints.sha256_file(d / "dino.pth")}
+
+
+def test_load_model_reads_and_hashes_each_file_once(tiny_files, monkeypatch):
+    """A path or a Checkpoint: each file is loaded and hashed exactly once by load_model."""
+    model, _, _, d = tiny_files
+    save_checkpoint(d / "ours.pth", model, model.config, step=1)
+    loads, hashes = [], []
+    real_load, real_hash = torch.load, checkpoints.sha256_file
+    monkeypatch.setattr(torch, "load", lambda f, *a, **k: loads.append(os.path.basename(f)) or real_load(f, *a, **k))
+    monkeypatch.setattr(checkpoints, "sha256_file", lambda p: hashes.append(os.path.basename(p)) or real_hash(p))
+    export.load_model(d / "dino.pth", d / "ours.pth")
+    assert sorted(loads) == sorted(hashes) == ["dino.pth", "ours.pth"]
+    ckpt = Checkpoint.read(d / "ours.pth")
+    loads.clear(), hashes.clear()
+    export.load_model(d / "dino.pth", ckpt)
+    assert loads == hashes == ["dino.pth"]
+
+
+def test_loaded_model_refuses_unknown_weights_label():
+    model = DTDNet(DTDConfig.tiny())
+    with pytest.raises(UsageError, match="expected one of"):
+        export.LoadedModel(model=model, config=model.config, weights="pretrained")
+
+
+@pytest.mark.parametrize("layout", ["authors", "package"])
+@pytest.mark.parametrize("as_object", [False, True])
+def test_trainer_initialises_from_a_checkpoint_read_once(tiny_files, monkeypatch, layout, as_object):
+    """export.train.build_model takes the head (and a package checkpoint's config) from one read."""
+    from export.train import TrainConfig, build_model
+
+    model, _, _, d = tiny_files
+    path = d / "dtd.pth"
+    if layout == "package":
+        path = d / "ours.pth"
+        save_checkpoint(path, model, model.config.replace(disparity_units="pixels"), step=2)
+    init = Checkpoint.read(path) if as_object else path
+    loads = []
+    real_load = torch.load
+    monkeypatch.setattr(torch, "load", lambda f, *a, **k: loads.append(os.path.basename(f)) or real_load(f, *a, **k))
+    net, digest = build_model(DTDConfig.tiny() if layout == "authors" else None, TrainConfig(units="pixels"),
+                              dino_weights=d / "dino.pth", init_checkpoint=init)
+    assert sorted(loads) == (["dino.pth"] if as_object else sorted(["dino.pth", path.name]))
+    assert digest == checkpoints.sha256_file(d / "dino.pth") and net.config.disparity_units == "pixels"
+    for k, v in model.head_state_dict().items():
+        torch.testing.assert_close(net.state_dict()[k], v, rtol=0, atol=0)

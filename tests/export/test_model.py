@@ -115,7 +115,7 @@ def test_dinov2_option_builds_and_runs():
                                   proj_hidden=64, feature_dim=32, num_transformer_layers=2,
                                   input_height=112, input_width=168)
     assert cfg.size_multiple == 56
-    model = export.load_model(config=cfg, random_encoder=True)
+    model = export.load_model(config=cfg, random_encoder=True).model
     assert "encoder.blocks.0.ls1.gamma" in model.state_dict()
     assert "encoder.mask_token" in model.state_dict()
     left, right = _pair(cfg)

@@ -31,7 +31,7 @@ def stages(reference_dir, reference):
     for variant in VARIANTS:
         cfg = DTDConfig(normalization="imagenet" if variant else "none")
         model = export.load_model(reference_dir / "dino_vits8_random_fp16.pth",
-                                  reference_dir / "dtd_head_random.pth", config=cfg)
+                                  reference_dir / "dtd_head_random.pth", config=cfg).model
         for i in PAIRS:
             left = torch.from_numpy(reference[f"input_left_{i}"])
             right = torch.from_numpy(reference[f"input_right_{i}"])
@@ -53,7 +53,7 @@ def test_features(reference, stages, i, name, key, view, tol):
 
 def test_pos_embedding(reference, reference_dir):
     """The position embedding actually added: one recording, the same for both pairs."""
-    model = export.load_model(reference_dir / "dino_vits8_random_fp16.pth", random_encoder=False)
+    model = export.load_model(reference_dir / "dino_vits8_random_fp16.pth", random_encoder=False).model
     from export.encoder import interpolate_pos_embed
 
     pos = interpolate_pos_embed(model.encoder.pos_embed, 47, 79)
@@ -138,7 +138,8 @@ BIT_EXACT = [("proj_coarse_left_0", "proj_coarse", 0), ("proj_fine_right_0", "pr
 def test_bit_identical_at_the_recorded_thread_count(reference, reference_dir, recorded_threads):
     """At 2 threads (as recorded) the forward is the authors' op for op: training-gradient parity
     depends on it (see tests/export/test_train.py), so any reordering of the maths fails here."""
-    model = export.load_model(reference_dir / "dino_vits8_random_fp16.pth", reference_dir / "dtd_head_random.pth")
+    model = export.load_model(reference_dir / "dino_vits8_random_fp16.pth",
+                              reference_dir / "dtd_head_random.pth").model
     with torch.no_grad():
         s = model.stages(torch.from_numpy(reference["input_left_0"]), torch.from_numpy(reference["input_right_0"]))
     for name, key, view in BIT_EXACT:
@@ -161,7 +162,8 @@ def test_imnet_encoder_feature(reference, stages):
 
 def test_forward_returns_pixels_and_mask(reference, reference_dir):
     """Eval forward: final disparity in reference units and in pixels (x 2.45761), mask at input size."""
-    model = export.load_model(reference_dir / "dino_vits8_random_fp16.pth", reference_dir / "dtd_head_random.pth")
+    model = export.load_model(reference_dir / "dino_vits8_random_fp16.pth",
+                              reference_dir / "dtd_head_random.pth").model
     left = torch.from_numpy(reference["input_left_1"])
     right = torch.from_numpy(reference["input_right_1"])
     with torch.no_grad():

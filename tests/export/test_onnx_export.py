@@ -48,7 +48,7 @@ def reference(reference_dir):
 
 def _export_full(reference_dir, folder: Path, normalization: str):
     loaded = export.load_model(reference_dir / DINO, reference_dir / HEAD,
-                               config=DTDConfig(normalization=normalization), details=True)
+                               config=DTDConfig(normalization=normalization))
     path = folder / f"dtd_{normalization}.onnx"
     report = export_onnx(loaded, path, height=192, width=320)
     return loaded, path, report
@@ -161,7 +161,8 @@ def test_end_to_end_matches_authors_train_py_normalisation(full_imnet, reference
 def test_full_metadata_contract(full_none, reference_dir):
     meta = read_metadata(full_none["path"])
     c = parse_contract(meta, source="full")
-    assert (c.input_height, c.input_width, c.precision, c.weights) == (192, 320, "fp32", "trained")
+    # the fixture head is in the authors' flat layout, which cannot say whether it is trained
+    assert (c.input_height, c.input_width, c.precision, c.weights) == (192, 320, "fp32", "unknown")
     assert c.zeta == pytest.approx(0.2) and c.package_version == __version__
     assert c.config == json.loads(DTDConfig().to_json())
     assert c.source_sha256 == {DINO: sha256_file(reference_dir / DINO), HEAD: sha256_file(reference_dir / HEAD)}
@@ -245,7 +246,7 @@ def test_export_leaves_the_model_as_it_was(tmp_path):
     ({"width": 90}, UsageError, "multiples of 32"),
     ({"opset": 16}, UsageError, "opset >= 18"),
     ({"weights": None}, UsageError, "weights must be given"),
-    ({"weights": "pretrained"}, UsageError, "expected 'trained' or 'random'"),
+    ({"weights": "pretrained"}, UsageError, "expected one of 'trained', 'random', 'unknown'"),
 ])
 def test_export_bad_arguments(tmp_path, kwargs, error, match):
     args = {"weights": "random", **kwargs}
@@ -260,7 +261,7 @@ def test_export_missing_folder_fails_before_tracing(tmp_path):
 
 
 def test_loaded_model_weights_cannot_be_misreported(tmp_path):
-    loaded = export.LoadedModel(model=tiny_model(), config=DTDConfig.tiny(), trained=False)
+    loaded = export.LoadedModel(model=tiny_model(), config=DTDConfig.tiny(), weights="random")
     with pytest.raises(UsageError, match="contradicts"):
         export_onnx(loaded, tmp_path / "m.onnx", weights="trained")
 
@@ -322,7 +323,8 @@ def test_cli_exports_package_checkpoint(tiny_ckpt, tmp_path, capsys):
     assert captured.out.strip() == str(out)
     assert "dtd-export: exported" in captured.err
     c = parse_contract(read_metadata(out))
-    assert c.weights == "trained" and c.config == json.loads(DTDConfig.tiny().to_json())
+    # a package checkpoint saved at step 0 (never trained) does not claim trained weights
+    assert c.weights == "unknown" and c.config == json.loads(DTDConfig.tiny().to_json())
     assert c.source_sha256 == {dino.name: sha256_file(dino), ckpt.name: sha256_file(ckpt)}
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.onnx"]
 

@@ -87,3 +87,15 @@ def test_gelu_without_bias_add_becomes_gelu():
 def _run_one(model: onnx.ModelProto, x):
     sess = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
     return sess.run(["y"], {"x": x})[0]
+
+
+@pytest.mark.parametrize("rewrite", ["plain", "attention", "gelu"])
+def test_no_initializer_is_left_unread(tiny_path, rewrite):
+    """The rewrites drop the constants only the removed nodes read (onnxruntime would warn
+    "Removing initializer ..." for each); the plain export has none either."""
+    model = onnx.load(tiny_path)
+    if rewrite != "plain":
+        model, count = (fuse_encoder_attention if rewrite == "attention" else fuse_gelu)(model)
+        assert count > 0
+    read = {i for n in model.graph.node for i in n.input} | {o.name for o in model.graph.output}
+    assert [i.name for i in model.graph.initializer if i.name not in read] == []

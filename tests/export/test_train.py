@@ -56,7 +56,7 @@ def test_training_intrinsics_are_the_authors_at_320(reference_dir):
 def test_loss_and_gradient_parity(reference_dir, recorded_threads):
     cfg = DTDConfig(normalization="imagenet")  # train.py normalises
     model = export.load_model(reference_dir / "dino_vits8_random_fp16.pth", reference_dir / "dtd_head_random.pth",
-                              config=cfg)
+                              config=cfg).model
     model.train()
     with np.load(reference_dir / "dtd_reference.npz") as z:
         ref = {k: z[k] for k in z.files if k.startswith(("train_", "input_"))}
@@ -192,7 +192,7 @@ def test_cli_tiny_synthetic_run_and_resume(tmp_path, capsys):
     ckpt = read_package_checkpoint(out / "last.pth")
     assert ckpt["config"]["disparity_units"] == "pixels" and ckpt["step"] == 2
     # the checkpoint feeds load_model (dtd-export) with its config
-    loaded = export.load_model(checkpoint=out / "last.pth", random_encoder=True, details=True)
+    loaded = export.load_model(checkpoint=out / "last.pth", random_encoder=True)
     assert loaded.config == DTDConfig.from_dict(ckpt["config"])
     # resuming takes the architecture from the checkpoint; a contradicting --arch is refused
     resume = ["--synthetic", "4", "--batch-size", "2", "--val-fraction", "0.25", "--no-progress", "--out", str(out),

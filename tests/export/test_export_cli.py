@@ -1,0 +1,123 @@
+"""dtd-export: each weight file read once, what the metadata says of the weights, a quiet stderr,
+and ``--check`` through the runtime's onnx backend (tiny models)."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+import torch
+
+from dtd_runtime import backends
+from dtd_runtime.contract import parse_contract
+from dtd_runtime.errors import ModelError
+import export
+from export import checkpoints, onnx_export
+from export.checkpoints import save_checkpoint, sha256_file
+from export.cli import main as cli_main
+from export.config import DTDConfig
+from export.onnx_export import export_onnx, read_metadata
+from tests.export.onnx_tiny import save_tiny_checkpoint, tiny_model
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    """DINO-layout encoder file, package checkpoints at step 0 and step 5, and an authors-layout head."""
+    folder = tmp_path_factory.mktemp("files")
+    dino, untrained = save_tiny_checkpoint(folder)
+    model = tiny_model()
+    save_checkpoint(folder / "stepped.pt", model, model.config, step=5)
+    torch.save({"model." + k: v for k, v in model.head_state_dict().items()}, folder / "authors.pth")
+    return {"dino": dino, "untrained": untrained, "stepped": folder / "stepped.pt", "authors": folder / "authors.pth"}
+
+
+@pytest.mark.parametrize("random_init", [False, True])
+def test_each_file_is_read_and_hashed_once(files, tmp_path, monkeypatch, capsys, random_init):
+    """Everything dtd-export does before tracing (config, weights, sources) reads each file once."""
+    loads, hashes, built = [], [], []
+    real_load, real_hash = torch.load, checkpoints.sha256_file
+    monkeypatch.setattr(torch, "load", lambda f, *a, **k: loads.append(os.path.basename(f)) or real_load(f, *a, **k))
+    monkeypatch.setattr(checkpoints, "sha256_file", lambda p: hashes.append(os.path.basename(p)) or real_hash(p))
+
+    def stop(loaded, **kwargs):  # stands in for the trace: record what it was given, then stop
+        built.append(loaded)
+        raise ModelError("stopped before tracing")
+
+    monkeypatch.setattr(onnx_export, "build_onnx", stop)
+    argv = ["--dino-weights", str(files["dino"]), "--checkpoint", str(files["stepped"]), "-o", str(tmp_path / "m.onnx")]
+    assert cli_main(argv + (["--random-init"] if random_init else [])) == 5
+    assert "stopped before tracing" in capsys.readouterr().err
+    assert sorted(loads) == sorted(hashes) == ["stepped.pt", "tiny_dino.pth"]
+    assert built[0].sources == {"stepped.pt": sha256_file(files["stepped"]), "tiny_dino.pth": sha256_file(files["dino"])}
+
+
+def _check_sources(out, files, case, weights, head) -> None:
+    ckpt = files["untrained" if case == "random" else case]
+    c = parse_contract(read_metadata(out))
+    assert c.weights == weights
+    assert c.source_sha256 == {files["dino"].name: sha256_file(files["dino"]), ckpt.name: sha256_file(ckpt)}
+    assert c.sources["encoder"] == "dino_weights" and c.sources["head"] == head
+    assert c.sources["dino_weights"] == {"file": files["dino"].name, "sha256": sha256_file(files["dino"])}
+    assert c.sources["checkpoint"] == {"file": ckpt.name, "sha256": sha256_file(ckpt), "layout": "package",
+                                       "weights": "unknown" if case != "stepped" else "trained",
+                                       "use": "architecture" if case == "random" else "weights"}
+
+
+@pytest.mark.parametrize("case,weights", [
+    ("untrained", "unknown"),  # package checkpoint saved at step 0
+    ("stepped", "trained"),  # package checkpoint after 5 trainer steps
+])
+def test_metadata_says_what_is_known_of_the_weights(files, tmp_path, case, weights):
+    """The head's weights from a package checkpoint (--random-init: the test of --check below)."""
+    out = tmp_path / "m.onnx"
+    assert cli_main(["--dino-weights", str(files["dino"]), "--checkpoint", str(files[case]), "-o", str(out)]) == 0
+    _check_sources(out, files, case, weights, "checkpoint")
+
+
+def test_authors_layout_is_not_called_trained(files, tmp_path):
+    """The authors' flat layout (the reference fixture's) cannot say whether its head is trained."""
+    loaded = export.load_model(files["dino"], files["authors"], config=DTDConfig.tiny())
+    export_onnx(loaded, tmp_path / "a.onnx")
+    c = parse_contract(read_metadata(tmp_path / "a.onnx"))
+    assert c.weights == "unknown" and (c.sources["encoder"], c.sources["head"]) == ("dino_weights", "checkpoint")
+    assert c.sources["checkpoint"] == {"file": "authors.pth", "sha256": sha256_file(files["authors"]),
+                                       "layout": "authors", "weights": "unknown", "use": "weights"}
+
+
+def test_check_runs_the_runtime_backend_quietly(files, tmp_path, monkeypatch, capfd):
+    """--check loads the file in the runtime's onnx backend and compares through it; stderr has no
+    onnxruntime graph warnings and names only the final files, never the temporary one."""
+    made, runs = [], []
+    real_new = backends.new_backend
+
+    def spy(name, path, **kwargs):
+        backend = real_new(name, path, **kwargs)
+        made.append((name, type(backend).__name__))
+        real_run = backend.run_graph
+        backend.run_graph = lambda feeds: runs.append(sorted(feeds)) or real_run(feeds)
+        return backend
+
+    monkeypatch.setattr(backends, "new_backend", spy)
+    out = tmp_path / "r.onnx"
+    argv = ["--dino-weights", str(files["dino"]), "--checkpoint", str(files["untrained"]), "--random-init", "--check",
+            "--quantize", "int8", "-o", str(out)]
+    assert cli_main(argv) == 0
+    captured = capfd.readouterr()
+    assert made == [("onnx", "OnnxBackend")] and runs == [["left", "right"]]
+    err = captured.err
+    assert "Removing initializer" not in err and ".tmp" not in err, err
+    assert f"dtd-export: exported {out} " in err
+    assert captured.out.split() == [str(out), str(tmp_path / "r.int8.onnx")]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.int8.onnx", "r.onnx"]
+    # --random-init: the checkpoint gave the architecture only, the head is random
+    _check_sources(out, files, "random", "random", "random")
+    assert parse_contract(read_metadata(tmp_path / "r.int8.onnx")).sources == parse_contract(read_metadata(out)).sources
+
+
+def test_check_failure_writes_nothing(files, tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(onnx_export.ParityReport, "ok", lambda self, *a, **k: False)
+    argv = ["--dino-weights", str(files["dino"]), "--checkpoint", str(files["untrained"]), "--check",
+            "-o", str(tmp_path / "m.onnx")]
+    assert cli_main(argv) == 5
+    assert "--check failed" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
