@@ -13,6 +13,7 @@ decode when an item is loaded is logged the same way and the next good pair is r
 
 from __future__ import annotations
 
+import json
 import logging
 import struct
 from collections import Counter
@@ -376,3 +377,46 @@ class RobotCarStereo(_PairDataset):
 
     def _extra(self) -> dict:
         return {"K": self.K.clone()}
+
+
+class CaseFolders(_PairDataset):
+    """Pairs laid out as cases, ``root/<case>/left.*`` and ``right.*`` (``../shared/data/stereo``,
+    the held-back synthetic set), resized to ``size``.
+
+    ``unlabelled_only=True`` keeps only the cases without ground truth (no ``disp_gt.*`` /
+    ``depth_gt.*`` file and no ``ground_truth`` in their ``manifest.json``): pairs with GT are for
+    evaluation and are never trained on.
+    """
+
+    def __init__(self, root: str | Path, size: tuple[int, int] | None = DEFAULT_SIZE,
+                 unlabelled_only: bool = True) -> None:
+        super().__init__(f"CaseFolders({root})")
+        root = Path(root)
+        self.size = _check_size(size)
+        if not root.is_dir():
+            raise InputError(f"{root} is not a folder of cases")
+        for case in sorted(p for p in root.iterdir() if p.is_dir()):
+            self._total += 1
+            views = [next(iter(sorted(case.glob(f"{stem}.*"))), None) for stem in ("left", "right")]
+            if views[0] is None or views[1] is None:
+                self._skip(case.name, case, MISSING_LEFT if views[0] is None else MISSING_RIGHT)
+            elif unlabelled_only and _has_gt(case):
+                continue
+            else:
+                self.pairs.append((case.name, views[0], views[1]))
+        self._finish_scan()
+
+    def _load_view(self, path: Path) -> torch.Tensor:
+        return to_tensor(load_rgb(path), self.size)  # [3, h, w]
+
+
+def _has_gt(case: Path) -> bool:
+    if any(case.glob("disp_gt.*")) or any(case.glob("depth_gt.*")):
+        return True
+    manifest = case / "manifest.json"
+    if manifest.is_file():
+        try:
+            return json.loads(manifest.read_text()).get("ground_truth") is not None
+        except (OSError, ValueError):
+            return True  # unreadable: assume it may hold GT, never train on it
+    return False

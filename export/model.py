@@ -67,8 +67,10 @@ class DTDNet(nn.Module):
         return [p for p in self.parameters() if p.requires_grad]
 
     # ------------------------------------------------------------------------------------
-    def forward(self, left: torch.Tensor, right: torch.Tensor) -> dict[str, torch.Tensor | list[torch.Tensor]]:
-        """Left/right RGB images in [0, 1] of shape (B, 3, H, W).
+    def forward(self, left: torch.Tensor, right: torch.Tensor,
+                features: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict[str, torch.Tensor | list[torch.Tensor]]:
+        """Left/right RGB images in [0, 1] of shape (B, 3, H, W); ``features``: their
+        :meth:`encode` output when already computed (None: run the encoder).
 
         Returns a dict with ``disparity`` (B, 1, H, W) in input pixels, ``disparity_raw``
         (B, 1, H, W) in native units and ``mask`` (B, 1, H, W) (1 = distinctive feature),
@@ -76,7 +78,7 @@ class DTDNet(nn.Module):
         each (B, 1, H, W)), ``nn_distance_fine`` (B, H/4*W/4), ``nn_distance_coarse``,
         ``mask_fine`` and ``mask_coarse``.
         """
-        s = self.stages(left, right, with_train_preds=self.training)
+        s = self.stages(left, right, with_train_preds=self.training, features=features)
         out: dict[str, torch.Tensor | list[torch.Tensor]] = {
             "disparity": s["disp_final"] * self.config.px_per_unit(left.shape[3]),
             "disparity_raw": s["disp_final"],
@@ -92,16 +94,27 @@ class DTDNet(nn.Module):
         """Encoder features of shape (2B, C_enc, h, w) -> left and right projections (B, C, h, w)."""
         return self.projector(features[:b].contiguous()), self.projector(features[b:].contiguous())
 
-    def stages(self, left: torch.Tensor, right: torch.Tensor, with_train_preds: bool = False) -> dict:
-        """Every intermediate tensor of one forward pass (used by forward and the parity tests)."""
+    def encode(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Encoder features of both views (the encoder/head boundary, ``encoder_coarse``/``encoder_fine``
+        in the ONNX export): left/right (B, 3, H, W) in [0, 1] -> (coarse (2B, C_enc, H/8, W/8),
+        fine (2B, C_enc, H/4, W/4)), the left views first."""
+        images = torch.cat((left, right), dim=0)  # [2B, 3, H, W], both views in one encoder call
+        if self.config.normalization == "imagenet":
+            images = (images - self.image_mean) / self.image_std
+        return self.encoder(images)  # [2B, 384, H/8, W/8], [2B, 384, H/4, W/4]
+
+    def stages(self, left: torch.Tensor, right: torch.Tensor, with_train_preds: bool = False,
+               features: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict:
+        """Every intermediate tensor of one forward pass (used by forward and the parity tests).
+
+        ``features``: the output of :meth:`encode` for these images, computed earlier (a frozen
+        encoder's feature cache); None runs the encoder.
+        """
         cfg = self.config
         b, _, height, width = left.shape
         cfg.check_input_size(height, width)
         s: dict = {}
-        images = torch.cat((left, right), dim=0)  # [2B, 3, H, W], both views in one encoder call
-        if cfg.normalization == "imagenet":
-            images = (images - self.image_mean) / self.image_std
-        coarse, fine = self.encoder(images)  # [2B, 384, H/8, W/8], [2B, 384, H/4, W/4]
+        coarse, fine = self.encode(left, right) if features is None else features
         s["dino_coarse"], s["dino_fine"] = coarse, fine
         train_preds = []
 

@@ -15,6 +15,7 @@ the runtime's convention. Everything is deterministic from the seed.
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 
@@ -204,6 +205,104 @@ def render_pair(height: int = 192, width: int = 320, *, seed: int | list[int] = 
     return SyntheticPair(left, right, disp.astype(np.float32), valid, label_l, label_r)
 
 
+# ---------------------------------------------------------------------------------------------
+# night rendering
+
+LIGHTINGS = ("day", "night", "mixed")
+
+
+def _glare(h: int, w: int, points: np.ndarray, rng: np.random.Generator, colours: np.ndarray,
+           radii: np.ndarray) -> np.ndarray:
+    """Point lights at ``points`` (N, 2) = (x, y) px: a saturated core, a wide halo and a faint
+    horizontal streak each; float32 (h, w, 3) of added radiance."""
+    out = np.zeros((h, w, 3), np.float32)
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)  # [h, w] each
+    for (px, py), colour, r in zip(points, colours, radii):
+        d2 = (xs - px) ** 2 + (ys - py) ** 2  # [h, w]
+        core = np.exp(-d2 / (2 * r * r))
+        halo = 0.25 * np.exp(-np.sqrt(d2) / (4 * r))
+        streak = 0.08 * np.exp(-((ys - py) ** 2) / (2 * (0.6 * r) ** 2) - np.abs(xs - px) / (12 * r))
+        out += (3.0 * core + halo + streak)[..., None] * colour  # [h, w, 3]
+    return out
+
+
+def _sensor(img: np.ndarray, exposure: float, gain: float, read_noise: float, rng: np.random.Generator) -> np.ndarray:
+    """Low exposure, shot and read noise amplified by ``gain``, clipped and quantised to 8 bits."""
+    signal = img * exposure  # [H, W, 3], radiance times exposure in [0, 1] units
+    sigma = np.sqrt(np.maximum(signal, 0) / 400.0 + read_noise**2)  # shot noise ~ 400 e- at full scale
+    noisy = gain * (signal + sigma * rng.standard_normal(signal.shape).astype(np.float32))
+    return (np.round(np.clip(noisy, 0.0, 1.0) * 255.0) / 255.0).astype(np.float32)
+
+
+def render_night(pair: SyntheticPair, seed: int | list[int] = 0) -> SyntheticPair:
+    """The same scene at night: a dark sky without texture where the background (layer 0) lies
+    above a horizon row, point lights with glare on visible surfaces, low exposure, sensor gain and
+    noise (independent per view), 8-bit quantisation. ``disp``, ``valid`` and the labels are the
+    day pair's: the geometry does not change. Deterministic from ``seed``."""
+    seed_list = list(seed) if isinstance(seed, (list, tuple)) else [int(seed)]
+    rng = np.random.default_rng(seed_list + [0x4E16])  # a stream of its own, apart from the scene's
+    _, h, w = pair.left.shape
+    horizon = rng.uniform(0.2, 0.4) * h
+    sky_colour = rng.uniform(0.02, 0.06) * np.array([0.8, 0.9, 1.2], np.float32)  # [3], dark blue
+    y = np.arange(h, dtype=np.float32)[:, None]  # [H, 1]
+    n_lights = int(rng.integers(3, 9))
+    cand = np.argwhere(pair.valid & ((pair.labels > 0) | (y >= horizon)))  # [M, 2] (y, x), not in the sky
+    cand = cand[rng.choice(len(cand), size=min(n_lights, len(cand)), replace=False)] if len(cand) else cand
+    pts_l = np.stack([cand[:, 1], cand[:, 0]], 1).astype(np.float32)  # [N, 2] (x, y) in the left view
+    pts_r = pts_l - np.stack([pair.disp[cand[:, 0], cand[:, 1]], np.zeros(len(cand))], 1).astype(np.float32)
+    colours = rng.uniform(0.7, 1.0, (len(cand), 3)).astype(np.float32) * np.array([1.0, 0.85, 0.6], np.float32)
+    radii = rng.uniform(1.0, 2.5, len(cand)).astype(np.float32)
+    exposure, gain = rng.uniform(0.08, 0.2), rng.uniform(1.0, 2.0)
+    read_noise = rng.uniform(0.002, 0.006)
+    views = []
+    for img, labels, pts in ((pair.left, pair.labels, pts_l), (pair.right, pair.labels_right, pts_r)):
+        hwc = img.transpose(1, 2, 0).copy()  # [H, W, 3]
+        sky = (labels == 0) & (y < horizon)  # [H, W]
+        hwc[sky] = sky_colour / 0.15  # radiance that the exposure maps to the sky colour
+        hwc = hwc + _glare(h, w, pts, rng, colours, radii) / 0.15
+        views.append(np.ascontiguousarray(_sensor(hwc, exposure, gain, read_noise, rng).transpose(2, 0, 1)))
+    return SyntheticPair(views[0], views[1], pair.disp, pair.valid, pair.labels, pair.labels_right)
+
+
+def quantize_pair(pair: SyntheticPair) -> SyntheticPair:
+    """Images rounded to 8 bits (k / 255 in float32, what a PNG round trip gives)."""
+    q = [(np.round(np.clip(v, 0, 1) * 255).astype(np.uint8).astype(np.float32) / np.float32(255)) for v in (pair.left, pair.right)]
+    return SyntheticPair(q[0], q[1], pair.disp, pair.valid, pair.labels, pair.labels_right)
+
+
+def write_cases(root, dataset: "SyntheticStereo", focal_px: float, baseline_m: float) -> list[str]:
+    """Write every pair of ``dataset`` as a case folder ``root/<name>/`` in the layout ``dtd-eval``
+    reads: ``left.png``, ``right.png`` (8-bit RGB), ``disp_gt.pfm`` (float32 pixels, positive,
+    left-referenced; inf where the left pixel is occluded or out of the right view) and
+    ``manifest.json`` (GT format and fx / baseline, so the depth metrics are defined:
+    Z = fx * baseline / d). Returns the case names."""
+    from pathlib import Path
+
+    from dtd_runtime.io import write_bytes_atomic
+    from dtd_runtime.outputs import encode_pfm
+
+    names = []
+    for i in range(len(dataset)):
+        item = dataset[i]
+        folder = Path(root) / item["name"]
+        folder.mkdir(parents=True, exist_ok=True)
+        for view in ("left", "right"):
+            rgb = np.round(item[view].numpy().transpose(1, 2, 0) * 255).astype(np.uint8)  # [H, W, 3]
+            ok, png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+            assert ok
+            write_bytes_atomic(folder / f"{view}.png", png.tobytes())
+        gt = np.where(item["valid"][0].numpy(), item["disp"][0].numpy(), np.inf).astype(np.float32)  # [H, W]
+        write_bytes_atomic(folder / "disp_gt.pfm", encode_pfm(gt))
+        manifest = {"case": item["name"], "dataset": "export.synthetic held-back set", "seed": dataset.seed,
+                    "lighting": "night" if dataset.is_night(i) else "day",
+                    "files": {"left": {"file": "left.png"}, "right": {"file": "right.png"}, "gt": {"file": "disp_gt.pfm"}},
+                    "ground_truth": {"format": "pfm_float32", "units": "disparity px, left-referenced; inf invalid"},
+                    "calibration": {"fx_px": float(focal_px), "baseline_m": float(baseline_m), "doffs_px": 0.0}}
+        write_bytes_atomic(folder / "manifest.json", (json.dumps(manifest, indent=1) + "\n").encode())
+        names.append(item["name"])
+    return names
+
+
 class SyntheticStereo(torch.utils.data.Dataset):
     """``n`` synthetic pairs; item ``i`` is rendered from ``(seed, i)`` and does not depend on
     the order of access.
@@ -212,12 +311,19 @@ class SyntheticStereo(torch.utils.data.Dataset):
     (1, H, W) in pixels (positive, left-referenced); ``valid`` bool (1, H, W); ``name`` str.
     A 192x320 pair takes about 0.1 s to render on one core; ``cache=True`` keeps rendered items
     in memory (about 1.8 MB each at 192x320, per process: each DataLoader worker has its own).
+    ``lighting``: "day", "night" (every pair through :func:`render_night`) or "mixed" (odd
+    indices at night); the name says which (``..._day``/``..._night``). ``quantize``: images
+    rounded to 8 bits, exactly what :func:`write_cases` stores as PNG.
     """
 
     def __init__(self, n: int, height: int = 192, width: int = 320, seed: int = 0, max_disp: float = 24.0,
-                 min_disp: float = 2.0, n_objects: tuple[int, int] = (3, 6), cache: bool = False) -> None:
+                 min_disp: float = 2.0, n_objects: tuple[int, int] = (3, 6), cache: bool = False,
+                 lighting: str = "day", quantize: bool = False) -> None:
         if n < 1:
             raise UsageError(f"SyntheticStereo needs n >= 1 pairs, got {n}")
+        if lighting not in LIGHTINGS:
+            raise UsageError(f"lighting={lighting!r}, expected one of {LIGHTINGS}")
+        self.lighting, self.quantize = lighting, bool(quantize)
         _check_args(height, width, min_disp, max_disp, n_objects)
         self.n, self.height, self.width, self.seed = int(n), int(height), int(width), int(seed)
         self.min_disp, self.max_disp, self.n_objects = float(min_disp), float(max_disp), tuple(n_objects)
@@ -233,13 +339,22 @@ class SyntheticStereo(torch.utils.data.Dataset):
             return dict(self._cache[index])
         pair = render_pair(self.height, self.width, seed=[self.seed, int(index)], min_disp=self.min_disp,
                            max_disp=self.max_disp, n_objects=self.n_objects)
+        night = self.is_night(index)
+        if night:
+            pair = render_night(pair, seed=[self.seed, int(index)])
+        if self.quantize:
+            pair = quantize_pair(pair)
         item = {
             "left": torch.from_numpy(pair.left),  # [3, H, W]
             "right": torch.from_numpy(pair.right),  # [3, H, W]
             "disp": torch.from_numpy(pair.disp)[None],  # [1, H, W], pixels
             "valid": torch.from_numpy(pair.valid)[None],  # [1, H, W]
-            "name": f"synthetic_{self.seed}_{index:06d}",
+            "name": f"synthetic_{self.seed}_{index:06d}" + ("_night" if night else "_day" if self.lighting != "day" else ""),
         }
         if self._cache is not None:
             self._cache[index] = item
         return dict(item)
+
+    def is_night(self, index: int) -> bool:
+        """Whether item ``index`` is rendered at night."""
+        return self.lighting == "night" or (self.lighting == "mixed" and index % 2 == 1)

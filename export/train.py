@@ -30,7 +30,7 @@ import math
 import os
 import random
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, Mapping, Sequence
 
@@ -45,6 +45,7 @@ from dtd_runtime.progress import progress_bar
 from export.checkpoints import (Checkpoint, load_encoder_for_checkpoint, load_head_weights, read_package_checkpoint,
                                 save_checkpoint)
 from export.config import DTDConfig
+from export.feature_cache import CachedFeatures, FeatureCache, batch_features
 from export.losses import DEFAULT_SMOOTH_WEIGHTS, UNITS, compute_losses, reference_intrinsics
 from export.model import DTDNet
 
@@ -79,6 +80,8 @@ class TrainConfig:
     deterministic: bool = False  # torch.use_deterministic_algorithms(True) for the run
     device: str | None = None  # None: cuda:LOCAL_RANK when CUDA is available, else cpu
     progress: bool | None = None  # progress bar on stderr; None: when stderr is a terminal
+    cache_features: str | None = None  # folder of the frozen encoder's feature cache (export.feature_cache)
+    cache_dtype: str = "float16"  # dtype of the cached features: "float16" or "float32" (bit-exact at batch 1)
 
     def __post_init__(self) -> None:
         if self.units not in UNITS:
@@ -100,6 +103,8 @@ class TrainConfig:
         if len(self.smooth_weights) != 4:
             raise UsageError(f"smooth_weights needs one weight per prediction (4), got {self.smooth_weights}")
         object.__setattr__(self, "smooth_weights", tuple(float(w) for w in self.smooth_weights))
+        if self.cache_dtype not in ("float16", "float32"):
+            raise UsageError(f"cache_dtype={self.cache_dtype!r}, expected 'float16' or 'float32'")
 
     def to_dict(self) -> dict[str, Any]:
         out = dataclasses.asdict(self)
@@ -145,7 +150,8 @@ def training_intrinsics(cfg: DTDConfig, height: int, width: int, batch: int = 1,
 def step_losses(model: torch.nn.Module, cfg: DTDConfig, left: torch.Tensor, right: torch.Tensor, *,
                 units: str, beta1: float = 1.0, beta2: float = 0.1,
                 smooth_weights: Sequence[float] = DEFAULT_SMOOTH_WEIGHTS, K: torch.Tensor | None = None,
-                pose: torch.Tensor | None = None) -> tuple[dict[str, torch.Tensor], dict]:
+                pose: torch.Tensor | None = None,
+                features: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[dict[str, torch.Tensor], dict]:
     """Training forward and every loss term for one batch.
 
     Args:
@@ -154,10 +160,12 @@ def step_losses(model: torch.nn.Module, cfg: DTDConfig, left: torch.Tensor, righ
         left, right: [0, 1] RGB of shape (B, 3, H, W).
         units: "pixels" or "reference" (the predictions are read in these units).
         K, pose: reference units only; default ``training_intrinsics`` and the unit-baseline pose.
+        features: the batch's cached encoder features (:func:`export.feature_cache.batch_features`),
+            None to run the encoder.
 
     Returns (losses of :func:`export.losses.compute_losses`, the model's output dict).
     """
-    out = model(left, right)
+    out = model(left, right, features=features) if features is not None else model(left, right)
     if units == "reference" and K is None:
         b, _, h, w = left.shape
         K = training_intrinsics(cfg, h, w, b, dtype=left.dtype, device=left.device)
@@ -183,9 +191,10 @@ def loss_record(losses: Mapping[str, torch.Tensor], prefix: str = "") -> dict[st
 
 
 def collate_pairs(items: Sequence[Mapping[str, Any]]) -> dict[str, torch.Tensor]:
-    """Stack ``left``/``right`` (B, 3, H, W) and, where every item has them, ``disp``/``valid`` (B, 1, H, W)."""
+    """Stack ``left``/``right`` (B, 3, H, W) and, where every item has them, ``disp``/``valid`` (B, 1, H, W)
+    and the cached features ``feat_coarse``/``feat_fine`` (B, 2, C, h, w)."""
     batch = {k: torch.stack([it[k] for it in items]) for k in ("left", "right")}  # [B, 3, H, W]
-    for k in ("disp", "valid"):
+    for k in ("disp", "valid", "feat_coarse", "feat_fine"):
         if all(k in it for it in items):
             batch[k] = torch.stack([it[k] for it in items])  # [B, 1, H, W]
     return batch
@@ -343,7 +352,8 @@ def evaluate(model: DTDNet, dataset: Dataset, train_cfg: TrainConfig, device: to
     for batch in loader:
         left, right = batch["left"].to(device), batch["right"].to(device)
         losses, out = step_losses(model, model.config, left, right, units=train_cfg.units, beta1=train_cfg.beta1,
-                                  beta2=train_cfg.beta2, smooth_weights=train_cfg.smooth_weights)
+                                  beta2=train_cfg.beta2, smooth_weights=train_cfg.smooth_weights,
+                                  features=batch_features(batch, device))
         b = left.shape[0]
         for k, v in loss_record(losses, "val_").items():
             sums[k] = sums.get(k, 0.0) + v * b
@@ -424,167 +434,248 @@ def train(model_cfg: DTDConfig | None, train_cfg: TrainConfig, dataset: Dataset,
             dist.destroy_process_group()
 
 
-def _train(model_cfg, train_cfg: TrainConfig, dataset, val_dataset, dino_weights, resume, init_checkpoint,
-           ctx: _Dist) -> TrainResult:
-    rank0 = ctx.rank == 0
-    payload = read_package_checkpoint(resume) if resume is not None else None
-    model, digest = build_model(model_cfg, train_cfg, dino_weights, init_checkpoint, payload, resume)
-    cfg = model.config
-    model.to(ctx.device)
-    model.train()
-    params = model.trainable_parameters()
-    if not params:
-        raise UsageError("the model has no trainable parameters")
-    optimizer = torch.optim.Adam(params, lr=train_cfg.lr, weight_decay=0.0)
-    net: torch.nn.Module = model
+def _with_feature_cache(model: DTDNet, train_cfg: TrainConfig, train_set: Dataset, val_set: Dataset | None,
+                        ctx: _Dist) -> tuple[Dataset, Dataset | None]:
+    """Fill the feature cache with every training and validation pair (rank 0; the others wait)
+    and wrap both sets so their items carry the cached features."""
+    cache = FeatureCache(train_cfg.cache_features, model, train_cfg.cache_dtype)
+    if ctx.rank == 0:
+        t0 = time.perf_counter()
+        counts = [cache.fill(s) for s in (train_set, val_set) if s is not None]
+        log.info("feature cache: %d pairs computed in %.1f s", sum(c["computed"] for c in counts),
+                 time.perf_counter() - t0)
     if ctx.world > 1:
-        net = torch.nn.parallel.DistributedDataParallel(
-            model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None)
+        dist.barrier()
+    return CachedFeatures(train_set, cache), (CachedFeatures(val_set, cache) if val_set is not None else None)
 
-    if val_dataset is None:
-        train_set, val_set = split_dataset(dataset, train_cfg.val_fraction, train_cfg.seed)
-    else:
-        train_set, val_set = dataset, val_dataset
-    sampler = ResumableSampler(train_set, ctx.world, ctx.rank, train_cfg.seed)
-    steps_per_epoch = math.ceil(sampler.num_samples / train_cfg.batch_size)
-    total_steps = train_cfg.epochs * steps_per_epoch
-    if train_cfg.max_steps is not None:
-        total_steps = min(total_steps, train_cfg.max_steps)
 
-    step, epoch, start_sample, best = 0, 0, 0, None
-    if payload is not None:
-        optimizer.load_state_dict(payload["optimizer"])
-        for group in optimizer.param_groups:  # the lr of this run (constant), not the stored one
-            group["lr"] = train_cfg.lr
-        extra = payload.get("extra", {})
-        step, epoch = int(payload["step"]), int(extra.get("epoch", 0))
-        start_sample = int(extra.get("samples_in_epoch", 0))
-        best = extra.get("best_loss")
-        if int(extra.get("world_size", ctx.world)) != ctx.world:
-            log.warning("resuming a %s-process run on %d processes: the data order is not the original one",
-                        extra.get("world_size"), ctx.world)
-        if "rng" in extra:
-            _set_rng_state(extra["rng"])
+@dataclass
+class _State:
+    """Where a run stands; everything the loop changes lives here (saved into checkpoints)."""
+
+    step: int = 0  # optimizer steps taken in all
+    epoch: int = 0  # completed epochs
+    samples_in_epoch: int = 0  # samples of the current epoch consumed (this process)
+    best: float | None = None  # lowest validation score so far
+    saved_step: int = -1  # step of the last LAST checkpoint written
+    val_step: int = -1  # step of the last validation
+    interval: list[float] = field(default_factory=list)  # training losses since the last validation
+    last_loss: float | None = None  # total loss of the last step (mean over processes)
+
+
+def _resume_into(optimizer: torch.optim.Optimizer, payload: Mapping[str, Any], train_cfg: TrainConfig,
+                 ctx: _Dist) -> _State:
+    """Optimizer state, counters and RNG states of a resumed checkpoint (the lr stays this run's)."""
+    optimizer.load_state_dict(payload["optimizer"])
+    for group in optimizer.param_groups:  # the lr of this run (constant), not the stored one
+        group["lr"] = train_cfg.lr
+    extra = payload.get("extra", {})
+    state = _State(step=int(payload["step"]), epoch=int(extra.get("epoch", 0)),
+                   samples_in_epoch=int(extra.get("samples_in_epoch", 0)), best=extra.get("best_loss"))
+    if int(extra.get("world_size", ctx.world)) != ctx.world:
+        log.warning("resuming a %s-process run on %d processes: the data order is not the original one",
+                    extra.get("world_size"), ctx.world)
+    if "rng" in extra:
+        _set_rng_state(extra["rng"])
+    return state
+
+
+def _step_record(losses: Mapping[str, torch.Tensor], world: int) -> dict[str, float]:
+    """:func:`loss_record` of the loss terms averaged over the processes (one all-reduce)."""
+    keys = list(losses)
+    flat = torch.cat([losses[k].detach().reshape(-1) for k in keys])  # [n_terms], e.g. photo -> 4
+    flat = _reduce_mean(flat, world)
+    parts = flat.split([losses[k].numel() for k in keys])
+    return loss_record({k: part.reshape(losses[k].shape) for k, part in zip(keys, parts)})
+
+
+def _output_dir(train_cfg: TrainConfig, rank0: bool) -> Path:
     out_dir = Path(train_cfg.out_dir)
     if rank0:
         try:
             out_dir.mkdir(parents=True, exist_ok=True)
         except OSError as e:
             raise OutputError(f"cannot create the output folder {out_dir}: {e}") from None
-    runlog = _RunLog(out_dir / LOG_NAME if rank0 else None)
-    keep_encoder = digest is None or not cfg.freeze_encoder
-    state = {"best": best, "saved_step": -1, "val_step": -1, "interval": []}
+    return out_dir
 
-    def save(name: str) -> Path:
-        extra = {"train_config": train_cfg.to_dict(), "epoch": epoch, "samples_in_epoch": start_sample,
-                 "best_loss": state["best"], "world_size": ctx.world, "rng": _rng_state()}
-        if keep_encoder:
-            extra["encoder_state"] = {k: v.detach().cpu() for k, v in model.encoder.state_dict().items()}
+
+class _Run:
+    """One training run: the model, optimizer, data and log it works with, and its :class:`_State`.
+
+    Built by :meth:`start`; :meth:`loop` trains until the step budget or the time limit; rank 0
+    validates and saves. The trained result is read from ``model`` and ``state`` by the caller.
+    """
+
+    def __init__(self, model: DTDNet, digest: str | None, train_cfg: TrainConfig, ctx: _Dist,
+                 optimizer: torch.optim.Optimizer, train_set: Dataset, val_set: Dataset | None,
+                 payload: Mapping[str, Any] | None) -> None:
+        self.model, self.cfg, self.train_cfg, self.ctx, self.optimizer = model, model.config, train_cfg, ctx, optimizer
+        self.net: torch.nn.Module = model
+        if ctx.world > 1:
+            self.net = torch.nn.parallel.DistributedDataParallel(
+                model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None)
+        self.rank0 = ctx.rank == 0
+        self.val_set = val_set
+        self.sampler = ResumableSampler(train_set, ctx.world, ctx.rank, train_cfg.seed)
+        total = train_cfg.epochs * math.ceil(self.sampler.num_samples / train_cfg.batch_size)
+        self.total_steps = min(total, train_cfg.max_steps) if train_cfg.max_steps is not None else total
+        self.state = _resume_into(optimizer, payload, train_cfg, ctx) if payload is not None else _State()
+        self.out_dir = _output_dir(train_cfg, self.rank0)
+        self.runlog = _RunLog(self.out_dir / LOG_NAME if self.rank0 else None)
+        self.keep_encoder = digest is None or not self.cfg.freeze_encoder
+        self.digest = digest
+        self.loader_gen = torch.Generator()
+        self.loader = DataLoader(train_set, batch_size=train_cfg.batch_size, sampler=self.sampler,
+                                 collate_fn=collate_pairs, num_workers=train_cfg.num_workers,
+                                 generator=self.loader_gen, pin_memory=ctx.device.type == "cuda")
+        self.t_run = 0.0
+
+    @classmethod
+    def start(cls, model_cfg, train_cfg: TrainConfig, dataset, val_dataset, dino_weights, resume, init_checkpoint,
+              ctx: _Dist) -> "_Run":
+        payload = read_package_checkpoint(resume) if resume is not None else None
+        model, digest = build_model(model_cfg, train_cfg, dino_weights, init_checkpoint, payload, resume)
+        model.to(ctx.device)
+        model.train()
+        params = model.trainable_parameters()
+        if not params:
+            raise UsageError("the model has no trainable parameters")
+        optimizer = torch.optim.Adam(params, lr=train_cfg.lr, weight_decay=0.0)
+        if val_dataset is None:
+            train_set, val_set = split_dataset(dataset, train_cfg.val_fraction, train_cfg.seed)
         else:
-            extra["encoder_sha256"] = digest
-        path = out_dir / name
-        save_checkpoint(path, model, cfg, optimizer=optimizer, step=step, extra=extra)
+            train_set, val_set = dataset, val_dataset
+        if train_cfg.cache_features is not None:
+            train_set, val_set = _with_feature_cache(model, train_cfg, train_set, val_set, ctx)
+        return cls(model, digest, train_cfg, ctx, optimizer, train_set, val_set, payload)
+
+    # --- checkpoints and validation (rank 0) ------------------------------------------------
+    def save(self, name: str) -> Path:
+        st = self.state
+        extra = {"train_config": self.train_cfg.to_dict(), "epoch": st.epoch, "samples_in_epoch": st.samples_in_epoch,
+                 "best_loss": st.best, "world_size": self.ctx.world, "rng": _rng_state()}
+        if self.keep_encoder:
+            extra["encoder_state"] = {k: v.detach().cpu() for k, v in self.model.encoder.state_dict().items()}
+        else:
+            extra["encoder_sha256"] = self.digest
+        path = self.out_dir / name
+        save_checkpoint(path, self.model, self.cfg, optimizer=self.optimizer, step=st.step, extra=extra)
         return path
 
-    def validate() -> None:
-        """Rank 0 only: log the validation losses; keep best.pth."""
-        if val_set is not None:
-            rec = evaluate(model, val_set, train_cfg, ctx.device)
+    def save_last(self) -> None:
+        self.save(LAST)
+        self.state.saved_step = self.state.step
+
+    def validate(self) -> None:
+        """Log the validation losses (or the mean training loss of the interval); keep best.pth."""
+        st = self.state
+        if self.val_set is not None:
+            rec = evaluate(self.model, self.val_set, self.train_cfg, self.ctx.device)
             score = rec["val_total"]
-        elif state["interval"]:
-            rec, score = {}, float(np.mean(state["interval"]))
+        elif st.interval:
+            rec, score = {}, float(np.mean(st.interval))
         else:
             return
-        state["interval"] = []
-        state["val_step"] = step
-        runlog.write({"kind": "val", "step": step, "epoch": epoch, "time": time.time(), **rec})
-        if state["best"] is None or score < state["best"]:
-            state["best"] = score
-            save(BEST)
-            log.info("step %d: best loss %.6g, saved %s", step, score, out_dir / BEST)
+        st.interval = []
+        st.val_step = st.step
+        self.runlog.write({"kind": "val", "step": st.step, "epoch": st.epoch, "time": time.time(), **rec})
+        if st.best is None or score < st.best:
+            st.best = score
+            self.save(BEST)
+            log.info("step %d: best loss %.6g, saved %s", st.step, score, self.out_dir / BEST)
 
-    loader_gen = torch.Generator()
-    loader = DataLoader(train_set, batch_size=train_cfg.batch_size, sampler=sampler, collate_fn=collate_pairs,
-                        num_workers=train_cfg.num_workers, generator=loader_gen,
-                        pin_memory=ctx.device.type == "cuda")
-    if rank0 and step == 0 and train_cfg.val_at_start and val_set is not None:
-        validate()
-    bar = progress_bar(total_steps, "train", enabled=train_cfg.progress if rank0 else False)
-    bar.update(min(step, total_steps))
-    last_loss = None
-    t_run = time.perf_counter()
-
-    def out_of_time() -> bool:
-        if train_cfg.time_limit_s is None:
+    # --- the loop -----------------------------------------------------------------------------
+    def out_of_time(self) -> bool:
+        if self.train_cfg.time_limit_s is None:
             return False
-        late = torch.tensor([time.perf_counter() - t_run >= train_cfg.time_limit_s], device=ctx.device)
-        return bool(_reduce_mean(late.float(), ctx.world) > 0)  # every process stops at the same step
-    try:
-        while step < total_steps and not out_of_time():
-            sampler.set_epoch(epoch)
-            sampler.start = start_sample
-            loader_gen.manual_seed(train_cfg.seed + epoch)
-            t0 = time.perf_counter()
-            for batch in loader:
-                left = batch["left"].to(ctx.device, non_blocking=True)
-                right = batch["right"].to(ctx.device, non_blocking=True)
-                optimizer.zero_grad(set_to_none=True)
-                losses, _ = step_losses(net, cfg, left, right, units=train_cfg.units, beta1=train_cfg.beta1,
-                                        beta2=train_cfg.beta2, smooth_weights=train_cfg.smooth_weights)
-                losses["total"].backward()
-                optimizer.step()
-                step += 1
-                start_sample += left.shape[0]
-                keys = list(losses)
-                flat = torch.cat([losses[k].detach().reshape(-1) for k in keys])  # [n_terms], e.g. photo -> 4
-                flat = _reduce_mean(flat, ctx.world)
-                t1 = time.perf_counter()
-                pairs_per_s = left.shape[0] * ctx.world / max(t1 - t0, 1e-9)
-                t0 = t1
-                rec, i = {}, 0
-                for k in keys:
-                    n = losses[k].numel()
-                    rec.update({k: float(flat[i])} if losses[k].dim() == 0 else
-                               {f"{k}_{j}": float(flat[i + j]) for j in range(n)})
-                    i += n
-                last_loss = rec["total"]
-                state["interval"].append(last_loss)
-                if rank0:
-                    if step % train_cfg.log_every == 0 or step == total_steps:
-                        runlog.write({"kind": "train", "step": step, "epoch": epoch, "lr": train_cfg.lr,
-                                      "pairs_per_s": pairs_per_s, "time": time.time(),
-                                      "elapsed_s": time.perf_counter() - t_run, **rec})
-                    bar.set_description_str(f"loss {rec['total']:.4f} (photo {rec['photo_sum']:.4f} dist {rec['distance']:.4f} "
-                                            f"smooth {rec['smooth_sum']:.4f}) {pairs_per_s:.1f} pairs/s", refresh=False)
-                    bar.update()
-                    if train_cfg.val_every and step % train_cfg.val_every == 0:
-                        validate()
-                    if train_cfg.save_every and step % train_cfg.save_every == 0:
-                        save(LAST)
-                        state["saved_step"] = step
-                if step >= total_steps or out_of_time():
-                    break
-            if start_sample >= sampler.num_samples:
-                epoch += 1
-                start_sample = 0
-                if rank0:
-                    if not train_cfg.val_every:
-                        validate()
-                    if not train_cfg.save_every:
-                        save(LAST)
-                        state["saved_step"] = step
-        if rank0:
-            if state["val_step"] != step:
-                validate()
-            if state["saved_step"] != step:
-                save(LAST)
-    finally:
-        bar.close()
-        runlog.close()
+        late = torch.tensor([time.perf_counter() - self.t_run >= self.train_cfg.time_limit_s], device=self.ctx.device)
+        return bool(_reduce_mean(late.float(), self.ctx.world) > 0)  # every process stops at the same step
+
+    def train_step(self, batch: Mapping[str, torch.Tensor]) -> dict[str, float]:
+        """One optimizer step on ``batch``; returns the loss record (mean over processes)."""
+        tc, dev = self.train_cfg, self.ctx.device
+        left = batch["left"].to(dev, non_blocking=True)
+        right = batch["right"].to(dev, non_blocking=True)
+        self.optimizer.zero_grad(set_to_none=True)
+        losses, _ = step_losses(self.net, self.cfg, left, right, units=tc.units, beta1=tc.beta1, beta2=tc.beta2,
+                                smooth_weights=tc.smooth_weights, features=batch_features(batch, dev))
+        losses["total"].backward()
+        self.optimizer.step()
+        self.state.step += 1
+        self.state.samples_in_epoch += left.shape[0]
+        return _step_record(losses, self.ctx.world)
+
+    def after_step(self, rec: Mapping[str, float], pairs_per_s: float, bar) -> None:
+        st, tc = self.state, self.train_cfg
+        st.last_loss = rec["total"]
+        st.interval.append(st.last_loss)
+        if not self.rank0:
+            return
+        if st.step % tc.log_every == 0 or st.step == self.total_steps:
+            self.runlog.write({"kind": "train", "step": st.step, "epoch": st.epoch, "lr": tc.lr,
+                               "pairs_per_s": pairs_per_s, "time": time.time(),
+                               "elapsed_s": time.perf_counter() - self.t_run, **rec})
+        bar.set_description_str(f"loss {rec['total']:.4f} (photo {rec['photo_sum']:.4f} dist {rec['distance']:.4f} "
+                                f"smooth {rec['smooth_sum']:.4f}) {pairs_per_s:.1f} pairs/s")
+        bar.update()
+        if tc.val_every and st.step % tc.val_every == 0:
+            self.validate()
+        if tc.save_every and st.step % tc.save_every == 0:
+            self.save_last()
+
+    def epoch(self, bar) -> None:
+        """Train from the current position to the end of the epoch (or the step/time budget)."""
+        st, tc = self.state, self.train_cfg
+        self.sampler.set_epoch(st.epoch)
+        self.sampler.start = st.samples_in_epoch
+        self.loader_gen.manual_seed(tc.seed + st.epoch)
+        t0 = time.perf_counter()
+        for batch in self.loader:
+            rec = self.train_step(batch)
+            t1 = time.perf_counter()
+            pairs_per_s = batch["left"].shape[0] * self.ctx.world / max(t1 - t0, 1e-9)
+            t0 = t1
+            self.after_step(rec, pairs_per_s, bar)
+            if st.step >= self.total_steps or self.out_of_time():
+                break
+        if st.samples_in_epoch >= self.sampler.num_samples:
+            st.epoch += 1
+            st.samples_in_epoch = 0
+            if self.rank0:
+                if not tc.val_every:
+                    self.validate()
+                if not tc.save_every:
+                    self.save_last()
+
+    def loop(self) -> None:
+        """Train until the step budget or the time limit, then validate and save once more (rank 0)."""
+        st = self.state
+        if self.rank0 and st.step == 0 and self.train_cfg.val_at_start and self.val_set is not None:
+            self.validate()
+        bar = progress_bar(self.total_steps, "train", enabled=self.train_cfg.progress if self.rank0 else False)
+        bar.update(min(st.step, self.total_steps))
+        self.t_run = time.perf_counter()
+        try:
+            while st.step < self.total_steps and not self.out_of_time():
+                self.epoch(bar)
+            if self.rank0:
+                if st.val_step != st.step:
+                    self.validate()
+                if st.saved_step != st.step:
+                    self.save(LAST)
+        finally:
+            bar.close()
+            self.runlog.close()
+
+
+def _train(model_cfg, train_cfg: TrainConfig, dataset, val_dataset, dino_weights, resume, init_checkpoint,
+           ctx: _Dist) -> TrainResult:
+    run = _Run.start(model_cfg, train_cfg, dataset, val_dataset, dino_weights, resume, init_checkpoint, ctx)
+    run.loop()
     if ctx.world > 1:
         dist.barrier()
-    return TrainResult(model=model, config=cfg, step=step, epoch=epoch,
-                       last_checkpoint=out_dir / LAST if rank0 else None,
-                       best_checkpoint=out_dir / BEST if rank0 else None,
-                       best_val_loss=state["best"], last_train_loss=last_loss,
-                       log_path=runlog.path)
+    st = run.state
+    return TrainResult(model=run.model, config=run.cfg, step=st.step, epoch=st.epoch,
+                       last_checkpoint=run.out_dir / LAST if run.rank0 else None,
+                       best_checkpoint=run.out_dir / BEST if run.rank0 else None,
+                       best_val_loss=st.best, last_train_loss=st.last_loss, log_path=run.runlog.path)

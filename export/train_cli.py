@@ -4,6 +4,7 @@
     dtd-train --robotcar ROOT --split FILE ...
     dtd-train --synthetic N ...                         rendered pairs with known disparity
     dtd-train --resume OUT/last.pth --data DIR ...      continue exactly where a run stopped
+    dtd-train --arch vits8 --dino-weights FILE --cache-features DIR --data DIR   frozen encoder, cached features
     torchrun --nproc_per_node=4 -m export.train_cli --data DIR ...   one process per GPU
 
 A new model's architecture comes from ``--arch``; with ``--checkpoint`` (one of ours) or
@@ -62,6 +63,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, default=TrainConfig.seed)
     run.add_argument("--val-every", type=int, default=0, help="validate every N steps (default: each epoch)")
     run.add_argument("--save-every", type=int, default=0, help="write last.pth every N steps (default: each epoch)")
+    run.add_argument("--cache-features", metavar="DIR",
+                     help="feature cache of the frozen encoder: each image encoded once, then a step costs only the head")
+    run.add_argument("--cache-dtype", choices=("float16", "float32"), default=TrainConfig.cache_dtype,
+                     help="dtype of the cached features (default %(default)s; float32 is bit-exact at batch size 1)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--debug", action="store_true", help="debug logging and tracebacks")
     return p
@@ -121,7 +126,8 @@ def run(args: argparse.Namespace) -> int:
     train_cfg = TrainConfig(lr=args.lr, batch_size=args.batch_size, epochs=args.epochs, max_steps=args.max_steps,
                             seed=args.seed, num_workers=args.workers, units=args.units, out_dir=args.out,
                             val_fraction=args.val_fraction, val_every=args.val_every, save_every=args.save_every,
-                            progress=False if args.no_progress else None)
+                            progress=False if args.no_progress else None, cache_features=args.cache_features,
+                            cache_dtype=args.cache_dtype)
     model_cfg, shape_cfg = _model_config(args)
     train_set, val_set = _datasets(args, shape_cfg)
     result = train(model_cfg, train_cfg, train_set, val_set, dino_weights=args.dino_weights, resume=args.resume,

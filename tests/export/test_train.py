@@ -118,6 +118,37 @@ def test_resume_is_exact(tmp_path):
         assert torch.equal(x, y)
 
 
+def _train_losses(log_path) -> list[float]:
+    return [r["total"] for r in map(json.loads, open(log_path).read().splitlines()) if r["kind"] == "train"]
+
+
+@pytest.mark.parametrize("dtype, rtol", [("float32", 0.0), ("float16", 1e-3)])
+def test_feature_cache_gives_the_uncached_losses(tmp_path, dtype, rtol):
+    # fp32 cache at batch 1: the head sees bit-identical features, so the losses are equal;
+    # fp16 rounds the features (relative 2^-11), which moves the loss by well under 1e-3
+    data = tiny_pairs(3)
+    plain = train(tiny_cfg(), tcfg(tmp_path / "a", batch_size=1, max_steps=2), data)
+    cache_dir = tmp_path / "cache"
+    cached = train(tiny_cfg(), tcfg(tmp_path / "b", batch_size=1, max_steps=2, cache_features=str(cache_dir),
+                                    cache_dtype=dtype), data)
+    a, b = _train_losses(plain.log_path), _train_losses(cached.log_path)
+    assert len(a) == len(b) == 2
+    np.testing.assert_allclose(b, a, rtol=rtol, atol=0)
+    if dtype == "float32":
+        assert b == a  # exact
+    else:
+        assert b != a  # the fp16 cache did round: the test can tell the two paths apart
+    assert len(list(cache_dir.glob("*.coarse.npy"))) == 2 * len(data)  # one entry per image
+    manifest = json.loads((cache_dir / "manifest.json").read_text())
+    assert manifest["dtype"] == dtype and len(manifest["contexts"]) == 1
+
+
+def test_feature_cache_refuses_a_trained_encoder(tmp_path):
+    with pytest.raises(UsageError, match="frozen encoder"):
+        train(DTDConfig.tiny(input_height=32, input_width=64, freeze_encoder=False),
+              tcfg(tmp_path, max_steps=1, cache_features=str(tmp_path / "c")), tiny_pairs(2))
+
+
 def test_resume_refuses_other_units(tmp_path):
     train(tiny_cfg(), tcfg(tmp_path, max_steps=1), tiny_pairs(2))
     with pytest.raises(UsageError, match="units"):
@@ -202,3 +233,27 @@ def test_cli_tiny_synthetic_run_and_resume(tmp_path, capsys):
     assert "contradicts" in capsys.readouterr().err
     assert train_main(resume + ["--max-steps", "3"]) == 0
     assert read_package_checkpoint(out / "last.pth")["step"] == 3
+
+
+def test_cli_cache_features(tmp_path):
+    cache = tmp_path / "cache"
+    argv = ["--synthetic", "3", "--random-encoder", "--arch", "tiny", "--batch-size", "1", "--val-fraction", "0",
+            "--no-progress", "--max-steps", "2", "--cache-features", str(cache), "--cache-dtype", "float32"]
+    assert train_main(argv + ["--out", str(tmp_path / "a")]) == 0
+    assert len(list(cache.glob("*.fine.npy"))) == 6  # 3 pairs, 2 views each
+    assert json.loads((cache / "manifest.json").read_text())["dtype"] == "float32"
+    # a second run reads the cache and gives the same losses
+    assert train_main(argv + ["--out", str(tmp_path / "b")]) == 0
+    assert _train_losses(tmp_path / "a" / "train_log.jsonl") == _train_losses(tmp_path / "b" / "train_log.jsonl")
+
+
+@pytest.mark.slow
+def test_cli_vits8_with_dino_weights_and_cache(tmp_path, reference_dir):
+    # the paper's architecture with the official-layout DINO fixture, frozen and cached (about a minute)
+    cache = tmp_path / "cache"
+    argv = ["--synthetic", "2", "--arch", "vits8", "--dino-weights", str(reference_dir / "dino_vits8_random_fp16.pth"),
+            "--batch-size", "1", "--val-fraction", "0", "--no-progress", "--max-steps", "1",
+            "--cache-features", str(cache), "--out", str(tmp_path / "run")]
+    assert train_main(argv) == 0
+    assert len(list(cache.glob("*.coarse.npy"))) == 4
+    assert read_package_checkpoint(tmp_path / "run" / "last.pth")["extra"]["encoder_sha256"]
