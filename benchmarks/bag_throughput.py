@@ -1,6 +1,6 @@
 """Bag throughput: pairs/s through ``process_bag`` against the same pairs as image files and as bare inference.
 
-    python -m benchmarks.bag_throughput [--model dtd.onnx ...] [--pairs 8] [--repeats 3]
+    python -m benchmarks.bag_throughput [--model dtd.onnx ...] [--no-sgm] [--pairs 8] [--repeats 3]
                                         [--out benchmarks/results/bag_throughput_<machine>_<date>.json]
 
 The pairs are raw (distorted) 640x480 mono8 views of the synthetic rig of tests/runtime/synthetic.py,
@@ -125,6 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--pairs", type=int, default=8)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--no-sgm", action="store_true", help="only the --model engines")
     p.add_argument("--note", default="", help="free text kept in the JSON (e.g. that the machine was shared)")
     p.add_argument("--out", help="results JSON (default benchmarks/results/bag_throughput_<machine>_<date>.json)")
     args = p.parse_args(argv)
@@ -132,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="bag_throughput_") as tmp:
         folder = Path(tmp)
         pairs, files, bag, calib = prepare(folder, args.pairs)
-        engines = [("sgm", lambda c: StereoDepth(backend="sgm", calibration=c))]
+        engines = [] if args.no_sgm else [("sgm", lambda c: StereoDepth(backend="sgm", calibration=c))]
         engines += [(m, lambda c, m=m: StereoDepth(model=m, calibration=c, threads=args.threads)) for m in args.model]
         for name, make in engines:
             rows.append(measure(name, make, calib, pairs, files, bag, folder, args.repeats))

@@ -445,3 +445,18 @@ def test_output_messages_on_plain_objects():
     pts = np.frombuffer(msgs["points"].data, "<f4").reshape(4, 5, 4)
     np.testing.assert_allclose(pts[1, 2, :3], [0.0, -0.5 * 1.0 / 100.0, 1.0], rtol=1e-6)  # ((u - cx) z / fx, ...)
     assert ros.stamp_ns(ns(stamp=ns(secs=1, nsecs=2))) == 1_000_000_002  # rospy field names
+
+
+def test_ros_modules_import_without_torch(tmp_path, scene):
+    """dtd_runtime.ros / dtd_runtime.rosbag and a bag run need neither torch nor ROS."""
+    import subprocess
+
+    bag = write_bag(tmp_path / "in", "mcap", messages(scene, [T0]))
+    script = ("import sys; sys.modules['torch'] = None; sys.modules['rclpy'] = None\n"
+              "from dtd_runtime.cli.infer import main\n"
+              f"rc = main(['--bag', {str(bag)!r}, '--left-topic', {LEFT!r}, '--right-topic', {RIGHT!r}, "
+              f"'--out-bag', {str(tmp_path / 'out')!r}, *{SGM!r}])\n"
+              "assert rc == 0 and 'torch' not in [m for m in sys.modules if sys.modules[m] is not None]\n")
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "1 pairs done" in proc.stdout
