@@ -11,6 +11,12 @@ onnxruntime time per pair (2 threads; times drift on shared machines, compare wi
 Run from the repository root:
 
     python -m benchmarks.int8_deviation [--fp32 model.onnx] [--variants dynamic:encoder,static:all,openvino:bf16]
+    python -m benchmarks.int8_deviation --fp32 standin.onnx --weights standin \
+        --task-data HELD_BACK_DIR --task-data ../shared/data/stereo --variants dynamic:encoder,openvino:bf16
+
+With ``--task-data`` (folders of cases with GT) each mode also gets its task error (EPE, bad-1,
+bad-3 against GT, :func:`task_errors`) and its change against fp32, beside the deviation: with a
+trained model (the stand-in) that is the accuracy that matters, not the deviation.
 
 Results: benchmarks/results/int8_deviation_<machine>_<date>.json.
 """
@@ -76,6 +82,55 @@ class NoisySession:
         return self.session.run(output_names, noisy)
 
 
+def load_gt_cases(folder: Path, height: int, width: int) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
+    """The cases of ``folder`` that have a disparity GT: (name, left, right (1, 3, height, width)
+    as :func:`export.quantize.load_image` loads them, GT disparity px at the GT resolution)."""
+    from dtd_runtime.datasets import discover, load_gt_maps
+    from export.quantize import load_image
+
+    out = []
+    for case in discover(folder).cases:
+        _, disparity = load_gt_maps(case)
+        if disparity is not None:
+            out.append((f"{folder.name}/{case.name}", load_image(case.left, height, width),
+                        load_image(case.right, height, width), disparity))
+    return out
+
+
+def task_errors(session, cases) -> dict:
+    """EPE (px), bad-1 and bad-3 (%) of ``session`` against the GT of ``cases``, at the GT resolution
+    (prediction resized bilinearly and scaled to its width), over each case's GT pixels with
+    disparity > 0, the same pixels for every session; ``mean`` averages the cases alike."""
+    from dtd_runtime.metrics import disparity_at, score_disparity
+    from export.onnx_export import run_session
+
+    per_case = {}
+    for name, left, right, gt in cases:
+        disparity = run_session(session, left, right)["disparity"][0, 0]  # [h, w] px at the network width
+        scores = score_disparity(gt, disparity_at(disparity, gt.shape), name=name)
+        if scores is not None:
+            per_case[name] = {"epe_px": float(scores[0]), "bad1_pct": float(scores[1]), "bad3_pct": float(scores[2])}
+    mean = {k: float(np.mean([c[k] for c in per_case.values()])) for k in ("epe_px", "bad1_pct", "bad3_pct")}
+    return {"mean": mean, "per_case": per_case}
+
+
+def _task_rows(result: dict, sessions: dict, task_sets: dict) -> None:
+    """Per task set: every session's task errors and their change against fp32."""
+    for set_name, cases in task_sets.items():
+        base = task_errors(sessions["fp32"], cases)
+        result["models"]["fp32"].setdefault("task", {})[set_name] = base
+        for key, sess in sessions.items():
+            if key == "fp32":
+                continue
+            rec = task_errors(sess, cases)
+            rec["change_vs_fp32"] = {"epe_px": rec["mean"]["epe_px"] - base["mean"]["epe_px"],
+                                     "epe_relative": rec["mean"]["epe_px"] / base["mean"]["epe_px"] - 1.0,
+                                     "bad3_points": rec["mean"]["bad3_pct"] - base["mean"]["bad3_pct"]}
+            result["models"][key].setdefault("task", {})[set_name] = rec
+            print(f"{key} on {set_name}: EPE {rec['mean']['epe_px']:.3f} px (fp32 {base['mean']['epe_px']:.3f}), "
+                  f"bad-3 {rec['mean']['bad3_pct']:.2f}% (fp32 {base['mean']['bad3_pct']:.2f}%)")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--fp32", type=Path, help="exported fp32 model (default: export the fixture weights)")
@@ -88,6 +143,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--out", type=Path, help="JSON path (default benchmarks/results/...)")
     parser.add_argument("--keep", type=Path, help="folder to keep the models in (default: temporary)")
+    parser.add_argument("--task-data", type=Path, action="append", default=[],
+                        help="folder of cases with GT (repeatable): task error (EPE, bad-3) of every mode and "
+                             "its change against fp32, e.g. the stand-in's held-back set and ../shared/data/stereo")
+    parser.add_argument("--size", type=int, nargs=2, default=(192, 320), metavar=("H", "W"),
+                        help="network input size (the --fp32 model's; default %(default)s)")
+    parser.add_argument("--weights", default="reference fixtures (random, ../shared/reference)",
+                        help="what --fp32 holds, for the record (e.g. 'standin')")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="%(name)s: %(message)s")
     for name in ("export", "benchmarks"):
@@ -109,15 +171,15 @@ def main(argv: list[str] | None = None) -> int:
     result: dict = {"machine": machine_slug(), "cpu_count": os.cpu_count(), "threads": args.threads,
                     "onnxruntime": onnxruntime.__version__, "torch": torch.__version__, "package": __version__,
                     "date": datetime.now(timezone.utc).replace(microsecond=0).isoformat(),
-                    "input": "192x320", "weights": "reference fixtures (random, ../shared/reference)"}
+                    "input": f"{args.size[0]}x{args.size[1]}", "weights": args.weights}
     fp32 = args.fp32
     if fp32 is None:
         loaded = export.load_model(args.reference / "dino_vits8_random_fp16.pth",
                                    args.reference / "dtd_head_random.pth", config=DTDConfig())
         fp32 = work / "dtd_fp32.onnx"
-        rep = export_onnx(loaded, fp32, height=192, width=320)
+        rep = export_onnx(loaded, fp32, height=args.size[0], width=args.size[1])
         result["fp32_export"] = {"seconds": rep.seconds, "size_bytes": rep.size_bytes, "opset": rep.opset}
-    pairs = load_pairs(args.stereo, 192, 320)
+    pairs = load_pairs(args.stereo, *args.size)
     names = [n for n, _, _ in pairs]
     calibration = [p for i, p in enumerate(pairs) if i % 2 == 1]
     held_out = {n for i, n in enumerate(names) if i % 2 == 0}
@@ -147,6 +209,7 @@ def main(argv: list[str] | None = None) -> int:
         sessions[key] = ort_session(path, args.threads)
         print(f"{key}: mean abs diff {dev['mean_abs_px']:.4f} px, share > 1 px {100 * dev['share_gt_1px']:.3f}%, "
               f"max {dev['max_abs_px']:.3f} px over {dev['pairs']} pairs")
+    _task_rows(result, sessions, {str(d): load_gt_cases(d, *args.size) for d in args.task_data})
     if args.timing_runs > 0:
         _, left, right = pairs[0]
         # interleave the models so drift on a shared machine hits them alike

@@ -1,0 +1,265 @@
+"""Train the stand-in DTD model: the full-size ViT-S/8 architecture, frozen encoder, head trained on CPU.
+
+The stand-in is a measurement instrument, not a model for users: a trained head of the paper's
+architecture (``DTDConfig()``, 192x320, pixel disparity units) that this machine can build
+itself, so fast modes (bf16, int8, ...) can be judged by task error against ground truth instead
+of by their deviation from a chaotic random-weight network.
+
+Recipe: the frozen encoder (the DINO file given, e.g. the random-weight fixture in the official
+layout, or ``--random-encoder``), the authors' self-supervised losses (photometric + smoothness +
+distance regulariser, pixel units, exact warp), and the feature cache
+(:mod:`export.feature_cache`): every training and held-back pair is encoded once, then a step
+costs only the head. Training data: synthetic pairs (``SyntheticStereo`` seed 1, day and night
+renderings alternating) plus the real pairs without ground truth of ``--real-pairs`` (unlabelled;
+pairs with GT are never trained on). Held-back set: ``SyntheticStereo`` seed 1001 (day and
+night), never trained on, written to ``--eval-dir`` in the layout ``dtd-eval`` reads; its EPE is
+the curve. The wall budget ``--minutes`` covers caching and training.
+
+    python benchmarks/train_standin.py --dino-weights ../shared/reference/dino_vits8_random_fp16.pth \\
+        --real-pairs ../shared/data/stereo --cache /tmp/standin-cache --eval-dir /tmp/standin-eval
+
+Writes the head as an fp16 package checkpoint (``--checkpoint-out``, default
+``models/standin/dtd_standin_head_fp16.pt``; ``extra["weights"] = "standin"``, the DINO file's
+sha256) and ``benchmarks/results/train_standin_<machine>_<date>.json`` (command, seed, data, the
+curve of steps / minutes / held-back EPE, cached and uncached step rates).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import logging
+import os
+import platform
+import shlex
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+from torch.utils.data import ConcatDataset
+
+from dtd_runtime.io import atomic_output, write_bytes_atomic
+from export.checkpoints import PACKAGE_FORMAT, read_package_checkpoint
+from export.config import DTDConfig
+from export.data import CaseFolders
+from export.feature_cache import CachedFeatures, FeatureCache
+from export.synthetic import SyntheticStereo, write_cases
+from export.train import TrainConfig, build_model, evaluate, train
+
+REPO = Path(__file__).resolve().parents[1]
+TRAIN_SEED, EVAL_SEED = 1, 1001
+#: the held-back set's rig: fx of the authors' K at 320 px and the RobotCar wide baseline
+EVAL_FOCAL_PX, EVAL_BASELINE_M = 245.761, 0.239983
+log = logging.getLogger("train_standin")
+
+
+def held_back_set(n: int, size: tuple[int, int] = (192, 320), max_disp: float = 24.0,
+                  min_disp: float = 2.0) -> SyntheticStereo:
+    """The fixed held-back synthetic set (day and night alternating), 8-bit like its PNGs."""
+    return SyntheticStereo(n, *size, seed=EVAL_SEED, lighting="mixed", quantize=True, cache=True,
+                           max_disp=max_disp, min_disp=min_disp)
+
+
+def _init_for(cfg: DTDConfig, path: Path | None, run_dir: Path) -> Path | None:
+    """``path``'s head under ``cfg`` when the two differ only in the input size (the head's weights
+    do not depend on it): a copy in ``run_dir`` with ``cfg`` as its config."""
+    if path is None:
+        return None
+    payload = read_package_checkpoint(path)
+    old = DTDConfig.from_dict(payload["config"])
+    if old == cfg:
+        return path
+    if old.replace(input_height=cfg.input_height, input_width=cfg.input_width) != cfg:
+        raise SystemExit(f"{path}: architecture differs from the stand-in's beyond the input size")
+    out = run_dir / "init_resized.pth"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with atomic_output(out) as tmp:
+        torch.save({"format": PACKAGE_FORMAT, "config": cfg.to_dict(), "model": payload["model"],
+                    "step": payload["step"]}, tmp)
+    return out
+
+
+def write_head_fp16(path: Path, model, cfg: DTDConfig, step: int, extra: dict) -> None:
+    """The trained head as an fp16 package checkpoint (no optimizer state), written atomically."""
+    head = {k: v.detach().cpu().half() for k, v in model.head_state_dict().items()}
+    payload = {"format": PACKAGE_FORMAT, "config": cfg.to_dict(), "model": head, "step": int(step), "extra": extra}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_output(path) as tmp:
+        torch.save(payload, tmp)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    enc = p.add_mutually_exclusive_group(required=True)
+    enc.add_argument("--dino-weights", type=Path, help="DINO ViT-S/8 file (official layout) for the frozen encoder")
+    enc.add_argument("--random-encoder", action="store_true", help="seeded random encoder instead")
+    p.add_argument("--real-pairs", type=Path, help="folder of cases; those without GT join the training set")
+    p.add_argument("--cache", type=Path, required=True, help="feature cache folder")
+    p.add_argument("--cache-dtype", choices=("float16", "float32"), default="float16")
+    p.add_argument("--eval-dir", type=Path, required=True, help="held-back set folder (written if missing)")
+    p.add_argument("--minutes", type=float, default=55.0, help="wall budget for caching + training")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--train-pairs", type=int, default=96, help="synthetic training pairs")
+    p.add_argument("--train-size", type=int, nargs=2, default=(96, 160), metavar=("H", "W"),
+                   help="training resolution (default %(default)s; the held-back set is at the model's 192x320)")
+    p.add_argument("--model-size", type=int, nargs=2, default=(192, 320), metavar=("H", "W"),
+                   help="the stand-in's input size (DTDConfig input_height/width, what dtd-export bakes)")
+    p.add_argument("--eval-disp", type=float, nargs=2, default=(2.0, 24.0), metavar=("MIN", "MAX"),
+                   help="disparity range of the held-back set, px (default %(default)s)")
+    p.add_argument("--max-disp", type=float, default=20.0, help="largest synthetic training disparity, px")
+    p.add_argument("--min-disp", type=float, default=1.0, help="smallest synthetic training disparity, px")
+    p.add_argument("--eval-pairs", type=int, default=16, help="held-back pairs (day and night)")
+    p.add_argument("--batch-size", type=int, default=1)
+    p.add_argument("--lr", type=float, default=2e-4)
+    p.add_argument("--val-every", type=int, default=100)
+    p.add_argument("--uncached-steps", type=int, default=2, help="uncached steps timed for the rate comparison")
+    p.add_argument("--rate-steps", type=int, default=3, help="cached steps timed for the rate comparison")
+    p.add_argument("--segment-minutes", type=float, default=10.0, help="exact-resume segment length")
+    p.add_argument("--init-checkpoint", type=Path,
+                   help="start from this head (a dtd-train last.pth of an earlier phase) instead of a fresh one")
+    p.add_argument("--previous-log", type=Path,
+                   help="train_log.jsonl of that earlier phase: its validation curve leads the recorded curve")
+    p.add_argument("--previous-phase", default="", help="a description of the earlier phase, for the record")
+    p.add_argument("--run-dir", type=Path, help="trainer output (last.pth, log); default a temporary folder")
+    p.add_argument("--checkpoint-out", type=Path, default=REPO / "models" / "standin" / "dtd_standin_head_fp16.pt")
+    p.add_argument("--out", type=Path, help="JSON (default benchmarks/results/train_standin_<machine>_<date>.json)")
+    return p
+
+
+def _step_rate(cfg: DTDConfig, tcfg: TrainConfig, data, dino, steps: int) -> float:
+    """Steps per second of ``steps`` training steps under ``tcfg`` (a scratch run, first step excluded)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        run = TrainConfig(**{**tcfg.to_dict(), "out_dir": tmp, "max_steps": steps + 1, "time_limit_s": None,
+                             "val_every": 0, "val_at_start": False, "val_fraction": 0.0, "log_every": 1})
+        result = train(cfg, run, data, dino_weights=dino)
+        recs = [json.loads(x) for x in Path(result.log_path).read_text().splitlines()]
+    times = [r["elapsed_s"] for r in recs if r["kind"] == "train"]
+    return steps / (times[-1] - times[0])
+
+
+def _threads(requested: int) -> int:
+    """``requested`` threads, or 1 while the machine is oversubscribed (load average above the
+    core count): one thread then runs about twice as fast as two that wait on each other."""
+    return 1 if os.getloadavg()[0] > (os.cpu_count() or 1) + 0.5 else requested
+
+
+def _train_in_segments(cfg: DTDConfig, tcfg: TrainConfig, train_set, held_back, dino, seconds: float,
+                       segment_s: float, requested: int, init=None) -> tuple[object, list[dict]]:
+    """Train for ``seconds`` of wall time as exact-resume segments of ``segment_s`` (the thread
+    count is chosen per segment by :func:`_threads`); returns (last TrainResult, segments)."""
+    t_end = time.perf_counter() + seconds
+    resume, result, segments = None, None, []
+    while result is None or t_end - time.perf_counter() >= 30:  # at least one segment
+        left = max(t_end - time.perf_counter(), 30.0)
+        threads = _threads(requested)
+        torch.set_num_threads(threads)
+        run = TrainConfig(**{**tcfg.to_dict(), "time_limit_s": min(segment_s, left)})
+        result = train(None if resume else cfg, run, train_set, val_dataset=held_back, dino_weights=dino,
+                       resume=resume, init_checkpoint=None if resume else init)
+        resume = result.last_checkpoint
+        segments.append({"threads": threads, "requested": requested, "end_step": result.step,
+                         "load_avg": os.getloadavg()[0]})
+        log.info("segment done: step %d, %d threads", result.step, threads)
+    return result, segments
+
+
+def _curve(log_path: Path, t0: float, step0: int = 0, phase: int = 0) -> list[dict]:
+    records = [json.loads(x) for x in Path(log_path).read_text().splitlines()]
+    return [{"step": step0 + r["step"], "minutes": round((r["time"] - t0) / 60, 2), "epe_px": r["val_epe_px"],
+             "val_total": r["val_total"], "phase": phase} for r in records if r["kind"] == "val"]
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    torch.set_num_threads(_threads(args.threads))
+    t_start = time.perf_counter()
+    cfg = DTDConfig(disparity_units="pixels", input_height=args.model_size[0], input_width=args.model_size[1])
+    dino = None if args.random_encoder else args.dino_weights
+    held_back = held_back_set(args.eval_pairs, tuple(args.model_size), args.eval_disp[1], args.eval_disp[0])
+    if not (args.eval_dir / "manifest.json").is_file():
+        names = write_cases(args.eval_dir, held_back, EVAL_FOCAL_PX, EVAL_BASELINE_M)
+        write_bytes_atomic(args.eval_dir / "manifest.json", (json.dumps(
+            {"set": "standin held-back", "seed": EVAL_SEED, "cases": names}, indent=1) + "\n").encode())
+    size = tuple(args.train_size)
+    parts = [SyntheticStereo(args.train_pairs, *size, seed=TRAIN_SEED, lighting="mixed", quantize=True, cache=True,
+                             max_disp=args.max_disp, min_disp=args.min_disp)]
+    real = CaseFolders(args.real_pairs, size=size) if args.real_pairs else None
+    if real is not None:
+        parts.append(real)
+    train_set = ConcatDataset(parts)
+    run_dir = args.run_dir or Path(tempfile.mkdtemp(prefix="standin-run-"))
+    tcfg = TrainConfig(lr=args.lr, batch_size=args.batch_size, epochs=10_000, units="pixels", seed=0,
+                       val_every=args.val_every, log_every=10, progress=False, cache_features=str(args.cache),
+                       cache_dtype=args.cache_dtype, out_dir=str(run_dir))
+
+    # fill the cache first (timed), so the trainer's own fill finds every pair
+    model, digest = build_model(cfg, tcfg, dino)
+    t0 = time.perf_counter()
+    cache = FeatureCache(args.cache, model, args.cache_dtype)
+    computed = sum(cache.fill(s)["computed"] for s in (train_set, held_back))
+    cache_s = time.perf_counter() - t0
+    del model
+    rates = {"cached": _step_rate(cfg, tcfg, train_set, dino, args.rate_steps), "threads": torch.get_num_threads()}
+    if args.uncached_steps:
+        rates["uncached"] = _step_rate(cfg, TrainConfig(**{**tcfg.to_dict(), "cache_features": None}), train_set,
+                                       dino, args.uncached_steps)
+
+    left_s = args.minutes * 60 - (time.perf_counter() - t_start)
+    log.info("cache: %d pairs computed in %.0f s; %.0f s left for training", computed, cache_s, left_s)
+    t_train = time.time()
+    result, segments = _train_in_segments(cfg, tcfg, train_set, held_back, dino, left_s - 90,
+                                          args.segment_minutes * 60, args.threads,
+                                          _init_for(cfg, args.init_checkpoint, run_dir))
+    curve = []
+    step0 = int(read_package_checkpoint(args.init_checkpoint)["step"]) if args.init_checkpoint else 0
+    if args.previous_log is not None:  # an earlier phase: its curve first, minutes from its start
+        first = next(json.loads(x) for x in args.previous_log.read_text().splitlines() if '"val"' in x)
+        t_train = first["time"]
+        curve = [c for c in _curve(args.previous_log, t_train, phase=0) if c["step"] <= step0]
+    curve += _curve(result.log_path, t_train, step0, phase=1 if curve else 0)
+
+    extra = {"weights": "standin", "encoder_sha256": digest, "random_encoder": dino is None,
+             "train": {"seed": tcfg.seed, "steps": step0 + result.step, "lr": tcfg.lr, "batch_size": tcfg.batch_size,
+                       "size": list(size),
+                       "data": f"SyntheticStereo(seed {TRAIN_SEED}, {args.train_pairs}, day+night) + unlabelled real"},
+             "note": "measurement stand-in (benchmarks/train_standin.py), not a model for users"}
+    write_head_fp16(args.checkpoint_out, result.model, result.config, step0 + result.step, extra)
+    check, _ = build_model(None, TrainConfig(units="pixels"), dino, init_checkpoint=args.checkpoint_out)
+    fp16_rec = evaluate(check, CachedFeatures(held_back, cache), tcfg)
+    untrained, _ = build_model(cfg, tcfg, dino)  # the same architecture, fresh head (seed 0)
+    epe_untrained = evaluate(untrained, CachedFeatures(held_back, cache), tcfg)["val_epe_px"]
+    record = {
+        "benchmark": "train_standin", "date": dt.date.today().isoformat(), "machine": platform.node(),
+        "platform": platform.platform(), "cpu_count": os.cpu_count(), "torch_threads_requested": args.threads,
+        "torch": torch.__version__, "command": "python " + " ".join(shlex.quote(a) for a in sys.argv),
+        "model_config": result.config.to_dict(), "train_config": tcfg.to_dict(),
+        "encoder": str(dino) if dino else "random (seeded)", "encoder_sha256": digest,
+        "data": {"train_synthetic": {"seed": TRAIN_SEED, "pairs": args.train_pairs, "lighting": "mixed",
+                                     "size": list(size), "disp_range_px": [args.min_disp, args.max_disp]},
+                 "train_real_unlabelled": [p[0] for p in real.pairs] if real is not None else [],
+                 "held_back": {"seed": EVAL_SEED, "pairs": args.eval_pairs, "lighting": "mixed", "dir": str(args.eval_dir),
+                               "size": list(args.model_size), "disp_range_px": list(args.eval_disp)}},
+        "cache": {"dtype": args.cache_dtype, "pairs_computed_in_run": computed, "seconds": round(cache_s, 1)},
+        "steps_per_s": rates, "segments": segments, "init_checkpoint": str(args.init_checkpoint or ""),
+        "previous_phase": args.previous_phase,
+        "steps": step0 + result.step, "steps_this_phase": result.step, "wall_minutes_this_phase": round((time.perf_counter() - t_start) / 60, 2),
+        "epe_untrained_px": epe_untrained, "epe_final_px": curve[-1]["epe_px"],
+        "epe_fp16_checkpoint_px": fp16_rec["val_epe_px"], "ratio": fp16_rec["val_epe_px"] / epe_untrained,
+        "passed": fp16_rec["val_epe_px"] <= 0.5 * epe_untrained, "checkpoint": str(args.checkpoint_out),
+        "curve": curve,
+    }
+    out = args.out or REPO / "benchmarks" / "results" / f"train_standin_{platform.node()}_{record['date']}.json"
+    write_bytes_atomic(out, (json.dumps(record, indent=1) + "\n").encode())
+    for c in curve:
+        print(f"{c['step']:>6} {c['minutes']:>7.2f} min  EPE {c['epe_px']:.3f} px")
+    print(f"EPE untrained {epe_untrained:.3f} -> {fp16_rec['val_epe_px']:.3f} px (fp16 checkpoint); "
+          f"{'PASS' if record['passed'] else 'FAIL'}; wrote {out} and {args.checkpoint_out}")
+    return 0 if record["passed"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,41 @@
+"""The committed stand-in checkpoint (models/standin/, benchmarks/train_standin.py): loaded with the
+DINO fixture encoder it beats the untrained head on a held-back synthetic pair by a wide margin."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from export.config import DTDConfig
+from export.model import DTDNet
+from export.synthetic import SyntheticStereo
+from export.train import TrainConfig, build_model
+
+REPO = Path(__file__).resolve().parents[2]
+STANDIN = REPO / "models" / "standin" / "dtd_standin_head_fp16.pt"
+EVAL_SEED = 1001  # benchmarks/train_standin.py: the held-back set
+STANDIN_EPE_BOUND_PX = 6.0  # measured on this pair: stand-in 3.85 px, untrained head 14.63 px (models/README.md)
+
+
+def _epe(model, item: dict, features) -> float:
+    with torch.no_grad():
+        out = model(item["left"][None], item["right"][None], features=features)
+    valid = item["valid"][0]
+    return float((out["disparity"][0, 0] - item["disp"][0])[valid].abs().mean())
+
+
+def test_standin_checkpoint_beats_the_untrained_head(reference_dir):
+    dino = reference_dir / "dino_vits8_random_fp16.pth"
+    standin, _ = build_model(None, TrainConfig(units="pixels"), dino, init_checkpoint=STANDIN)
+    cfg = DTDConfig(disparity_units="pixels", input_height=96, input_width=160)  # the paper's network at 96x160
+    assert standin.config == cfg and standin.head_state_dict().keys() == DTDNet(DTDConfig()).head_state_dict().keys()
+    untrained, _ = build_model(cfg, TrainConfig(units="pixels"), dino)  # fresh head, seed 0
+    standin.eval()
+    untrained.eval()
+    item = SyntheticStereo(1, 96, 160, seed=EVAL_SEED, lighting="mixed", quantize=True, max_disp=20.0,
+                           min_disp=1.0)[0]  # held-back pair 0 (day)
+    with torch.no_grad():
+        features = standin.encode(item["left"][None], item["right"][None])  # the same frozen encoder for both
+    epe_standin, epe_untrained = _epe(standin, item, features), _epe(untrained, item, features)
+    assert epe_standin <= STANDIN_EPE_BOUND_PX < epe_untrained, (epe_standin, epe_untrained)
