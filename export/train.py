@@ -402,7 +402,7 @@ class _RunLog:
 
 def train(model_cfg: DTDConfig | None, train_cfg: TrainConfig, dataset: Dataset, val_dataset: Dataset | None = None,
           dino_weights: str | os.PathLike | None = None, resume: str | os.PathLike | None = None, *,
-          init_checkpoint: str | os.PathLike | None = None) -> TrainResult:
+          init_checkpoint: str | os.PathLike | Checkpoint | None = None) -> TrainResult:
     """Train the DTD head on ``dataset`` (items with ``left``/``right`` (3, H, W) in [0, 1]).
 
     Args:
@@ -414,7 +414,8 @@ def train(model_cfg: DTDConfig | None, train_cfg: TrainConfig, dataset: Dataset,
         dino_weights: the official DINO file for the encoder; None gives a seeded random encoder
             (tests, reduced-encoder runs), whose weights then go into every checkpoint.
         resume: a ``last.pth`` (or ``best.pth``) of this trainer: continues exactly where it stopped.
-        init_checkpoint: initial head weights (the authors' checkpoint or one of ours).
+        init_checkpoint: initial head weights (the authors' checkpoint or one of ours): a path, or the
+            :class:`~export.checkpoints.Checkpoint` already read from it (read once, as dtd-train does).
 
     Returns a :class:`TrainResult`. Writes ``last.pth``, ``best.pth`` (lowest validation total
     loss; lowest training total loss over the interval when there is no validation set) and

@@ -21,7 +21,7 @@ from typing import Sequence
 
 from dtd_runtime.cli.common import ArgumentParser, run_cli
 from dtd_runtime.errors import UsageError
-from export.checkpoints import head_state_from, read_weights_file
+from export.checkpoints import Checkpoint
 from export.config import DTDConfig
 from export.train import TrainConfig, train
 
@@ -72,25 +72,27 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _model_config(args: argparse.Namespace) -> tuple[DTDConfig | None, DTDConfig]:
-    """(the new model's architecture or None when a checkpoint carries it, the architecture used)."""
+def _model_config(args: argparse.Namespace) -> tuple[DTDConfig | None, DTDConfig, Checkpoint | None]:
+    """(the new model's architecture or None when a checkpoint carries it, the architecture used,
+    the ``--checkpoint`` file parsed once: the trainer starts from this object, not from the path)."""
     if args.resume and args.checkpoint:
         raise UsageError("--resume and --checkpoint exclude each other")
     source = args.resume or args.checkpoint
+    ckpt = None
     if source:
-        obj, _ = read_weights_file(source)
-        _, ckpt_cfg, _ = head_state_from(obj, source)
+        ckpt = Checkpoint.read(source)
+        ckpt_cfg = ckpt.config
         if ckpt_cfg is not None:
             if args.arch is not None:
                 arch_cfg = ARCHS[args.arch]()
                 if arch_cfg.replace(disparity_units="pixels") != ckpt_cfg.replace(disparity_units="pixels", extra={}):
                     raise UsageError(f"--arch {args.arch} contradicts the architecture stored in {source!r}; "
                                      "omit --arch to use the checkpoint's")
-            return None, ckpt_cfg
+            return None, ckpt_cfg, None if args.resume else ckpt
         if args.resume:
             raise UsageError(f"--resume needs a dtd-train checkpoint; {source!r} has no config (use --checkpoint)")
     cfg = ARCHS[args.arch or "vits8"]()
-    return cfg, cfg
+    return cfg, cfg, ckpt
 
 
 def _datasets(args: argparse.Namespace, cfg: DTDConfig):
@@ -128,10 +130,10 @@ def run(args: argparse.Namespace) -> int:
                             val_fraction=args.val_fraction, val_every=args.val_every, save_every=args.save_every,
                             progress=False if args.no_progress else None, cache_features=args.cache_features,
                             cache_dtype=args.cache_dtype)
-    model_cfg, shape_cfg = _model_config(args)
+    model_cfg, shape_cfg, init_ckpt = _model_config(args)
     train_set, val_set = _datasets(args, shape_cfg)
     result = train(model_cfg, train_cfg, train_set, val_set, dino_weights=args.dino_weights, resume=args.resume,
-                   init_checkpoint=args.checkpoint)
+                   init_checkpoint=init_ckpt)
     if result.last_checkpoint is not None:
         best = f"{result.best_val_loss:.6g}" if result.best_val_loss is not None else "n/a"
         print(f"dtd-train: {result.step} steps; last {result.last_checkpoint}; best {result.best_checkpoint} "

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import socket
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -233,6 +234,19 @@ def test_cli_tiny_synthetic_run_and_resume(tmp_path, capsys):
     assert "contradicts" in capsys.readouterr().err
     assert train_main(resume + ["--max-steps", "3"]) == 0
     assert read_package_checkpoint(out / "last.pth")["step"] == 3
+
+
+def test_cli_fine_tune_reads_the_checkpoint_once(tmp_path, monkeypatch):
+    """dtd-train --checkpoint parses the file once (export.checkpoints.Checkpoint) and starts from that object."""
+    first = tmp_path / "first"
+    base = ["--synthetic", "2", "--random-encoder", "--batch-size", "1", "--val-fraction", "0", "--no-progress",
+            "--max-steps", "1"]
+    assert train_main(base + ["--arch", "tiny", "--out", str(first)]) == 0
+    loads = []
+    real_load = torch.load
+    monkeypatch.setattr(torch, "load", lambda f, *a, **k: loads.append(Path(f).name) or real_load(f, *a, **k))
+    assert train_main(base + ["--checkpoint", str(first / "last.pth"), "--out", str(tmp_path / "second")]) == 0
+    assert loads == ["last.pth"]
 
 
 def test_cli_cache_features(tmp_path):
