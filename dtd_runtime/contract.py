@@ -60,9 +60,11 @@ KEY_PRECISION = PREFIX + "precision"
 KEY_QUANT_DEVIATION = PREFIX + "quantization_deviation"
 
 INPUT_LAYOUT = "NCHW float32 RGB in [0, 1]"
-#: what ``dtd.weights`` may say of the head: trained, random, or "unknown" when the checkpoint
-#: cannot tell (the authors' flat layout); files written before "unknown" existed say one of the others
-WEIGHTS = ("trained", "random", "unknown")
+#: what ``dtd.weights`` may say of the head: trained, "standin" (trained by
+#: benchmarks/train_standin.py on a random encoder, a measuring instrument and not a model for
+#: users), random, or "unknown" when the checkpoint cannot tell (the authors' flat layout); files
+#: written before "unknown" existed say one of the others
+WEIGHTS = ("trained", "standin", "random", "unknown")
 DISPARITY_UNITS = "pixels of the network input, positive, left-referenced"
 
 REQUIRED_KEYS = (

@@ -20,6 +20,7 @@ from typing import Any, Mapping
 
 import torch
 
+from dtd_runtime.contract import WEIGHTS
 from dtd_runtime.errors import ModelError, UsageError, first_line
 from dtd_runtime.io import atomic_output
 from export.config import DTDConfig
@@ -187,7 +188,7 @@ class Checkpoint:
         "trained" for a package checkpoint the trainer wrote after at least one optimizer step,
         else "unknown" (the authors' flat layout cannot tell trained weights from random ones)."""
         claim = self.extra.get("weights")
-        if isinstance(claim, str) and claim in (TRAINED, "random"):
+        if isinstance(claim, str) and claim in WEIGHTS and claim != UNKNOWN:
             return claim
         return TRAINED if self.layout == "package" and self.step > 0 else UNKNOWN
 

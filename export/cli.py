@@ -13,7 +13,7 @@ a flag that contradicts it is a usage error. For the authors' checkpoint (no con
 
 ``--random-init`` keeps the head untrained (a checkpoint, if given, supplies only the
 architecture) and the metadata says ``weights=random``; without ``--dino-weights`` the
-encoder is random too. Otherwise the metadata says ``weights=trained`` only when the
+encoder is random too. Otherwise the metadata says ``weights=trained`` (or ``standin``) only when the
 checkpoint says so (:attr:`export.checkpoints.Checkpoint.weights`), else ``unknown``; the
 files used and their sha256 are recorded either way. The checkpoint is read once.
 ``--check`` loads the written file in the runtime's onnx backend and compares it with torch.

@@ -13,6 +13,7 @@ import os
 from dataclasses import dataclass, field
 from typing import Any
 
+from dtd_runtime.contract import WEIGHTS
 from dtd_runtime.errors import UsageError
 from export.checkpoints import Checkpoint, load_encoder_for_checkpoint, load_encoder_weights, load_head_weights
 from export.config import DTDConfig
@@ -20,8 +21,6 @@ from export.model import DTDNet
 
 log = logging.getLogger(__name__)
 
-#: ``LoadedModel.weights`` values: the head's weights are trained, random, or of unknown origin
-WEIGHTS = ("trained", "random", "unknown")
 
 
 @dataclass(frozen=True)

@@ -246,7 +246,7 @@ def test_export_leaves_the_model_as_it_was(tmp_path):
     ({"width": 90}, UsageError, "multiples of 32"),
     ({"opset": 16}, UsageError, "opset >= 18"),
     ({"weights": None}, UsageError, "weights must be given"),
-    ({"weights": "pretrained"}, UsageError, "expected one of 'trained', 'random', 'unknown'"),
+    ({"weights": "pretrained"}, UsageError, "expected one of 'trained', 'standin', 'random', 'unknown'"),
 ])
 def test_export_bad_arguments(tmp_path, kwargs, error, match):
     args = {"weights": "random", **kwargs}

@@ -39,3 +39,11 @@ def test_standin_checkpoint_beats_the_untrained_head(reference_dir):
         features = standin.encode(item["left"][None], item["right"][None])  # the same frozen encoder for both
     epe_standin, epe_untrained = _epe(standin, item, features), _epe(untrained, item, features)
     assert epe_standin <= STANDIN_EPE_BOUND_PX < epe_untrained, (epe_standin, epe_untrained)
+
+
+def test_standin_checkpoint_says_it_is_a_standin():
+    """Exports of it record dtd.weights = "standin", never "trained" (it is a measuring instrument)."""
+    from export.checkpoints import Checkpoint
+
+    ckpt = Checkpoint.read(STANDIN)
+    assert ckpt.weights == "standin" and ckpt.describe()["weights"] == "standin"
