@@ -23,6 +23,12 @@ your weights (``python -m benchmarks.int8_deviation --variants
 noise:0.5,openvino:bf16-encoder``) before using them. They are refused on CPUs
 without native bf16 (where OpenVINO would emulate or silently fall back).
 
+``cache_dir`` (default None: no cache): OpenVINO's ``CACHE_DIR``, in
+``<cache_dir>/openvino/<model SHA-256 + OpenVINO version>`` (the file's own folder, so an edited
+model file never meets the blob of its old content); later compiles import the blob instead of
+compiling (``cache_hit``). Results are those of a fresh compile (tested); a corrupt blob is
+recompiled by OpenVINO itself (tested). :mod:`dtd_runtime.backends.model_cache`.
+
 One compiled model per instance, ``INFERENCE_NUM_THREADS`` = ``threads``,
 one stream, latency hint. ``run`` is thread-safe: each call takes an idle
 infer request from a pool (one request per concurrent caller, so memory
@@ -39,6 +45,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from dtd_runtime.backends.base import NetworkBackend, Port
+from dtd_runtime.backends.model_cache import cache_folder, cache_key, file_sha256
 from dtd_runtime.contract import ENCODER_OUTPUTS, OUTPUT_NAMES, PRECISIONS
 from dtd_runtime.errors import ModelError, UsageError
 
@@ -116,11 +123,16 @@ class OpenVinoBackend(NetworkBackend):
     name = "openvino"
     load_failure = "OpenVINO cannot load it"
 
-    def __init__(self, path: str | os.PathLike, *, threads: int = 2, precision: str = "fp32") -> None:
+    def __init__(self, path: str | os.PathLike, *, threads: int = 2, precision: str = "fp32",
+                 cache_dir: str | os.PathLike | None = None) -> None:
         if precision not in PRECISION_HINTS:
             raise UsageError(f"precision={precision!r}, expected one of {', '.join(map(repr, PRECISION_HINTS))}")
         self._idle: list[Any] = []
         self._lock = threading.Lock()
+        self._cache_root = cache_folder(cache_dir, "openvino")
+        #: the CACHE_DIR used ("" without a cache); ``cache_hit``: every compiled model came from it
+        self.cache_entry = ""
+        self.cache_hit = False
         super().__init__(path, threads=threads, precision=precision)
 
     def _load(self) -> None:
@@ -134,13 +146,21 @@ class OpenVinoBackend(NetworkBackend):
             caps = list(core.get_property("CPU", "OPTIMIZATION_CAPABILITIES"))
             raise UsageError(f"precision={self.precision!r}: this CPU has no native bf16 (OpenVINO capabilities {caps})")
         self._f32 = ov.Type.f32
+        extra = {}
+        if self._cache_root is not None:
+            folder = self._cache_root / cache_key(file_sha256(self.path), ov.get_version())
+            folder.mkdir(exist_ok=True)
+            self.cache_entry = str(folder)
+            extra["CACHE_DIR"] = self.cache_entry
         if head_hint is None:
-            self.compiled = core.compile_model(str(self.path), "CPU", compile_config(enc_hint, self.threads))
+            self.compiled = core.compile_model(str(self.path), "CPU", compile_config(enc_hint, self.threads, **extra))
             self.head = None
         else:
             encoder, head = split_at_encoder(ov, core, self.path)
-            self.compiled = core.compile_model(encoder, "CPU", compile_config(enc_hint, self.threads))
-            self.head = core.compile_model(head, "CPU", compile_config(head_hint, self.threads))
+            self.compiled = core.compile_model(encoder, "CPU", compile_config(enc_hint, self.threads, **extra))
+            self.head = core.compile_model(head, "CPU", compile_config(head_hint, self.threads, **extra))
+        if extra:
+            self.cache_hit = all(bool(m.get_property("LOADED_FROM_CACHE")) for m in (self.compiled, self.head) if m)
 
     def _graph_io(self) -> tuple[Sequence[Port], set[str]]:
         inputs = []
