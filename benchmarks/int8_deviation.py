@@ -19,6 +19,18 @@ bad-3 against GT, :func:`task_errors`) and its change against fp32, beside the d
 trained model (the stand-in) that is the accuracy that matters, not the deviation.
 
 Results: benchmarks/results/int8_deviation_<machine>_<date>.json.
+
+The fast mode's contract table (:mod:`dtd_runtime.fast`, ``dtd_runtime/fast_contract.json``)
+is written from such results and from latency files (speed order per CPU class):
+
+    python -m benchmarks.int8_deviation ... --task-data ... --write-contract dtd_runtime/fast_contract.json \
+        --contract-from OLDER.json --latency "amx=benchmarks/results/latency_intel-*_2026-12-14.json"
+    python -m benchmarks.int8_deviation --contract-only --contract-from A.json [--contract-from B.json] \
+        --latency CLASS=GLOB --write-contract OUT.json
+
+A mode's figures come from the first results file that has it (this run's first); ``--latency``
+orders the modes of one CPU class by their p50 in those files (one run of benchmarks/latency.py);
+classes without a measurement get an order marked "assumed" (:func:`assumed_orders`).
 """
 
 from __future__ import annotations
@@ -131,6 +143,179 @@ def _task_rows(result: dict, sessions: dict, task_sets: dict) -> None:
                   f"bad-3 {rec['mean']['bad3_pct']:.2f}% (fp32 {base['mean']['bad3_pct']:.2f}%)")
 
 
+# ---------------------------------------------------------------- the fast mode's contract table
+
+#: benchmarks/latency.py backend -> fast mode (the default export is the fused one: "-mha")
+LATENCY_MODES = {"ov-bf16": "openvino-bf16", "ov-bf16-encoder": "openvino-bf16-encoder", "ort-int8-mha": "onnx-int8",
+                 "ov-fp32": "openvino-fp32", "ort-fp32-mha": "onnx-fp32"}
+#: result key -> (mode, backend, precision, model_file, needs); int8 keys are handled by :func:`mode_of_key`
+RESULT_MODES = {
+    "fp32": ("onnx-fp32", "onnx", "fp32", "fp32", []),
+    "openvino_fp32": ("openvino-fp32", "openvino", "fp32", "fp32", []),
+    "openvino_bf16-encoder": ("openvino-bf16-encoder", "openvino", "bf16-encoder", "fp32", ["native_bf16", "encoder_outputs"]),
+    "openvino_bf16": ("openvino-bf16", "openvino", "bf16", "fp32", ["native_bf16"]),
+}
+
+
+def task_label(folder: str) -> str:
+    """Contract name of a task set: "real" for the shared real pairs (``.../stereo``), "held-back" for a held-back set."""
+    name = Path(folder).name
+    if name == "stereo":
+        return "real"
+    return "held-back" if name.startswith("heldback") else name
+
+
+def mode_of_key(key: str) -> dict | None:
+    """The contract entry skeleton of one results key (None for the noise floor and unknown keys)."""
+    if key in RESULT_MODES:
+        name, backend, precision, model_file, needs = RESULT_MODES[key]
+        entry = {"name": name, "backend": backend, "precision": precision, "model_file": model_file, "needs": needs}
+        if key == "fp32":
+            entry["reference"] = True
+        return entry
+    if key.startswith("int8_"):
+        _, mode, scope = key.split("_", 2)
+        name = "onnx-int8" if (mode, scope) == ("dynamic", "encoder") else f"onnx-int8-{mode}-{scope}"
+        return {"name": name, "backend": "onnx", "precision": "fp32", "model_file": "int8", "needs": [],
+                "quantization": {"mode": mode, "scope": scope}}
+    return None
+
+
+def _measurement(file: str, result: dict) -> tuple[str, dict]:
+    mid = f"{result.get('machine', 'unknown')}_{str(result.get('date', ''))[:10]}"
+    rec = {"file": file, "machine": result.get("machine", ""), "date": result.get("date", ""),
+           "weights": result.get("weights", ""), "input": result.get("input", ""),
+           "command": result.get("command", "(not recorded in the results file)"), "onnxruntime": result.get("onnxruntime", ""),
+           "task_sets": {task_label(k): k for k in result["models"]["fp32"].get("task", {})}}
+    for key, m in result["models"].items():
+        if key.startswith("noise_"):
+            rec["noise_floor"] = {"input_noise": f"+-{key.split('_', 1)[1]}/255",
+                                  "deviation_px": m.get("deviation", {}).get("mean_abs_px"),
+                                  "task": {task_label(k): t.get("change_vs_fp32") for k, t in m.get("task", {}).items()}}
+    return mid, rec
+
+
+def contract_modes(file: str, result: dict) -> tuple[str, dict, dict]:
+    """(measurement id, its record, {mode name: contract entry}) of one int8_deviation results JSON."""
+    mid, rec = _measurement(file, result)
+    modes = {}
+    for key, m in result["models"].items():
+        entry = mode_of_key(key)
+        if entry is None:
+            continue
+        name = entry.pop("name")
+        task = {}
+        for folder, t in m.get("task", {}).items():
+            f = {"epe_px": t["mean"]["epe_px"], "bad3_pct": t["mean"]["bad3_pct"]}
+            if "change_vs_fp32" in t:
+                f.update(epe_relative=t["change_vs_fp32"]["epe_relative"], bad3_points=t["change_vs_fp32"]["bad3_points"])
+            task[task_label(folder)] = f
+        entry.update(task=task, measurement=mid)
+        if "deviation" in m:
+            entry["deviation_px"] = m["deviation"]["mean_abs_px"]
+        modes[name] = entry
+    return mid, rec, modes
+
+
+def speed_order_from_latency(files: list[str], modes: dict) -> dict:
+    """The modes of ``modes`` ordered by p50 in benchmarks/latency.py files of one run (fastest first);
+    the fp32 reference last if the files lack it."""
+    p50, machines, inputs = {}, set(), set()
+    for f in files:
+        d = json.loads(Path(f).read_text())
+        machine = d.get("machine", "")
+        machines.add(f"{machine.get('cpu', '')} ({machine.get('date', '')[:10]})" if isinstance(machine, dict)
+                     else str(machine))
+        inputs.add(str(d.get("input", "")))
+        name = LATENCY_MODES.get(d.get("backend"))
+        if name in modes:
+            p50[name] = float(d["p50"])
+    order = sorted(p50, key=p50.get)
+    ref = next(n for n, m in modes.items() if m.get("reference"))
+    if ref not in order:
+        order.append(ref)
+    machines, inputs = sorted(machines), sorted(inputs)
+    return {"order": order, "basis": "measured", "p50_s": p50, "files": [_rel(Path(f)) for f in files],
+            "source": f"benchmarks/latency.py p50, {', '.join(machines)}, input {', '.join(inputs)}: "
+                      + ", ".join(sorted(Path(f).name for f in files))}
+
+
+def assumed_orders(orders: dict) -> dict:
+    """Orders for the CPU classes without a measurement, marked "assumed" and said why."""
+    out = dict(orders)
+    if "amx" in orders and "avx512-bf16" not in orders:
+        out["avx512-bf16"] = {"order": orders["amx"]["order"], "basis": "assumed",
+                              "source": "not measured: native bf16 without AMX assumed to keep the AMX order"}
+    cls = "avx2" if "avx2" in orders else "amx" if "amx" in orders else None
+    if cls is not None:
+        for missing in ("avx2", "vnni", "avx512", "baseline", "default"):
+            if missing not in out:  # the bf16 modes are never reached without native bf16 anyway
+                out[missing] = {"order": [m for m in orders[cls]["order"] if "bf16" not in m], "basis": "assumed",
+                                "source": f"not measured: the {cls} order without its bf16 modes"}
+    return out
+
+
+def build_contract(results: list[tuple[str, dict]], latency: dict[str, list[str]], *, note: str = "") -> dict:
+    """The contract table (dtd_runtime.fast's format) of int8_deviation results (earlier files win per mode)
+    and latency files per CPU class; verdicts computed with dtd_runtime.fast.judge."""
+    from dtd_runtime.fast import CONTRACT_FORMAT, CONTRACT_FORMAT_VERSION, DEFAULT_LIMITS, judge
+
+    measurements, modes, task_sets = {}, {}, {}
+    for file, result in results:
+        mid, rec, found = contract_modes(file, result)
+        if mid in measurements:
+            mid = f"{mid}_{len(measurements)}"
+            for entry in found.values():
+                entry["measurement"] = mid
+        measurements[mid] = rec
+        for label, folder in rec["task_sets"].items():
+            task_sets.setdefault(label, f"{folder} (first measured in {mid})")
+        for name, entry in found.items():
+            modes.setdefault(name, entry)
+    for entry in modes.values():
+        entry["passes"], entry["verdict"] = judge(entry, list(task_sets), DEFAULT_LIMITS)
+    orders = {cls: speed_order_from_latency(files, modes) for cls, files in latency.items()}
+    return {"format": CONTRACT_FORMAT, "version": CONTRACT_FORMAT_VERSION,
+            "note": note or ("Figures: the stand-in model (a measuring instrument, not a model for users). Measure "
+                             "your own model with python -m benchmarks.int8_deviation --write-contract and pass the "
+                             "file (StereoDepth(fast_contract=...), --fast-contract)."),
+            "limits": dict(DEFAULT_LIMITS), "task_sets": task_sets, "measurements": measurements,
+            "precedence": list(measurements),
+            "modes": modes, "speed_order": assumed_orders(orders)}
+
+
+def write_contract(out: Path, results: list[tuple[str, dict]], latency_args: list[str]) -> dict:
+    """Build the table (:func:`build_contract`), check it parses (dtd_runtime.fast), write it; returns it."""
+    import glob
+
+    from dtd_runtime.fast import parse_contract_table
+    from dtd_runtime.io import write_bytes_atomic
+
+    latency: dict[str, list[str]] = {}
+    for arg in latency_args:
+        cls, _, pattern = arg.partition("=")
+        files = sorted(f for p in pattern.split(",") for f in glob.glob(p))
+        if not cls or not files:
+            raise SystemExit(f"--latency {arg!r}: expected CLASS=GLOB[,GLOB] matching benchmarks/latency.py files")
+        latency[cls] = files
+    table = build_contract(results, latency)
+    parse_contract_table(json.loads(json.dumps(table)), str(out))
+    write_bytes_atomic(out, (json.dumps(table, indent=2, sort_keys=True) + "\n").encode())
+    for name, m in table["modes"].items():
+        print(f"contract {name}: {'passes' if m['passes'] else 'FAILS'} ({m['verdict']}; {m['measurement']})")
+    for cls, o in table["speed_order"].items():
+        print(f"speed order {cls} ({o['basis']}): {' > '.join(o['order'])}")
+    print(f"wrote {out}")
+    return table
+
+
+def _rel(path: Path) -> str:
+    try:
+        return str(path.resolve().relative_to(REPO))
+    except ValueError:
+        return str(path)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--fp32", type=Path, help="exported fp32 model (default: export the fixture weights)")
@@ -150,7 +335,22 @@ def main(argv: list[str] | None = None) -> int:
                         help="network input size (the --fp32 model's; default %(default)s)")
     parser.add_argument("--weights", default="reference fixtures (random, ../shared/reference)",
                         help="what --fp32 holds, for the record (e.g. 'standin')")
+    parser.add_argument("--write-contract", type=Path, metavar="OUT.json",
+                        help="also write the fast mode's contract table (dtd_runtime/fast_contract.json's format)")
+    parser.add_argument("--contract-from", type=Path, action="append", default=[], metavar="RESULTS.json",
+                        help="earlier results for the contract's modes this run lacks (repeatable; earlier wins)")
+    parser.add_argument("--latency", action="append", default=[], metavar="CLASS=GLOB",
+                        help="benchmarks/latency.py files of one run on a CPU of that class (amx, avx2, ...): "
+                             "the class's speed order")
+    parser.add_argument("--contract-only", action="store_true",
+                        help="measure nothing: write the contract from --contract-from and --latency")
     args = parser.parse_args(argv)
+    if args.contract_only:
+        if not args.write_contract or not args.contract_from:
+            parser.error("--contract-only needs --write-contract OUT and --contract-from RESULTS")
+        write_contract(args.write_contract, [(_rel(f), json.loads(f.read_text())) for f in args.contract_from],
+                       args.latency)
+        return 0
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="%(name)s: %(message)s")
     for name in ("export", "benchmarks"):
         logging.getLogger(name).setLevel(logging.INFO)
@@ -171,7 +371,8 @@ def main(argv: list[str] | None = None) -> int:
     result: dict = {"machine": machine_slug(), "cpu_count": os.cpu_count(), "threads": args.threads,
                     "onnxruntime": onnxruntime.__version__, "torch": torch.__version__, "package": __version__,
                     "date": datetime.now(timezone.utc).replace(microsecond=0).isoformat(),
-                    "input": f"{args.size[0]}x{args.size[1]}", "weights": args.weights}
+                    "input": f"{args.size[0]}x{args.size[1]}", "weights": args.weights,
+                    "command": "python -m benchmarks.int8_deviation " + " ".join(sys.argv[1:] if argv is None else argv)}
     fp32 = args.fp32
     if fp32 is None:
         loaded = export.load_model(args.reference / "dino_vits8_random_fp16.pth",
@@ -231,6 +432,9 @@ def main(argv: list[str] | None = None) -> int:
 
     write_bytes_atomic(out, (json.dumps(result, indent=2, sort_keys=True) + "\n").encode())
     print(f"wrote {out}")
+    if args.write_contract:
+        write_contract(args.write_contract, [(_rel(out), result)] + [(_rel(f), json.loads(f.read_text()))
+                                                                     for f in args.contract_from], args.latency)
     work_ctx.cleanup()
     return 0
 

@@ -144,6 +144,8 @@ class BenchReport:
     peak_rss_mb: float
     machine: dict[str, Any] = field(default_factory=dict)
     provider: str = ""  # onnxruntime execution provider that ran ("" for OpenVINO and SGM)
+    #: with precision "fast": what it chose and its contract figures (dtd_runtime.fast.FastChoice.to_dict)
+    fast: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -151,16 +153,20 @@ class BenchReport:
 
 def benchmark(model: str | None, *, backend: str | None = None, threads: int = 2, runs: int = 10, warmup: int = 2,
               left: np.ndarray | None = None, right: np.ndarray | None = None,
-              precision: str = "fp32", providers: Sequence[Any] | None = None) -> BenchReport:
+              precision: str = "fp32", providers: Sequence[Any] | None = None,
+              cache_dir: str | os.PathLike | None = None, fast_contract: Any = None) -> BenchReport:
     """Time ``StereoDepth.predict`` (and, for a network backend, its bare inference call) on one pair.
 
-    ``backend``/``precision``/``providers`` as for :class:`dtd_runtime.stereo.StereoDepth`.
+    ``backend``/``precision``/``providers``/``cache_dir``/``fast_contract`` as for
+    :class:`dtd_runtime.stereo.StereoDepth`; with ``precision="fast"`` the report's ``fast``
+    says what was chosen.
 
     Without images, a synthetic pair at the network's input size (SGM: 320x192) is used.
     """
     from dtd_runtime.stereo import StereoDepth
 
-    engine = StereoDepth(model=model, backend=backend, threads=threads, precision=precision, providers=providers)
+    engine = StereoDepth(model=model, backend=backend, threads=threads, precision=precision, providers=providers,
+                         cache_dir=cache_dir, fast_contract=fast_contract)
     if engine.network is not None:
         net_w, net_h = engine.network.input_size
     else:
@@ -177,4 +183,5 @@ def benchmark(model: str | None, *, backend: str | None = None, threads: int = 2
     return BenchReport(model=str(model) if model else "", backend=engine.backend, precision=engine.precision,
                        threads=threads, input_size=(net_w, net_h), image_size=(left.shape[1], left.shape[0]),
                        predict=predict, session=session, peak_rss_mb=peak_rss_mb(), machine=machine_info(),
-                       provider=engine.provider)
+                       provider=engine.provider,
+                       fast=None if engine.fast_choice is None else engine.fast_choice.to_dict())

@@ -43,6 +43,15 @@ PRECISIONS = {
     "bf16": "OpenVINO on CPUs with native bf16 (AMX): products, attention and element-wise ops in bf16",
     "bf16-encoder": "OpenVINO: the ViT encoder in bf16, the head (mask ... refinement) in fp32",
 }
+#: the symbolic precision that picks a backend, one of PRECISIONS and a model file per CPU (dtd_runtime.fast)
+FAST = "fast"
+#: precisions that resolve to a concrete configuration per machine -> what each means
+SYMBOLIC_PRECISIONS = {
+    FAST: "the fastest configuration this CPU runs that meets the accuracy contract (EPE at most 2% and bad-3 "
+          "at most 0.5 points above fp32's; dtd_runtime.fast)",
+}
+#: what ``StereoDepth(precision=...)`` and ``--precision`` accept
+REQUESTED_PRECISIONS = {**PRECISIONS, **SYMBOLIC_PRECISIONS}
 
 KEY_CONTRACT_VERSION = PREFIX + "contract_version"
 KEY_CONFIG = PREFIX + "config"

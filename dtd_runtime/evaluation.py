@@ -59,6 +59,10 @@ class Method:
     threads: int = 2  # CPU threads of a model / backend
     #: onnxruntime execution providers of a model (StereoDepth's ``providers``); None: the CPU provider
     providers: tuple | None = None
+    #: StereoDepth's ``precision`` (one of dtd_runtime.contract.PRECISIONS; dtd-eval resolves "fast" first)
+    precision: str = "fp32"
+    #: StereoDepth's ``cache_dir``: the runtime's compiled-model cache folder
+    cache_dir: str | os.PathLike | None = None
 
     def __post_init__(self) -> None:
         runs = self.model is not None or self.backend is not None
@@ -67,9 +71,10 @@ class Method:
 
     @classmethod
     def from_model(cls, path: str | os.PathLike, *, threads: int = 2, name: str | None = None,
-                   providers: Sequence | None = None) -> "Method":
-        return cls(name or Path(path).stem, model=path, threads=threads,
-                   providers=None if providers is None else tuple(providers))
+                   providers: Sequence | None = None, backend: str | None = None, precision: str = "fp32",
+                   cache_dir: str | os.PathLike | None = None) -> "Method":
+        return cls(name or Path(path).stem, model=path, backend=backend, threads=threads,
+                   providers=None if providers is None else tuple(providers), precision=precision, cache_dir=cache_dir)
 
     @classmethod
     def sgm(cls, *, threads: int = 2, name: str = "sgm") -> "Method":
@@ -190,7 +195,7 @@ class _Runner:
         if key not in self._engines:
             m = self.method
             self._engines[key] = self._cls(model=m.model, backend=m.backend, calibration=make(), threads=m.threads,
-                                           providers=m.providers)
+                                           providers=m.providers, precision=m.precision, cache_dir=m.cache_dir)
         return self._engines[key].predict(left, right)
 
 

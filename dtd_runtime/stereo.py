@@ -26,7 +26,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Mapping, Sequence
+from typing import TYPE_CHECKING, Mapping, Sequence
 
 import cv2
 import numpy as np
@@ -35,11 +35,15 @@ from dtd_runtime.backends import backend_info, check_providers, new_backend, res
 from dtd_runtime.backends.base import NetworkBackend
 from dtd_runtime.backends.providers import ProviderSpec
 from dtd_runtime.calibration import StereoCalibration
+from dtd_runtime.contract import FAST
 from dtd_runtime.errors import InputError, UsageError
 from dtd_runtime.geometry import disparity_to_depth, resize_disparity
 from dtd_runtime.image import check_image, to_float_rgb, uint16_bits
 from dtd_runtime.limits import DEFAULT_MAX_PIXELS
 from dtd_runtime.sgm import SGMParams, sgm_disparity
+
+if TYPE_CHECKING:
+    from dtd_runtime.fast import FastChoice, FastContract
 
 #: smallest image side accepted, px
 MIN_SIDE = 32
@@ -89,7 +93,14 @@ class StereoDepth:
     file on OpenVINO's CPU plugin, optional extra ``[openvino]``) or "sgm".
     ``precision``: "fp32" (default) or, with backend "openvino", "bf16" (AMX) or
     "bf16-encoder" (ViT in bf16, head in fp32); both approximations, see
-    :mod:`dtd_runtime.backends.openvino`.
+    :mod:`dtd_runtime.backends.openvino`. ``"fast"``: the fastest configuration this CPU runs
+    that meets the accuracy contract (backend, precision and model file: ``model`` or its
+    ``.int8.onnx`` beside it), picked by :func:`dtd_runtime.fast.resolve_fast` from the contract
+    table ``fast_contract`` (default: the package's, measured on the stand-in model; pass one
+    measured on your model), among all backends or only ``backend``'s; :attr:`fast_choice` says
+    what it chose and why (also logged at INFO).
+    ``cache_dir``: the runtime's compiled-model cache folder (OpenVINO ``CACHE_DIR``,
+    onnxruntime's saved optimised model); None: no cache.
     ``providers``: with backend "onnx", onnxruntime execution providers in order of preference
     (``["cuda", "cpu"]``, full names, or (name, options) pairs such as
     ``("tensorrt", {"trt_fp16_enable": True})``); default the CPU provider; no silent fallback,
@@ -106,14 +117,17 @@ class StereoDepth:
                  calibration: StereoCalibration | str | os.PathLike | None = None, threads: int = 2,
                  color_order: str = "rgb", crop_bottom: float = 0.0, sgm_params: SGMParams | None = None,
                  max_pixels: int = DEFAULT_MAX_PIXELS, bits: int | None = None, precision: str = "fp32",
-                 providers: Sequence[ProviderSpec] | None = None) -> None:
+                 providers: Sequence[ProviderSpec] | None = None, cache_dir: str | os.PathLike | None = None,
+                 fast_contract: "FastContract | str | os.PathLike | None" = None) -> None:
         if backend is not None:
             backend_info(backend)
         if model is not None and backend == "sgm":
             raise UsageError("give either model=PATH or backend='sgm', not both")
         if model is None and backend != "sgm":
             raise UsageError("no model: pass model=PATH (an exported DTD .onnx) or backend='sgm'")
-        precision = resolve_precision(backend or "onnx", precision)
+        precision = resolve_precision(backend, precision)
+        if precision != FAST and fast_contract is not None:
+            raise UsageError(f"fast_contract goes with precision={FAST!r}, not precision={precision!r}")
         check_providers(backend or "onnx", providers)
         if color_order not in ("rgb", "bgr"):
             raise UsageError(f"color_order={color_order!r}, expected 'rgb' or 'bgr'")
@@ -143,14 +157,21 @@ class StereoDepth:
         #: the network backend (None for SGM), from :func:`dtd_runtime.backends.new_backend`
         self.network: NetworkBackend | None = None
         if model is not None:
-            self.network = new_backend(backend or "onnx", model, threads=threads, precision=precision,
-                                       providers=providers)
+            self.network = new_backend(backend if precision == FAST else backend or "onnx", model, threads=threads,
+                                       precision=precision, providers=providers, cache_dir=cache_dir,
+                                       fast_contract=fast_contract)
         #: the registry name of the backend that runs: one of dtd_runtime.backends.BACKENDS
         self.backend = "sgm" if self.network is None else self.network.name
         #: "fp32"/"int8" (the model file's, onnxruntime), "fp32"/"bf16"/"bf16-encoder" (OpenVINO) or "classical" (SGM)
         self.precision = "classical" if self.network is None else self.network.precision
         #: the onnxruntime execution provider that runs the network ("" for OpenVINO and SGM)
         self.provider = "" if self.network is None else self.network.provider
+
+    @property
+    def fast_choice(self) -> "FastChoice | None":
+        """With ``precision="fast"``: the configuration chosen, why, and its contract figures
+        (:class:`dtd_runtime.fast.FastChoice`, frozen); None for an explicit precision."""
+        return None if self.network is None else self.network.fast_choice
 
     def _check_pair(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         left, right = check_image(left, "left image"), check_image(right, "right image")

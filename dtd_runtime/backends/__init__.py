@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Sequence
 
 from dtd_runtime.backends.model_file import find_model, read_model_file, user_cache_model_path
-from dtd_runtime.contract import PRECISIONS
+from dtd_runtime.contract import FAST, PRECISIONS, REQUESTED_PRECISIONS
 from dtd_runtime.errors import UsageError
 
 if TYPE_CHECKING:
@@ -69,16 +69,23 @@ def backend_info(name: str) -> BackendInfo:
     return BACKENDS[name]
 
 
-def resolve_precision(backend: str, precision: str) -> str:
+def resolve_precision(backend: str | None, precision: str) -> str:
     """The concrete precision ``backend`` runs for the requested ``precision``; UsageError if none.
 
-    Every construction path (``new_backend``, ``StereoDepth``, the CLIs) goes through here: this
-    is where a symbolic precision that picks a configuration per backend and machine (the fast
-    mode's ``"fast"``, not implemented yet) resolves to one of :data:`PRECISIONS`.
+    Every construction path (``new_backend``, ``StereoDepth``, the CLIs) goes through here.
+    ``"fast"`` (:data:`dtd_runtime.contract.SYMBOLIC_PRECISIONS`) is returned as is for a network
+    backend or ``backend=None`` (any): it needs the model file and the CPU to resolve, which
+    :func:`dtd_runtime.fast.resolve_fast` does inside :func:`new_backend`.
     """
-    info = backend_info(backend)
+    if precision == FAST:
+        if backend is not None and backend not in NETWORK_BACKENDS:
+            raise UsageError(f"precision={FAST!r} picks a configuration to run a model; backend {backend!r} runs none "
+                             f"(use {' or '.join(map(repr, NETWORK_BACKENDS))}, or no backend)")
+        return precision
+    info = backend_info(backend or "onnx")
+    backend = info.name
     if not isinstance(precision, str) or precision not in PRECISIONS:
-        raise UsageError(f"precision={precision!r}, expected one of {', '.join(map(repr, PRECISIONS))}")
+        raise UsageError(f"precision={precision!r}, expected one of {', '.join(map(repr, REQUESTED_PRECISIONS))}")
     if precision not in info.precisions:
         which = " or ".join(repr(n) for n, b in BACKENDS.items() if precision in b.precisions)
         raise UsageError(f"precision={precision!r} needs backend={which} (backend {backend!r} has no precision "
@@ -103,25 +110,46 @@ def backend_label(backend: str, provider: str = "") -> str:
     return f"{backend} ({short_name(provider)})"
 
 
-def new_backend(name: str, path: str | os.PathLike, *, threads: int = 2, precision: str = "fp32",
-                providers: Sequence[Any] | None = None) -> "NetworkBackend":
+def new_backend(name: str | None, path: str | os.PathLike, *, threads: int = 2, precision: str = "fp32",
+                providers: Sequence[Any] | None = None, cache_dir: str | os.PathLike | None = None,
+                fast_contract: Any = None) -> "NetworkBackend":
     """Load the exported model at ``path`` on backend ``name`` (one of :data:`NETWORK_BACKENDS`).
 
     ``threads``: inference threads; ``precision``: one of :data:`PRECISIONS` that the backend
-    runs (:func:`resolve_precision`); ``providers``: onnxruntime execution providers, backend
-    ``onnx`` only (:mod:`dtd_runtime.backends.providers`; None: the CPU provider). Raises
-    UsageError for a bad argument, ModelError for a bad model file.
+    runs (:func:`resolve_precision`), or ``"fast"``: :func:`dtd_runtime.fast.resolve_fast` picks
+    the backend (``name``, or any with ``name=None``), precision and model file (``path`` or its
+    int8 version beside it) from the contract table ``fast_contract`` (default the package's),
+    and the backend's ``fast_choice`` says what it picked; ``providers``: onnxruntime execution
+    providers, backend ``onnx`` only (:mod:`dtd_runtime.backends.providers`; None: the CPU
+    provider; not with "fast", whose contract was measured on the CPU); ``cache_dir``: the
+    runtime's compiled-model cache folder (None: none). Raises UsageError for a bad argument,
+    ModelError for a bad model file.
     """
+    precision = resolve_precision(name, precision)
+    if precision == FAST:
+        if providers is not None:
+            raise UsageError(f"precision={FAST!r} chooses among CPU configurations (its contract was measured on "
+                             f"the CPU); with providers={providers!r} give an explicit precision")
+        from dtd_runtime.fast import resolve_fast
+
+        choice = resolve_fast(path, backend=name, contract=fast_contract)
+        network = new_backend(choice.backend, choice.model, threads=threads, precision=choice.precision,
+                              cache_dir=cache_dir)
+        network.fast_choice = choice
+        return network
+    if name is None:
+        raise UsageError("new_backend: name=None (any backend) only goes with precision='fast'")
     info = backend_info(name)
     if not info.target:
         raise UsageError(f"backend {name!r} runs no model; use StereoDepth(backend={name!r})")
-    precision = resolve_precision(name, precision)
     check_providers(name, providers)
     module, cls_name = info.target.split(":")
     cls = getattr(importlib.import_module(module), cls_name)
     kwargs: dict[str, Any] = {"precision": precision} if len(info.precisions) > 1 else {}
     if info.providers:
         kwargs["providers"] = providers
+    if cache_dir is not None:  # the backends' compiled-model cache (CACHE_DIR / saved optimised model)
+        kwargs["cache_dir"] = cache_dir
     return cls(path, threads=threads, **kwargs)
 
 

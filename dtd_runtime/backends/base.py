@@ -18,13 +18,16 @@ from __future__ import annotations
 import os
 from abc import ABC, abstractmethod
 from pathlib import Path
-from typing import ClassVar, NamedTuple, Sequence
+from typing import TYPE_CHECKING, ClassVar, NamedTuple, Sequence
 
 import numpy as np
 
 from dtd_runtime.contract import INPUT_NAMES, OUTPUT_NAMES, ModelContract, parse_contract
 from dtd_runtime.errors import DTDError, ModelError, first_line
 from dtd_runtime.backends.model_file import read_model_file
+
+if TYPE_CHECKING:
+    from dtd_runtime.fast import FastChoice
 
 
 class Port(NamedTuple):
@@ -61,6 +64,9 @@ class NetworkBackend(ABC):
     load_failure: ClassVar[str] = "cannot load it"
     #: the onnxruntime execution provider that runs the graph ("" for other runtimes)
     provider: str = ""
+    #: with ``new_backend(..., precision="fast")``: what the fast mode chose and why
+    #: (:class:`dtd_runtime.fast.FastChoice`); None for an explicit precision
+    fast_choice: "FastChoice | None" = None
 
     def __init__(self, path: str | os.PathLike, *, threads: int = 2, precision: str | None = None) -> None:
         p, meta = read_model_file(path, threads)

@@ -19,7 +19,7 @@ from dtd_runtime.io import checked_path
 # ---- minimal protobuf walker (ModelProto -> graph -> tensors' external_data) --
 _MODEL_GRAPH, _MODEL_METADATA_PROPS = 7, 14
 _GRAPH_NODE, _GRAPH_INITIALIZER, _GRAPH_SPARSE_INITIALIZER = 1, 5, 15
-_NODE_ATTRIBUTE = 5
+_NODE_OUTPUT, _NODE_ATTRIBUTE = 2, 5
 _ATTR_T, _ATTR_G, _ATTR_TENSORS, _ATTR_GRAPHS = 5, 6, 10, 11
 _SPARSE_VALUES, _SPARSE_INDICES = 1, 2
 _TENSOR_EXTERNAL_DATA = 13
@@ -112,6 +112,27 @@ def model_metadata(model_bytes: bytes) -> dict[str, str]:
             kv = {k: bytes(v).decode("utf-8", "replace") for k, v in _fields(entry)}
             out[kv.get(_ENTRY_KEY, "")] = kv.get(_ENTRY_VALUE, "")
     return out
+
+
+def node_output_names(model_bytes: bytes) -> set[str]:
+    """Names of the tensors the main graph's nodes produce (subgraphs not searched); ValueError if malformed."""
+    out: set[str] = set()
+    for f, graph in _fields(memoryview(model_bytes)):
+        if f == _MODEL_GRAPH:
+            for g, node in _fields(graph):
+                if g == _GRAPH_NODE:
+                    out.update(bytes(v).decode("utf-8", "replace") for h, v in _fields(node) if h == _NODE_OUTPUT)
+    return out
+
+
+def model_has_tensors(path: str | os.PathLike, names: tuple[str, ...] | list[str]) -> bool:
+    """Whether the model file at ``path`` has nodes producing every tensor of ``names`` (e.g.
+    :data:`dtd_runtime.contract.ENCODER_OUTPUTS`, which OpenVINO's ``bf16-encoder`` cuts at); False
+    when the file cannot be read or parsed."""
+    try:
+        return set(names) <= node_output_names(Path(path).read_bytes())
+    except (OSError, ValueError):
+        return False
 
 
 def _check_external_data(path: Path, data: bytes) -> None:

@@ -3,7 +3,12 @@
     dtd-bench --model M.onnx [--threads 2] [--runs 10] [--warmup 2] [--left L --right R] [--json out.json]
     dtd-bench --model M.onnx --backend openvino [--precision bf16] [...]
     dtd-bench --model M.onnx --providers tensorrt,cuda [--trt-fp16] [--trt-cache DIR] [...]
+    dtd-bench --model M.onnx --precision fast [--fast-contract FILE] [--save-choice [FILE]] [...]
     dtd-bench --backend sgm [...]
+
+With ``--precision fast`` the report says which configuration was chosen, why, and its contract
+figures; ``--json`` holds them under ``fast``; ``--save-choice`` also writes them with this
+run's latency to ``<model>.fast.json`` beside the model (or FILE).
 """
 
 from __future__ import annotations
@@ -11,12 +16,16 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import asdict
+from pathlib import Path
 from typing import Sequence
 
 from dtd_runtime.bench import BenchReport, benchmark
 from dtd_runtime.backends import backend_label
-from dtd_runtime.cli.common import ArgumentParser, add_backend_arguments, providers_from_args, run_cli
-from dtd_runtime.errors import UsageError
+from dtd_runtime.cli.common import (ArgumentParser, add_backend_arguments, check_fast_arguments, providers_from_args,
+                                    run_cli)
+from dtd_runtime.contract import FAST
+from dtd_runtime.errors import OutputError, UsageError
 from dtd_runtime.io import write_bytes_atomic
 
 
@@ -30,6 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--left", help="left image (default: synthetic pair at the network size)")
     p.add_argument("--right", help="right image")
     p.add_argument("--json", metavar="FILE", help="write the full report as JSON")
+    p.add_argument("--save-choice", nargs="?", const="", metavar="FILE",
+                   help="with --precision fast: write the chosen configuration, its contract figures and this "
+                   "run's latency to FILE (default <model>.fast.json beside the model)")
     p.add_argument("--debug", action="store_true", help="tracebacks and debug logging")
     return p
 
@@ -53,7 +65,27 @@ def format_report(r: BenchReport) -> str:
     if r.session is not None:
         lines.append("  " + _line("session", r.session))
     lines.append(f"  peak RSS {r.peak_rss_mb:.0f} MiB")
+    if r.fast is not None:
+        f = r.fast
+        lines += [f"  fast: mode {f['mode']} = {f['backend']} {f['precision']} on {f['model']}",
+                  f"    CPU {f['cpu']}; speed order {f['order_class']}: {f['order_basis']}"]
+        lines += [f"    skipped {mode}: {why}" for mode, why in f["skipped"]]
+        m = f["measurement"]
+        lines.append(f"    contract (EPE <= +{100 * f['limits']['epe_relative_max']:g}%, bad-3 <= "
+                     f"+{f['limits']['bad3_points_max']:g} points vs fp32): {f['figures']}")
+        lines.append(f"    measured: {', '.join(str(m[k]) for k in ('weights', 'input', 'machine', 'date') if m.get(k))}"
+                     f" ({m.get('file', '')}); table {f['contract']}")
     return "\n".join(lines)
+
+
+def choice_record(r: BenchReport) -> dict:
+    """What ``--save-choice`` writes: the fast choice, this run's latency and the machine."""
+    from dtd_runtime.bench import machine_slug
+
+    return {"fast": r.fast, "latency": {"predict": asdict(r.predict),
+                                        "session": None if r.session is None else asdict(r.session),
+                                        "threads": r.threads, "image_size": list(r.image_size)},
+            "machine": {**r.machine, "slug": machine_slug()}}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -68,11 +100,23 @@ def run(args: argparse.Namespace) -> int:
         from dtd_runtime.image import read_image
 
         left, right = read_image(args.left), read_image(args.right)
+    check_fast_arguments(args)
+    if args.save_choice is not None and args.precision != FAST:
+        raise UsageError(f"--save-choice goes with --precision {FAST}")
+    save_to = None
+    if args.save_choice is not None:
+        save_to = Path(args.save_choice) if args.save_choice else Path(args.model).with_suffix(".fast.json")
+        if not (save_to.parent if str(save_to.parent) else Path(".")).is_dir():
+            raise OutputError(f"--save-choice {str(save_to)!r}: folder {str(save_to.parent)!r} does not exist")
     report = benchmark(args.model, backend=args.backend, threads=args.threads, runs=args.runs, warmup=args.warmup,
-                       left=left, right=right, precision=args.precision, providers=providers_from_args(args))
+                       left=left, right=right, precision=args.precision, providers=providers_from_args(args),
+                       cache_dir=args.cache_dir, fast_contract=args.fast_contract)
     print(format_report(report))
     if args.json:
         write_bytes_atomic(args.json, (json.dumps(report.to_dict(), indent=2) + "\n").encode())
+    if save_to is not None:
+        write_bytes_atomic(save_to, (json.dumps(choice_record(report), indent=2) + "\n").encode())
+        print(f"  wrote {save_to}")
     return 0
 
 

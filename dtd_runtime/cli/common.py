@@ -16,7 +16,7 @@ from typing import Callable, Iterator, Sequence
 
 from dtd_runtime.backends import BACKENDS
 from dtd_runtime.backends.providers import PROVIDER_NAMES, providers_from_cli
-from dtd_runtime.contract import PRECISIONS
+from dtd_runtime.contract import FAST, REQUESTED_PRECISIONS
 from dtd_runtime.errors import DTDError, UsageError
 
 
@@ -28,13 +28,35 @@ class ArgumentParser(argparse.ArgumentParser):
 
 
 def add_backend_arguments(p: argparse.ArgumentParser) -> None:
-    """``--backend``, ``--precision`` and the provider options, as dtd-infer and dtd-bench take them."""
+    """``--backend``, the precision options and the provider options, as dtd-infer and dtd-bench take them."""
     p.add_argument("--backend", choices=tuple(BACKENDS),
                    help="; ".join(f"{b.name}: {b.summary}" for b in BACKENDS.values()))
-    p.add_argument("--precision", choices=tuple(PRECISIONS), default="fp32",
-                   help="; ".join(f"{name}: {what}" for name, what in PRECISIONS.items()) + " (default fp32; "
-                   "the bf16 modes are approximations)")
+    add_precision_arguments(p)
     add_provider_arguments(p)
+
+
+def add_precision_arguments(p: argparse.ArgumentParser) -> None:
+    """``--precision`` (a concrete one or ``fast``), ``--fast-contract FILE``, ``--cache-dir DIR``."""
+    p.add_argument("--precision", choices=tuple(REQUESTED_PRECISIONS), default="fp32",
+                   help="; ".join(f"{name}: {what}" for name, what in REQUESTED_PRECISIONS.items()).replace("%", "%%")
+                   + " (default fp32; the bf16 modes are approximations; fast says what it chose on stderr)")
+    p.add_argument("--fast-contract", metavar="FILE",
+                   help="with --precision fast: contract table measured on your model (python -m "
+                   "benchmarks.int8_deviation --write-contract; default: the package's, measured on the stand-in)")
+    p.add_argument("--cache-dir", metavar="DIR",
+                   help="compiled-model cache folder (OpenVINO CACHE_DIR, onnxruntime's optimised model): "
+                   "faster restarts")
+
+
+def check_fast_arguments(args: argparse.Namespace) -> None:
+    """UsageError for ``--fast-contract`` without ``--precision fast``."""
+    if args.fast_contract is not None and args.precision != FAST:
+        raise UsageError(f"--fast-contract goes with --precision {FAST}, not --precision {args.precision}")
+
+
+def fast_choice_line(prog: str, choice) -> str:
+    """The stderr line a CLI prints for a ``--precision fast`` choice (:meth:`dtd_runtime.fast.FastChoice.summary`)."""
+    return f"{prog}: precision {choice.summary()}"
 
 
 def add_provider_arguments(p: argparse.ArgumentParser) -> None:

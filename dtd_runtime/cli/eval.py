@@ -3,6 +3,8 @@
 Methods (any number, scored in one pass on identical GT pixels):
 
 - ``--model M.onnx`` (repeatable) and ``--backend sgm``: run :class:`dtd_runtime.stereo.StereoDepth`;
+  ``--precision`` applies to every model (the bf16 modes run on OpenVINO; ``fast`` is resolved
+  once per model, :mod:`dtd_runtime.fast`, and the choice said on stderr);
 - ``--pred DIR``: precomputed ``*_depth.npy`` (metres) or ``*_disparity.npy`` (pixels) per case;
 - ``--pred preds.npy --gt gt.npy``: the authors' format, disparities [N, h, w] in their units
   (depth = ``--scale-factor`` / (disp + 1e-6), default 23.998) and GT depths [N, H, W]; no ``--data``.
@@ -26,13 +28,18 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from dtd_runtime.cli.common import ArgumentParser, add_provider_arguments, providers_from_args, run_cli
+from dtd_runtime.cli.common import (ArgumentParser, add_precision_arguments, add_provider_arguments,
+                                    check_fast_arguments, fast_choice_line, providers_from_args, run_cli)
+from dtd_runtime.backends import BACKENDS
+from dtd_runtime.contract import FAST, PRECISIONS
 from dtd_runtime.errors import UsageError
 from dtd_runtime.evaluation import EvaluationResult, Method, evaluate, evaluate_authors_files, unique_names
 from dtd_runtime.metrics import AGGREGATIONS, AUTHORS_SCALE_FACTOR, EvalSettings
 from dtd_runtime.reporting import check_plot_path, format_table, write_reports
 
 LOG = logging.getLogger("dtd_runtime.cli.eval")
+#: precisions only OpenVINO runs: ``--precision bf16`` evaluates the model on OpenVINO
+OPENVINO_ONLY = tuple(p for p in PRECISIONS if p not in BACKENDS["onnx"].precisions)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -54,6 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fill-invalid", action="store_true",
                    help="fill invalid predicted pixels along rows (KITTI devkit style) instead of scoring them as max-depth")
     p.add_argument("--threads", type=int, default=2, help="CPU threads for --model / --backend (default %(default)s)")
+    add_precision_arguments(p)
     add_provider_arguments(p)
     p.add_argument("--json", metavar="OUT.json", help="write every number as JSON")
     p.add_argument("--csv", metavar="OUT.csv", help="write the U/W rows and the per-bin rows as CSV")
@@ -63,12 +71,34 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _model_method(model: str, args: argparse.Namespace, providers: list | None) -> Method:
+    """One --model as a method; with --precision fast the configuration is resolved here, once, and said on stderr."""
+    if args.precision != FAST:
+        return Method.from_model(model, threads=args.threads, providers=providers, precision=args.precision,
+                                 backend="openvino" if args.precision in OPENVINO_ONLY else None,
+                                 cache_dir=args.cache_dir)
+    if providers is not None:
+        raise UsageError(f"--precision {FAST} chooses among CPU configurations; give an explicit --precision "
+                         f"with --providers")
+    if not Path(model).is_file():
+        raise UsageError(f"--model {model!r}: no such file")
+    from dtd_runtime.fast import resolve_fast
+
+    choice = resolve_fast(model, contract=args.fast_contract)
+    print(fast_choice_line("dtd-eval", choice), file=sys.stderr)
+    return Method.from_model(choice.model, threads=args.threads, name=Path(model).stem, backend=choice.backend,
+                             precision=choice.precision, cache_dir=args.cache_dir)
+
+
 def methods_from_args(args: argparse.Namespace) -> list[Method]:
     """--model, --backend and --pred folders as methods, in that order, names made unique."""
     providers = providers_from_args(args)
     if providers is not None and not args.model:
         raise UsageError("--providers applies to --model (onnxruntime); SGM and --pred take none")
-    specs = [Method.from_model(m, threads=args.threads, providers=providers) for m in args.model]
+    check_fast_arguments(args)
+    if args.precision != "fp32" and not args.model:
+        raise UsageError(f"--precision {args.precision} applies to --model; SGM and --pred take none")
+    specs = [_model_method(m, args, providers) for m in args.model]
     specs += [Method.sgm(threads=args.threads, name=b) for b in args.backend]
     specs += [Method.from_predictions(p) for p in args.pred]
     names = unique_names([m.name for m in specs])

@@ -11,7 +11,9 @@
 Model: ``--model``, else ``$DTD_MODEL``, else the user cache file
 (``$XDG_CACHE_HOME/dtd-runtime/model.onnx``, default ``~/.cache/...``), else
 the SGM backend (said in one line on stderr); ``--backend sgm`` forces SGM,
-``--backend openvino [--precision bf16]`` runs the model on OpenVINO (extra ``[openvino]``).
+``--backend openvino [--precision bf16]`` runs the model on OpenVINO (extra ``[openvino]``);
+``--precision fast`` picks the fastest configuration that meets the accuracy contract on this
+CPU (:mod:`dtd_runtime.fast`) and says which on stderr.
 Errors: one line on stderr, exit code from :mod:`dtd_runtime.errors`,
 traceback only with ``--debug``; a failed pair leaves none of its files.
 """
@@ -34,7 +36,9 @@ import numpy as np
 from dtd_runtime.calibration import StereoCalibration
 from dtd_runtime.backends import NETWORK_BACKENDS, backend_label, find_model
 from dtd_runtime.cli.bag import add_bag_arguments, check_bag_arguments, run_bag
-from dtd_runtime.cli.common import ArgumentParser, add_backend_arguments, providers_from_args, run_cli
+from dtd_runtime.cli.common import (ArgumentParser, add_backend_arguments, check_fast_arguments, fast_choice_line,
+                                    providers_from_args, run_cli)
+from dtd_runtime.contract import FAST
 from dtd_runtime.errors import DTDError, InputError, OutputError, UsageError
 from dtd_runtime.image import read_image
 from dtd_runtime.limits import DEFAULT_MAX_PIXELS
@@ -247,17 +251,24 @@ def _run_pair(engine: StereoDepth, pair: Pair, out: Path, save: Sequence[str], a
 
 def _engine(args: argparse.Namespace, calibration: StereoCalibration | None,
             num_disparities: int = SGMParams.num_disparities) -> StereoDepth:
+    check_fast_arguments(args)
     model = None if args.backend == "sgm" else find_model(args.model)
     if model is None:
+        if args.precision == FAST:
+            raise UsageError(f"--precision {FAST} needs a model (--model, $DTD_MODEL or the user cache file)")
         if args.backend in NETWORK_BACKENDS:
             raise UsageError(f"--backend {args.backend} needs a model (--model, $DTD_MODEL or the user cache file)")
         if args.backend != "sgm":
             print("dtd-infer: no model configured (--model, $DTD_MODEL, user cache); using the SGM backend",
                   file=sys.stderr)
     sgm = SGMParams(num_disparities=args.num_disparities or num_disparities)
-    return StereoDepth(model=model, backend=(args.backend or "onnx") if model else "sgm", calibration=calibration,
-                       threads=args.threads, crop_bottom=args.crop_bottom, sgm_params=sgm, max_pixels=args.max_pixels,
-                       precision=args.precision, providers=providers_from_args(args))
+    engine = StereoDepth(model=model, backend=args.backend if model else "sgm", calibration=calibration,
+                         threads=args.threads, crop_bottom=args.crop_bottom, sgm_params=sgm, max_pixels=args.max_pixels,
+                         precision=args.precision, providers=providers_from_args(args), cache_dir=args.cache_dir,
+                         fast_contract=args.fast_contract)
+    if engine.fast_choice is not None:
+        print(fast_choice_line("dtd-infer", engine.fast_choice), file=sys.stderr)
+    return engine
 
 
 def run_demo(args: argparse.Namespace, save: Sequence[str]) -> int:

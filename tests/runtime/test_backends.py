@@ -12,7 +12,7 @@ from dtd_runtime.backends import (BACKENDS, NETWORK_BACKENDS, available_backends
                                   resolve_precision)
 from dtd_runtime.backends.base import NetworkBackend, Port
 from dtd_runtime.backends.onnxruntime import OnnxBackend
-from dtd_runtime.contract import PRECISIONS
+from dtd_runtime.contract import PRECISIONS, REQUESTED_PRECISIONS
 from dtd_runtime.errors import ModelError, UsageError, first_line
 
 
@@ -23,7 +23,7 @@ def test_registry_names_what_the_clis_accept():
     for parser in (infer.build_parser(), bench.build_parser()):
         actions = {a.dest: a for a in parser._actions}
         assert tuple(actions["backend"].choices) == tuple(BACKENDS)
-        assert tuple(actions["precision"].choices) == tuple(PRECISIONS)
+        assert tuple(actions["precision"].choices) == tuple(REQUESTED_PRECISIONS) == (*PRECISIONS, "fast")
 
 
 def test_available_backends_follow_the_installed_packages(monkeypatch):
@@ -47,7 +47,10 @@ def test_new_backend_onnx(tmp_path):
     ("sgm", {}, "runs no model"),
     ("tensorrt", {}, r"backend='tensorrt', expected one of 'onnx', 'openvino', 'sgm'"),
     ("onnx", {"precision": "bf16"}, r"precision='bf16' needs backend='openvino'"),
-    ("onnx", {"precision": "fast"}, r"precision='fast', expected one of 'fp32', 'bf16', 'bf16-encoder'"),
+    ("onnx", {"precision": "turbo"}, r"precision='turbo', expected one of 'fp32', 'bf16', 'bf16-encoder', 'fast'"),
+    ("sgm", {"precision": "fast"}, r"precision='fast' picks a configuration to run a model; backend 'sgm' runs none"),
+    (None, {}, r"name=None \(any backend\) only goes with precision='fast'"),
+    ("onnx", {"precision": "fast", "providers": ["cpu"]}, r"precision='fast' chooses among CPU configurations"),
     ("onnx", {"threads": 0}, "threads=0"),
 ])
 def test_new_backend_refuses(tmp_path, name, kwargs, match):
@@ -58,6 +61,7 @@ def test_new_backend_refuses(tmp_path, name, kwargs, match):
 @pytest.mark.parametrize("backend,precision,ok", [
     ("onnx", "fp32", True), ("sgm", "fp32", True), ("openvino", "bf16", True), ("openvino", "bf16-encoder", True),
     ("onnx", "bf16-encoder", False), ("sgm", "bf16", False), ("openvino", "int8", False), ("openvino", None, False),
+    ("onnx", "fast", True), ("openvino", "fast", True), (None, "fast", True), ("sgm", "fast", False),
 ])
 def test_resolve_precision(backend, precision, ok):
     if ok:

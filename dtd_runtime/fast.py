@@ -1,0 +1,425 @@
+"""``precision="fast"``: the fastest configuration this CPU runs that meets the accuracy contract.
+
+    engine = StereoDepth("dtd.onnx", precision="fast")       # or --precision fast on dtd-infer/-bench/-eval
+    engine.fast_choice.summary()                              # what it chose, why, and its contract figures
+    choice = resolve_fast("dtd.onnx")                         # the same choice, without loading anything
+
+**The accuracy contract** (issue 17): a mode's EPE at most 2 % above fp32's (relative) and its
+bad-3px at most 0.5 points above, on the same GT pixels, on every task set of the measurement
+(the stand-in model's held-back synthetic set, day and night, and the real pairs with GT). A mode
+that fails it is never chosen, whatever its speed; a mode without figures is not chosen either.
+
+**The contract table** (:data:`DEFAULT_CONTRACT`, ``dtd_runtime/fast_contract.json``, package
+data) is written by ``python -m benchmarks.int8_deviation --write-contract`` from a stand-in
+measurement. Per mode it holds what the mode runs (backend, one of
+:data:`dtd_runtime.contract.PRECISIONS`, which model file), what it needs (``native_bf16``: the
+CPU computes in bf16; ``encoder_outputs``: the file names the encoder's outputs), its measured
+figures (EPE change, bad-3 change, mean deviation from fp32) with the measurement they came from
+(stand-in, input size, machine, date, command), and its verdict, which :func:`load_contract`
+recomputes from the figures and the limits (a table whose verdict disagrees is refused). Per CPU
+class (:data:`dtd_runtime.backends.capabilities.CPU_CLASSES`) it holds a speed order, fastest
+first, with its basis (the latency files it was measured from, or "assumed" and why).
+
+**The resolver** (:func:`resolve_fast`) takes the CPU class of
+:func:`dtd_runtime.backends.capabilities.cpu_capabilities` and walks that class's speed order:
+the first mode that passes the contract and runs here (its backend installed, the CPU has what
+it needs, its model file exists: the model itself, or for ``model_file: "int8"`` the
+``<name>.int8.onnx`` that ``dtd-export --quantize int8`` writes beside it, quantized the way
+the contract measured and from the same weights) is chosen, and one INFO line says what and
+why. Users measure their own model with ``benchmarks/int8_deviation.py --write-contract`` and
+pass the file (``fast_contract=``, ``--fast-contract``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+from dtd_runtime.backends import capabilities as cpu
+from dtd_runtime.backends.capabilities import CPU_CLASSES, CpuCapabilities
+from dtd_runtime.contract import ENCODER_OUTPUTS, MODEL_PRECISIONS, PRECISIONS, ModelContract, parse_contract
+from dtd_runtime.errors import DTDError, UsageError
+
+log = logging.getLogger(__name__)
+
+#: the contract table shipped with the package (measured on the stand-in model)
+DEFAULT_CONTRACT = Path(__file__).with_name("fast_contract.json")
+CONTRACT_FORMAT = "dtd-fast-contract"
+CONTRACT_FORMAT_VERSION = 1
+#: the issue's limits: EPE at most 2 % above fp32 (relative), bad-3 at most 0.5 points above
+DEFAULT_LIMITS = {"epe_relative_max": 0.02, "bad3_points_max": 0.5}
+#: what a mode may need beyond its backend -> words for a skip reason
+NEEDS = {"native_bf16": "native bf16 on this CPU", "encoder_outputs": "a model that names the encoder outputs"}
+#: which model file a mode runs: the model given, or its int8 version beside it
+MODEL_FILES = ("fp32", "int8")
+#: largest contract file read, bytes
+MAX_CONTRACT_BYTES = 4_000_000
+_BACKENDS = ("onnx", "openvino")
+
+
+class FastContractError(UsageError):
+    """A fast-mode contract table that is missing, not JSON, or not a valid table (names the file and the field)."""
+
+
+def int8_path(model: str | os.PathLike) -> Path:
+    """Where ``dtd-export --quantize int8`` writes the int8 version of ``model``: ``<stem>.int8<suffix>`` beside it."""
+    p = Path(model)
+    return p.with_name(p.stem + ".int8" + (p.suffix or ".onnx"))
+
+
+@dataclass(frozen=True)
+class FastMode:
+    """One configuration of the contract table and its measured figures."""
+
+    name: str
+    backend: str  # "onnx" or "openvino"
+    precision: str  # one of dtd_runtime.contract.PRECISIONS
+    model_file: str  # one of MODEL_FILES
+    needs: tuple[str, ...] = ()
+    #: for model_file "int8": {"mode": "dynamic"|"static", "scope": "encoder"|"all"} the int8 file must have
+    quantization: Mapping[str, str] | None = None
+    #: the fp32 reference every change is measured against (passes by definition)
+    reference: bool = False
+    #: task set -> {"epe_px", "bad3_pct", "epe_relative", "bad3_points"} (changes vs fp32; absent for the reference)
+    task: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
+    #: mean |disparity - fp32| px over the measurement's pairs; None for the reference
+    deviation_px: float | None = None
+    #: id of the measurement (FastContract.measurements) the figures came from
+    measurement: str = ""
+    passes: bool = False
+    #: why it passes or fails, one phrase
+    verdict: str = ""
+    note: str = ""
+
+    def figures(self) -> str:
+        """The contract figures in words: ``'held-back EPE +0.05%, bad-3 +0.05 points; ...'``."""
+        if self.reference:
+            return "the fp32 reference"
+        parts = [f"{s} EPE {100 * f['epe_relative']:+.2f}%, bad-3 {f['bad3_points']:+.2f} points"
+                 for s, f in self.task.items()]
+        if self.deviation_px is not None:
+            parts.append(f"mean deviation {self.deviation_px:.4f} px")
+        return "; ".join(parts)
+
+
+@dataclass(frozen=True)
+class SpeedOrder:
+    """Modes of one CPU class, fastest first, and where that order comes from."""
+
+    modes: tuple[str, ...]
+    basis: str  # "measured" or "assumed"
+    source: str = ""  # the latency files (or the reason for an assumption)
+    p50_s: Mapping[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class FastContract:
+    """A parsed contract table (see the module docstring)."""
+
+    path: str
+    limits: Mapping[str, float]
+    task_sets: Mapping[str, str]  # name -> description
+    measurements: Mapping[str, Mapping[str, Any]]
+    modes: Mapping[str, FastMode]
+    speed_orders: Mapping[str, SpeedOrder]
+    note: str = ""
+
+    def order_for(self, cpu_class: str) -> tuple[str, SpeedOrder]:
+        """(class used, its speed order): the class's own, else ``"default"``; FastContractError if neither."""
+        for key in (cpu_class, "default"):
+            if key in self.speed_orders:
+                return key, self.speed_orders[key]
+        raise FastContractError(f"fast contract {self.path}: no speed order for CPU class {cpu_class!r} "
+                                f"and no 'default' order (classes listed: {', '.join(self.speed_orders)})")
+
+
+def judge(mode: Mapping[str, Any], task_sets: Mapping[str, str] | list[str], limits: Mapping[str, float]) -> tuple[bool, str]:
+    """(passes, why) of a mode's figures (its contract-table entry) under ``limits``, over every task set."""
+    if mode.get("reference"):
+        return True, "the fp32 reference"
+    task = mode.get("task") or {}
+    for name in task_sets:
+        f = task.get(name)
+        if f is None:
+            return False, f"not measured on {name}"
+        epe, bad3 = f.get("epe_relative"), f.get("bad3_points")
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in (epe, bad3)):
+            return False, f"no finite EPE / bad-3 change on {name}"
+        if epe > limits["epe_relative_max"]:
+            return False, f"{name} EPE {100 * epe:+.2f}% > {100 * limits['epe_relative_max']:g}%"
+        if bad3 > limits["bad3_points_max"]:
+            return False, f"{name} bad-3 {bad3:+.2f} points > {limits['bad3_points_max']:g}"
+    if not task_sets:
+        return False, "no task set measured"
+    return True, "within the contract on " + ", ".join(task_sets)
+
+
+def _err(path: str, what: str) -> FastContractError:
+    return FastContractError(f"fast contract {path}: {what}")
+
+
+def _obj(value: Any, path: str, where: str) -> dict:
+    if not isinstance(value, dict):
+        raise _err(path, f"{where} must be a JSON object, got {type(value).__name__}")
+    return value
+
+
+def _str_list(value: Any, path: str, where: str) -> tuple[str, ...]:
+    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        raise _err(path, f"{where} must be a list of strings")
+    return tuple(value)
+
+
+def _number(value: Any, path: str, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise _err(path, f"{where}={value!r} is not a finite number")
+    return float(value)
+
+
+def _mode(name: str, raw: Any, table: dict, path: str) -> FastMode:
+    where = f"modes.{name}"
+    raw = _obj(raw, path, where)
+    backend, precision, model_file = raw.get("backend"), raw.get("precision"), raw.get("model_file")
+    if backend not in _BACKENDS:
+        raise _err(path, f"{where}.backend={backend!r}, expected one of {', '.join(map(repr, _BACKENDS))}")
+    if precision not in PRECISIONS or (backend == "onnx" and precision != "fp32"):
+        raise _err(path, f"{where}.precision={precision!r}, expected one of {', '.join(map(repr, PRECISIONS))} "
+                         f"('fp32' only on onnx)")
+    if model_file not in MODEL_FILES:
+        raise _err(path, f"{where}.model_file={model_file!r}, expected one of {', '.join(map(repr, MODEL_FILES))}")
+    needs = _str_list(raw.get("needs", []), path, f"{where}.needs")
+    unknown = [n for n in needs if n not in NEEDS]
+    if unknown:
+        raise _err(path, f"{where}.needs has {unknown[0]!r}, expected among {', '.join(map(repr, NEEDS))}")
+    quant = raw.get("quantization")
+    if model_file == "int8":
+        quant = _obj(quant, path, f"{where}.quantization (a mode running the int8 file says how it was quantized)")
+        if not all(isinstance(quant.get(k), str) for k in ("mode", "scope")):
+            raise _err(path, f"{where}.quantization needs string 'mode' and 'scope'")
+    elif quant is not None:
+        raise _err(path, f"{where}.quantization is only for model_file 'int8'")
+    task = _obj(raw.get("task", {}), path, f"{where}.task")
+    for set_name, f in task.items():
+        f = _obj(f, path, f"{where}.task.{set_name}")
+        for key in ("epe_relative", "bad3_points"):
+            if key in f:
+                _number(f[key], path, f"{where}.task.{set_name}.{key}")
+    deviation = raw.get("deviation_px")
+    if deviation is not None:
+        deviation = _number(deviation, path, f"{where}.deviation_px")
+    measurement = raw.get("measurement", "")
+    if measurement and measurement not in table["measurements"]:
+        raise _err(path, f"{where}.measurement={measurement!r} is not among measurements")
+    passes, verdict = judge(raw, list(table["task_sets"]), table["limits"])
+    if "passes" in raw and raw["passes"] is not passes:
+        raise _err(path, f"{where}.passes is {raw['passes']!r} but its figures say {passes} ({verdict})")
+    return FastMode(name=name, backend=backend, precision=precision, model_file=model_file, needs=needs,
+                    quantization=quant, reference=bool(raw.get("reference", False)), task=task,
+                    deviation_px=deviation, measurement=measurement, passes=passes, verdict=verdict,
+                    note=str(raw.get("note", "")))
+
+
+def parse_contract_table(table: Any, path: str = "<table>") -> FastContract:
+    """Validate a contract table (the JSON object) and return it parsed; FastContractError naming the field."""
+    table = _obj(table, path, "the table")
+    if table.get("format") != CONTRACT_FORMAT or table.get("version") != CONTRACT_FORMAT_VERSION:
+        raise _err(path, f"format {table.get('format')!r} version {table.get('version')!r}, expected "
+                         f"{CONTRACT_FORMAT!r} version {CONTRACT_FORMAT_VERSION} (write it with "
+                         f"python -m benchmarks.int8_deviation --write-contract)")
+    limits = _obj(table.get("limits", DEFAULT_LIMITS), path, "limits")
+    limits = {k: _number(limits.get(k), path, f"limits.{k}") for k in DEFAULT_LIMITS}
+    task_sets = _obj(table.get("task_sets"), path, "task_sets")
+    if not task_sets:
+        raise _err(path, "task_sets is empty: a contract needs at least one measured task set")
+    measurements = _obj(table.get("measurements", {}), path, "measurements")
+    checked = {"limits": limits, "task_sets": task_sets, "measurements": measurements}
+    modes = {name: _mode(name, raw, checked, path) for name, raw in _obj(table.get("modes"), path, "modes").items()}
+    if not any(m.reference for m in modes.values()):
+        raise _err(path, "no mode is the fp32 reference ('reference': true)")
+    orders = {}
+    for cls, raw in _obj(table.get("speed_order"), path, "speed_order").items():
+        if cls not in CPU_CLASSES and cls != "default":
+            raise _err(path, f"speed_order has CPU class {cls!r}, expected among {', '.join(CPU_CLASSES)} or 'default'")
+        raw = _obj(raw, path, f"speed_order.{cls}")
+        order = _str_list(raw.get("order"), path, f"speed_order.{cls}.order")
+        missing = [m for m in order if m not in modes]
+        if missing:
+            raise _err(path, f"speed_order.{cls}.order names {missing[0]!r}, which is not among modes")
+        if raw.get("basis") not in ("measured", "assumed"):
+            raise _err(path, f"speed_order.{cls}.basis={raw.get('basis')!r}, expected 'measured' or 'assumed'")
+        p50 = _obj(raw.get("p50_s", {}), path, f"speed_order.{cls}.p50_s")
+        orders[cls] = SpeedOrder(modes=order, basis=raw["basis"], source=str(raw.get("source", "")),
+                                 p50_s={k: _number(v, path, f"speed_order.{cls}.p50_s.{k}") for k, v in p50.items()})
+    if not orders:
+        raise _err(path, "speed_order is empty")
+    return FastContract(path=path, limits=limits, task_sets={str(k): str(v) for k, v in task_sets.items()},
+                        measurements=measurements, modes=modes, speed_orders=orders, note=str(table.get("note", "")))
+
+
+def load_contract(path: str | os.PathLike | None = None) -> FastContract:
+    """Read a contract table (default :data:`DEFAULT_CONTRACT`); FastContractError for a missing or bad file."""
+    p = Path(DEFAULT_CONTRACT if path is None else path)
+    try:
+        size = p.stat().st_size
+        if size > MAX_CONTRACT_BYTES:
+            raise _err(str(p), f"{size} bytes, more than the {MAX_CONTRACT_BYTES} a contract table may have")
+        table = json.loads(p.read_bytes())
+    except OSError as exc:
+        raise _err(str(p), f"cannot read it ({exc.strerror or exc})") from None
+    except (ValueError, RecursionError) as exc:  # JSONDecodeError, bad UTF-8, nesting too deep
+        raise _err(str(p), f"not valid JSON ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})") from None
+    return parse_contract_table(table, str(p))
+
+
+@dataclass(frozen=True)
+class FastChoice:
+    """What ``precision="fast"`` resolved to on this machine, why, and the contract figures behind it."""
+
+    mode: str
+    backend: str
+    precision: str  # one of PRECISIONS, what new_backend gets
+    model: str  # the file that runs (the model given, or its int8 version)
+    model_precision: str  # what runs: the precision, or "int8" for an int8 file
+    requested_model: str
+    cpu_class: str
+    cpu: str  # CpuCapabilities.describe()
+    order_class: str  # the speed order used (the CPU class or "default")
+    order_basis: str  # "measured" / "assumed", and the source
+    figures: str  # FastMode.figures()
+    task: Mapping[str, Mapping[str, float]]
+    deviation_px: float | None
+    limits: Mapping[str, float]
+    measurement: Mapping[str, Any]
+    contract: str  # path of the contract table
+    #: (mode, why not) for each faster mode of the order that was not chosen
+    skipped: tuple[tuple[str, str], ...] = ()
+
+    @property
+    def label(self) -> str:
+        """``'onnx int8'``, ``'openvino bf16-encoder'``: the backend and what runs (int8 for an int8 file)."""
+        return f"{self.backend} {self.model_precision}"
+
+    def summary(self) -> str:
+        """One line: the configuration, the CPU, the faster modes skipped and why, the contract figures."""
+        line = (f"fast = {self.label} on {Path(self.model).name} (mode {self.mode}; CPU {self.cpu}; "
+                f"speed order {self.order_class}, {self.order_basis.split(' ')[0]}")
+        if self.skipped:
+            line += "; faster modes skipped: " + ", ".join(f"{m}: {why}" for m, why in self.skipped)
+        src = self.measurement
+        where = ", ".join(str(src[k]).split(" ")[0] if k == "weights" else str(src[k])[:10] if k == "date" else str(src[k])
+                          for k in ("weights", "input", "machine", "date") if src.get(k))
+        return line + f"); contract: {self.figures}" + (f" (measured: {where})" if where else "")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["skipped"] = [list(s) for s in self.skipped]
+        return d
+
+
+def _model_contract(path: Path) -> ModelContract:
+    from dtd_runtime.backends.model_file import read_model_file
+
+    p, meta = read_model_file(path, 1)
+    return parse_contract(meta, source=str(p))
+
+
+def _int8_file(mode: FastMode, model: Path, own: ModelContract) -> tuple[Path | None, str]:
+    """(the int8 file to run, "") or (None, why not): the model itself if int8, else the file beside it."""
+    path = model if own.precision == "int8" else int8_path(model)
+    if own.precision != "int8":
+        if not path.is_file():
+            return None, f"no {path.name} beside the model"
+        try:
+            q = _model_contract(path)
+        except DTDError as exc:
+            return None, f"{path.name} unusable: {exc}"
+        if q.precision != "int8":
+            return None, f"{path.name} is {q.precision}, not int8"
+        if (q.input_height, q.input_width) != (own.input_height, own.input_width):
+            return None, f"{path.name} is {q.input_height}x{q.input_width}, the model {own.input_height}x{own.input_width}"
+        if q.source_sha256 and own.source_sha256 and q.source_sha256 != own.source_sha256:
+            return None, f"{path.name} comes from other weights (source_sha256 differs)"
+    else:
+        q = own
+    want = mode.quantization or {}
+    have_mode = str(q.quantization_deviation.get("mode", "")).split(":")[0].strip()
+    have_scope = str(q.quantization_deviation.get("scope", ""))
+    if (have_mode, have_scope) != (want.get("mode"), want.get("scope")):
+        return None, (f"{path.name} is quantized {have_mode or '?'}/{have_scope or '?'}, the contract measured "
+                      f"{want.get('mode')}/{want.get('scope')}")
+    return path, ""
+
+
+def _runnable(mode: FastMode, model: Path, own: ModelContract, caps: CpuCapabilities) -> tuple[Path | None, str]:
+    """(file to run, "") when ``mode`` runs here, else (None, why not)."""
+    from dtd_runtime.backends import available_backends
+    from dtd_runtime.backends.model_file import model_has_tensors
+
+    if mode.backend not in available_backends():
+        return None, f"backend {mode.backend} not installed"
+    if "native_bf16" in mode.needs and not caps.native_bf16:
+        return None, "no native bf16 on this CPU"
+    if mode.model_file == "int8":
+        path, why = _int8_file(mode, model, own)
+        if path is None:
+            return None, why
+    elif own.precision != "fp32":
+        return None, f"needs the fp32 model ({model.name} is {own.precision})"
+    else:
+        path = model
+    if "encoder_outputs" in mode.needs and not model_has_tensors(path, ENCODER_OUTPUTS):
+        return None, f"{path.name} does not name the encoder outputs ({', '.join(ENCODER_OUTPUTS)})"
+    return path, ""
+
+
+def resolve_fast(model: str | os.PathLike, *, backend: str | None = None,
+                 contract: FastContract | str | os.PathLike | None = None,
+                 capabilities: CpuCapabilities | None = None) -> FastChoice:
+    """The configuration ``precision="fast"`` runs for ``model`` on this CPU (see the module docstring).
+
+    ``backend``: keep to that backend's modes (None: any); ``contract``: a parsed table or a
+    contract file (default :data:`DEFAULT_CONTRACT`); ``capabilities``: default
+    :func:`dtd_runtime.backends.capabilities.cpu_capabilities`. Loads no model; reads the
+    model's metadata (and an int8 file's beside it). Logs one INFO line. Raises
+    FastContractError for a bad table, ModelError for a bad model, UsageError when no mode of
+    the order both passes the contract and runs here.
+    """
+    if backend is not None and backend not in _BACKENDS:
+        raise UsageError(f"precision='fast' runs a model on {' or '.join(map(repr, _BACKENDS))}, not backend={backend!r}")
+    table = contract if isinstance(contract, FastContract) else load_contract(contract)
+    caps = capabilities if capabilities is not None else cpu.cpu_capabilities()
+    if model is None or not isinstance(model, (str, os.PathLike)):
+        raise UsageError(f"precision='fast' needs a model path (an exported DTD .onnx), got {type(model).__name__}")
+    model = Path(model)
+    own = _model_contract(model)
+    order_class, order = table.order_for(caps.cpu_class)
+    skipped: list[tuple[str, str]] = []
+    for name in order.modes:
+        mode = table.modes[name]
+        if backend is not None and mode.backend != backend:
+            skipped.append((name, f"not backend {backend}"))
+            continue
+        if not mode.passes:
+            skipped.append((name, f"fails the contract: {mode.verdict}"))
+            continue
+        path, why = _runnable(mode, model, own, caps)
+        if path is None:
+            skipped.append((name, why))
+            continue
+        basis = order.basis + (f" ({order.source})" if order.source else "")
+        choice = FastChoice(mode=name, backend=mode.backend, precision=mode.precision, model=str(path),
+                            model_precision="int8" if mode.model_file == "int8" else mode.precision,
+                            requested_model=str(model), cpu_class=caps.cpu_class, cpu=caps.describe(),
+                            order_class=order_class, order_basis=basis, figures=mode.figures(), task=mode.task,
+                            deviation_px=mode.deviation_px, limits=table.limits,
+                            measurement=dict(table.measurements.get(mode.measurement, {})), contract=table.path,
+                            skipped=tuple(skipped))
+        log.info("precision=fast: %s", choice.summary())
+        return choice
+    raise UsageError(f"precision='fast': no mode of the {order_class} speed order of {table.path} passes the contract "
+                     f"and runs here: " + "; ".join(f"{m}: {why}" for m, why in skipped))
