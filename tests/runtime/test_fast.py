@@ -371,3 +371,18 @@ def test_each_mode_is_deterministic_across_calls_and_threads(tmp_path, monkeypat
     scale = 11.0 if spec["model_file"] == "int8" else 10.0
     valid = first.mask
     np.testing.assert_allclose(first.disparity[valid], (scale * expected)[valid], rtol=1e-2, atol=1e-2)
+
+
+@pytest.mark.parametrize("mode", ["onnx-int8", "openvino-fp32", "onnx-fp32"])
+def test_cache_dir_reaches_the_chosen_backend(tmp_path, mode):
+    model = write_fp32(tmp_path / "m.onnx")
+    write_int8(tmp_path / "m.int8.onnx")
+    contract = write_table(tmp_path / "c.json", _forced(mode))
+    first = StereoDepth(model, precision="fast", fast_contract=contract, cache_dir=tmp_path / "cache")
+    again = StereoDepth(model, precision="fast", fast_contract=contract, cache_dir=tmp_path / "cache")
+    assert first.fast_choice.mode == again.fast_choice.mode == mode
+    assert first.network.cache_entry and str(tmp_path / "cache") in first.network.cache_entry
+    assert not first.network.cache_hit and (again.network.cache_hit or mode.startswith("openvino"))
+    left, right = _pair(2)
+    np.testing.assert_array_equal(first.predict(left, right).disparity, again.predict(left, right).disparity)
+    assert StereoDepth(model, precision="fast", fast_contract=contract).network.cache_entry == ""

@@ -38,7 +38,8 @@ def setup(tmp_path, monkeypatch):
 
 
 def _argv(prog, model, contract, data, tmp_path):
-    common = ["--model", str(model), "--precision", "fast", "--fast-contract", str(contract)]
+    common = ["--model", str(model), "--precision", "fast", "--fast-contract", str(contract),
+              "--cache-dir", str(tmp_path / "cache")]
     if prog == "dtd-infer":
         return infer.main, [str(data / "case0" / "left.png"), str(data / "case0" / "right.png"), *common,
                             "--out-dir", str(tmp_path / "out"), "--no-progress"]
@@ -60,6 +61,7 @@ def test_clis_accept_fast_and_say_the_choice(setup, tmp_path, capsys, prog):
     else:  # one line on stderr
         lines = [line for line in err.splitlines() if "precision fast" in line]
         assert lines == [f"{prog}: precision {choice.summary()}"]
+    assert any((tmp_path / "cache").iterdir())  # --cache-dir reached the chosen backend
 
 
 @pytest.mark.parametrize("prog", ["dtd-infer", "dtd-bench", "dtd-eval"])
