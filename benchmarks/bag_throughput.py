@@ -1,20 +1,28 @@
 """Bag throughput: pairs/s through ``process_bag`` against the same pairs as image files and as bare inference.
 
-    python -m benchmarks.bag_throughput [--model dtd.onnx ...] [--no-sgm] [--pairs 8] [--repeats 3]
+    python -m benchmarks.bag_throughput [--model dtd.onnx ...] [--no-sgm] [--pairs 24] [--repeats 3]
+                                        [--size 640x480] [--note TEXT]
                                         [--out benchmarks/results/bag_throughput_<machine>_<date>.json]
 
-The pairs are raw (distorted) 640x480 mono8 views of the synthetic rig of tests/runtime/synthetic.py,
-with the CameraInfo pair camera_calibration would publish. For SGM and for every ``--model``, three
-paths over the same ``--pairs`` pairs, each timed ``--repeats`` times (interleaved; the minimum
-is kept, as the machine may be shared):
+The pairs are raw (distorted) mono8 views (default 640x480) of the synthetic rig of
+tests/runtime/synthetic.py (the ``tests`` package is plain numpy/OpenCV and imports from the
+repository root, like ``benchmarks``), with the CameraInfo pair camera_calibration would publish.
+For SGM and for every ``--model``, three paths over the same ``--pairs`` pairs, each timed
+``--repeats`` times in one process, interleaved (the order rotates from repeat to repeat; the
+minimum is kept, as the machine may be shared):
 
 * ``inference``: ``StereoDepth.predict`` on the decoded arrays (rectification and depth included);
 * ``files``: the pairs as PNG files, read with ``read_image``, ``predict``, and the disparity,
   depth and mask written atomically (``--save npy,depth,mask`` of dtd-infer);
-* ``bag``: ``process_bag`` over an MCAP bag of the pairs (scan, pairing, decoding, ``predict``, the
-  four output messages serialised and written, the output bag renamed into place).
+* ``bag``: ``process_bag`` over an MCAP bag of the pairs (open and scan, pairing, decoding,
+  ``predict``, the four output messages built, serialised and written, the output bag closed and
+  renamed into place); after it, ``bag1``: the same over a bag of one pair.
 
-The goal is ``bag / inference - 1 <= 5 %`` (``overhead_bag_vs_inference``); exit code 1 otherwise.
+The goal is ``bag / inference - 1 <= 5 %`` over the whole run (``overhead_bag_vs_inference``,
+the bag's fixed costs included); exit code 1 otherwise. The fixed costs (rosbags opening the
+bag, scanning it, writing its index and metadata.yaml) do not grow with the bag: per pair, a bag
+costs ``(bag - bag1) / (pairs - 1)`` (``overhead_bag_per_pair_vs_inference`` against
+``inference / pairs``), and ``bag_fixed_s = bag1 - that``.
 """
 
 from __future__ import annotations
@@ -38,9 +46,11 @@ from dtd_runtime.io import write_bytes_atomic, write_files_atomic
 from dtd_runtime.rosbag import process_bag
 from dtd_runtime.stereo import StereoDepth
 from tests.runtime import synthetic
-from tests.runtime.rosbag_fixtures import LEFT, MS, RIGHT, camera_infos, stereo_messages, write_bag
+from tests.runtime.rosbag_fixtures import (LEFT, MS, RIGHT, camera_infos, scaled_rig, stereo_messages,
+                                           write_bag)
 
 GOAL = 0.05
+PATHS = ("inference", "files", "bag", "bag1")
 
 
 def _npy(array: np.ndarray) -> bytes:
@@ -78,9 +88,9 @@ def run_bag(engine: StereoDepth, bag: Path, out: Path) -> float:
     return elapsed
 
 
-def prepare(folder: Path, n: int):
-    """The rig's raw pair n times: arrays, PNG files, an MCAP bag with camera_info, the calibration."""
-    rig = synthetic.default_rig()
+def prepare(folder: Path, n: int, size: tuple[int, int] = (640, 480)):
+    """The rig's raw pair n times: arrays, PNG files, MCAP bags with camera_info (n pairs, 1 pair), the calibration."""
+    rig = scaled_rig(*size)
     left, right = synthetic.render_pair(rig)
     infos = camera_infos(rig)
     calib = StereoCalibration.from_camera_info(*[dict(i, distortion_model="plumb_bob", width=rig.size[0],
@@ -92,38 +102,62 @@ def prepare(folder: Path, n: int):
             write_bytes_atomic(folder / side / f"{i:04d}.png", cv2.imencode(".png", img)[1].tobytes())
         files.append((folder / "left" / f"{i:04d}.png", folder / "right" / f"{i:04d}.png"))
     stamps = [1_700_000_000 * 1_000_000_000 + i * 100 * MS for i in range(n)]
-    bag = write_bag(folder / "in", "mcap", stereo_messages(left, right, infos, rig.size, stamps))
-    return [(left, right)] * n, files, bag, calib
+    bags = [write_bag(folder / name, "mcap", stereo_messages(left, right, infos, rig.size, s))
+            for name, s in (("in", stamps), ("in1", stamps[:1]))]
+    return [(left, right)] * n, files, bags, calib
 
 
-def measure(name: str, make_engine, calib, pairs, files, bag, folder: Path, repeats: int) -> dict:
+def measure(name: str, make_engine, calib, pairs, files, bags, folder: Path, repeats: int) -> dict:
     calibrated, plain = make_engine(calib), make_engine(None)  # plain: the bag's camera_info calibrates
     calibrated.predict(*pairs[0])  # warm-up (first onnxruntime run, SGBM allocation)
-    times: dict[str, list[float]] = {"inference": [], "files": [], "bag": []}
+    plain.predict(*pairs[0])
+    times: dict[str, list[float]] = {k: [] for k in PATHS}
     (folder / "files_out").mkdir(exist_ok=True)
-    for _ in range(repeats):
-        times["inference"].append(run_inference(calibrated, pairs))
-        times["files"].append(run_files(calibrated, files, folder / "files_out"))
-        times["bag"].append(run_bag(plain, bag, folder / "out"))
+    runs = {"inference": lambda: run_inference(calibrated, pairs),
+            "files": lambda: run_files(calibrated, files, folder / "files_out"),
+            "bag": lambda: run_bag(plain, bags[0], folder / "out"),
+            "bag1": lambda: run_bag(plain, bags[1], folder / "out")}
+    for rep in range(repeats):
+        k = rep % 3  # rotate inference / files / bag+bag1, so drift hits every path alike
+        for path in (PATHS[k:3] + PATHS[:k]):
+            times[path].append(runs[path]())
+            if path == "bag":
+                times["bag1"].append(runs["bag1"]())
     best = {k: min(v) for k, v in times.items()}
     n = len(pairs)
-    row = {"engine": name, "backend": calibrated.backend, "precision": calibrated.precision, "pairs": n,
+    per_pair = (best["bag"] - best["bag1"]) / (n - 1) if n > 1 else float("nan")
+    row = {"engine": name, "backend": calibrated.backend, "provider": calibrated.provider,
+           "precision": calibrated.precision, "pairs": n, "repeats": repeats,
            "seconds_min": best, "seconds_all": times,
-           "pairs_per_s": {k: n / v for k, v in best.items()},
+           "pairs_per_s": {k: n / best[k] for k in PATHS[:3]},
+           "bag_per_pair_s": per_pair, "bag_fixed_s": best["bag1"] - per_pair,
            "overhead_bag_vs_inference": best["bag"] / best["inference"] - 1,
+           "overhead_bag_per_pair_vs_inference": per_pair / (best["inference"] / n) - 1,
            "overhead_files_vs_inference": best["files"] / best["inference"] - 1,
            "overhead_bag_vs_files": best["bag"] / best["files"] - 1}
     print(f"{name}: inference {n / best['inference']:.2f} pairs/s, files {n / best['files']:.2f}, bag "
           f"{n / best['bag']:.2f}; bag overhead {row['overhead_bag_vs_inference'] * 100:+.1f} % over inference, "
-          f"{row['overhead_bag_vs_files'] * 100:+.1f} % over files")
+          f"per pair {row['overhead_bag_per_pair_vs_inference'] * 100:+.1f} % (fixed {row['bag_fixed_s']:.2f} s "
+          f"per bag), {row['overhead_bag_vs_files'] * 100:+.1f} % over files", flush=True)
     return row
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size {text!r} is not WIDTHxHEIGHT") from None
+    if w < 64 or h < 48:
+        raise argparse.ArgumentTypeError(f"size {text!r} is below 64x48")
+    return w, h
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--model", action="append", default=[], help="exported DTD .onnx (repeatable)")
-    p.add_argument("--pairs", type=int, default=8)
+    p.add_argument("--pairs", type=int, default=24)
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--size", type=_size, default=(640, 480), metavar="WxH", help="image size (default 640x480)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--no-sgm", action="store_true", help="only the --model engines")
     p.add_argument("--note", default="", help="free text kept in the JSON (e.g. that the machine was shared)")
@@ -132,16 +166,17 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     with tempfile.TemporaryDirectory(prefix="bag_throughput_") as tmp:
         folder = Path(tmp)
-        pairs, files, bag, calib = prepare(folder, args.pairs)
+        pairs, files, bags, calib = prepare(folder, args.pairs, args.size)
         engines = [] if args.no_sgm else [("sgm", lambda c: StereoDepth(backend="sgm", calibration=c))]
         engines += [(m, lambda c, m=m: StereoDepth(model=m, calibration=c, threads=args.threads)) for m in args.model]
         for name, make in engines:
-            rows.append(measure(name, make, calib, pairs, files, bag, folder, args.repeats))
+            rows.append(measure(name, make, calib, pairs, files, bags, folder, args.repeats))
     out = Path(args.out or f"benchmarks/results/bag_throughput_{machine_slug()}_{dt.date.today().isoformat()}.json")
     command = " ".join(["python -m benchmarks.bag_throughput", *(argv if argv is not None else sys.argv[1:])])
-    report = {"benchmark": "bag_throughput", "command": command,
-              "machine": machine_info(), "note": args.note, "image_size": [640, 480], "goal_overhead": GOAL,
-              "results": rows}
+    machine = machine_info()
+    report = {"benchmark": "bag_throughput", "command": command, "cpu": machine["cpu"], "machine": machine,
+              "note": args.note, "image_size": list(args.size), "pairs": args.pairs, "repeats": args.repeats,
+              "goal_overhead": GOAL, "results": rows}
     write_bytes_atomic(out, (json.dumps(report, indent=2) + "\n").encode())
     print(f"-> {out}")
     return 0 if all(r["overhead_bag_vs_inference"] <= GOAL for r in rows) else 1

@@ -253,16 +253,44 @@ def _check_map(array: Any, what: str, shape: tuple[int, ...] | None = None) -> n
     return a
 
 
-def depth_image(depth: np.ndarray, header: Any, types: MessageTypes) -> Any:
-    """Image 32FC1 of a depth map in metres; 0, negative and non-finite depths become NaN (REP 118)."""
-    z = _check_map(depth, "depth").astype("<f4")
-    z[~(np.isfinite(z) & (z > 0))] = np.nan
-    return _image_msg(z, "32FC1", header, types)
+def _buffer(buffers: dict | None, name: str, shape: tuple[int, ...], dtype: str) -> np.ndarray:
+    """``buffers[name]`` when it has this shape and dtype (reused), else a new array (kept there when given)."""
+    if buffers is None:
+        return np.empty(shape, dtype)
+    buf = buffers.get(name)
+    if buf is None or buf.shape != shape or buf.dtype != np.dtype(dtype):
+        buf = buffers[name] = np.empty(shape, dtype)
+    return buf
 
 
-def mask_image(mask: np.ndarray, header: Any, types: MessageTypes) -> Any:
-    """Image mono8: 255 where ``mask`` is True, 0 elsewhere."""
-    return _image_msg(np.where(_check_map(mask, "mask"), 255, 0).astype(np.uint8), "mono8", header, types)
+def _depth_nan(depth: np.ndarray, buffers: dict | None = None) -> np.ndarray:
+    """Little-endian float32 copy of a depth map with 0, negative and non-finite depths NaN, [H, W]."""
+    d = _check_map(depth, "depth")
+    z = _buffer(buffers, "depth", d.shape, "<f4")
+    np.copyto(z, d, casting="unsafe")  # as d.astype("<f4")
+    invalid = _buffer(buffers, "invalid", d.shape, "?")
+    np.isfinite(z, out=invalid)
+    np.logical_and(invalid, z > 0, out=invalid)
+    np.logical_not(invalid, out=invalid)
+    z[invalid] = np.nan
+    return z
+
+
+def depth_image(depth: np.ndarray, header: Any, types: MessageTypes, *, buffers: dict | None = None) -> Any:
+    """Image 32FC1 of a depth map in metres; 0, negative and non-finite depths become NaN (REP 118).
+
+    ``buffers``: a dict the arrays are kept in and reused from on the next call (the message's data
+    is then a view of them, valid until that call; see :class:`ResultMessageBuilder`).
+    """
+    return _image_msg(_depth_nan(depth, buffers), "32FC1", header, types)
+
+
+def mask_image(mask: np.ndarray, header: Any, types: MessageTypes, *, buffers: dict | None = None) -> Any:
+    """Image mono8: 255 where ``mask`` is True, 0 elsewhere (``buffers`` as in :func:`depth_image`)."""
+    m = _check_map(mask, "mask")
+    out = _buffer(buffers, "mask", m.shape, "u1")
+    np.multiply(m.astype(bool, copy=False), np.uint8(255), out=out)
+    return _image_msg(out, "mono8", header, types)
 
 
 def _roi(mask: np.ndarray, types: MessageTypes) -> Any:
@@ -275,18 +303,21 @@ def _roi(mask: np.ndarray, types: MessageTypes) -> Any:
 
 def disparity_image(disparity: np.ndarray, mask: np.ndarray, header: Any, calibration: StereoCalibration,
                     types: MessageTypes, *, search_range: tuple[float, float] | None = None,
-                    delta_d: float = 0.0) -> Any:
+                    delta_d: float = 0.0, buffers: dict | None = None) -> Any:
     """DisparityImage of a runtime disparity (float32 px, positive, left-referenced, valid where ``mask``).
 
     ``search_range``: (min, max) disparity searched, runtime px (default 0 to the image width);
     stored, like the image, shifted by ``doffs`` to ROS's convention (module docstring).
     ``delta_d``: disparity resolution, px (1/16 for SGM; 0 for the network's continuous output).
+    ``buffers`` as in :func:`depth_image`.
     """
     d = _check_map(disparity, "disparity")
-    m = _check_map(mask, "mask", d.shape).astype(bool)
+    m = _check_map(mask, "mask", d.shape).astype(bool, copy=False)
     lo, hi = search_range if search_range is not None else (0.0, float(d.shape[1]))
     doffs = calibration.doffs
-    image = np.where(m, d.astype(np.float32) + np.float32(doffs), np.float32(lo + doffs - 1.0)).astype("<f4")  # [H, W]
+    image = _buffer(buffers, "disparity", d.shape, "<f4")  # [H, W]: d + doffs, min_disparity - 1 where invalid
+    np.add(d.astype(np.float32, copy=False), np.float32(doffs), out=image)
+    image[~m] = np.float32(lo + doffs - 1.0)
     fields = dict(header=header, image=_image_msg(image, "32FC1", header, types), f=float(calibration.fx),
                   valid_window=_roi(m, types), min_disparity=float(lo + doffs), max_disparity=float(hi + doffs),
                   delta_d=float(delta_d))
@@ -299,31 +330,47 @@ _POINT_STEP = 16
 
 
 def point_cloud2(depth: np.ndarray, header: Any, calibration: StereoCalibration, types: MessageTypes,
-                 colors: np.ndarray | None = None) -> Any:
+                 colors: np.ndarray | None = None, *, buffers: dict | None = None) -> Any:
     """Organised PointCloud2 (H x W points) of a depth map (metres, 0/NaN invalid); see the module docstring.
 
     Pixel (u, v) with depth z maps to ((u - cx) z / fx, (v - cy) z / fx, z) (square rectified
     pixels); cx, cy are the calibration's, else the image centre. ``colors``: float RGB [0, 1]
-    of shape (H, W, 3) (the rectified left image), else white.
+    of shape (H, W, 3) (the rectified left image), else white. ``buffers`` as in :func:`depth_image`.
     """
-    z = _check_map(depth, "depth").astype(np.float32)
+    return _point_cloud2(_depth_nan(depth, buffers), header, calibration, types, colors, buffers)
+
+
+def _point_cloud2(z: np.ndarray, header: Any, calibration: StereoCalibration, types: MessageTypes,
+                  colors: np.ndarray | None, buffers: dict | None) -> Any:
+    """:func:`point_cloud2` of a depth map already through :func:`_depth_nan` (float32, NaN invalid)."""
     h, w = z.shape
     cx = calibration.cx if calibration.cx is not None else (w - 1) / 2
     cy = calibration.cy if calibration.cy is not None else (h - 1) / 2
-    z[~(np.isfinite(z) & (z > 0))] = np.nan
-    pts = np.empty((h, w, 4), "<f4")  # [H, W, (x, y, z, rgb)]
-    np.multiply(z, ((np.arange(w) - cx) / calibration.fx).astype(np.float32)[None, :], out=pts[..., 0])  # [H, W]
-    np.multiply(z, ((np.arange(h) - cy) / calibration.fx).astype(np.float32)[:, None], out=pts[..., 1])  # [H, W]
-    pts[..., 2] = z
-    bgra = pts[..., 3:].view(np.uint8)  # [H, W, 4] bytes of the 4th float: little-endian B, G, R, 0
+    x = _buffer(buffers, "x", (h, w), "<f4")
+    y = _buffer(buffers, "y", (h, w), "<f4")
+    np.multiply(z, ((np.arange(w) - cx) / calibration.fx).astype(np.float32)[None, :], out=x)  # [H, W]
+    np.multiply(z, ((np.arange(h) - cy) / calibration.fx).astype(np.float32)[:, None], out=y)  # [H, W]
+    rgb = _buffer(buffers, "rgb", (h, w), "<u4")  # 0x00RRGGBB: little-endian bytes B, G, R, 0
     if colors is None:
-        bgra[...] = (255, 255, 255, 0)
+        rgb.fill(0x00FFFFFF)
     else:
         c = np.asarray(colors)
         if c.shape != (h, w, 3):
             raise OutputError(f"point colours: expected shape {(h, w, 3)}, got {c.shape}")
-        bgra[..., 2::-1] = (np.clip(c, 0.0, 1.0) * np.float32(255) + np.float32(0.5)).astype(np.uint8)  # RGB -> BGR
-        bgra[..., 3] = 0
+        rgb8 = _buffer(buffers, "rgb8", (h, w, 3), "u1")  # round(clip(c, 0, 1) * 255), as uint8
+        if c.dtype == np.float32:  # in place: the same values as the expression below
+            scaled = _buffer(buffers, "colors", c.shape, "f4")
+            np.clip(c, np.float32(0.0), np.float32(1.0), out=scaled)
+            np.multiply(scaled, np.float32(255), out=scaled)
+            np.add(scaled, np.float32(0.5), out=scaled)
+            np.copyto(rgb8, scaled, casting="unsafe")  # truncation, as astype(np.uint8)
+        else:
+            rgb8[...] = (np.clip(c, 0.0, 1.0) * np.float32(255) + np.float32(0.5)).astype(np.uint8)
+        bgra = cv2.cvtColor(rgb8, cv2.COLOR_RGB2BGRA, dst=_buffer(buffers, "bgra", (h, w, 4), "u1"))  # [H, W, 4]
+        np.bitwise_and(bgra.view("<u4")[..., 0], np.uint32(0x00FFFFFF), out=rgb)  # alpha byte -> 0
+    pts = _buffer(buffers, "points", (h, w, 4), "<f4")  # [H, W, (x, y, z, rgb)]
+    # interleave the four 4-byte fields; copied as int32 so every bit (NaN, packed colour) is kept
+    pts = cv2.merge([a.view(np.int32) for a in (x, y, z, rgb)], pts.view(np.int32)).view("<f4")
     f32 = getattr(types.PointField, "FLOAT32", 7)
     fields = [types.PointField(name=n, offset=4 * i, datatype=f32, count=1)
               for i, n in enumerate(("x", "y", "z", "rgb"))]
@@ -334,17 +381,39 @@ def point_cloud2(depth: np.ndarray, header: Any, calibration: StereoCalibration,
 
 def result_messages(disparity: np.ndarray, mask: np.ndarray, depth: np.ndarray, header: Any,
                     calibration: StereoCalibration, types: MessageTypes, *, colors: np.ndarray | None = None,
-                    search_range: tuple[float, float] | None = None, delta_d: float = 0.0) -> dict[str, Any]:
+                    search_range: tuple[float, float] | None = None, delta_d: float = 0.0,
+                    buffers: dict | None = None) -> dict[str, Any]:
     """``{"depth", "disparity", "points", "mask"}`` messages of one result (arrays of shape (H, W)).
 
     ``disparity``: float32 px, positive, left-referenced (``StereoResult.disparity``); ``depth``:
     metres, 0 where invalid (``StereoResult.depth``); the other arguments as in
-    :func:`disparity_image` and :func:`point_cloud2`.
+    :func:`disparity_image` and :func:`point_cloud2`. With ``buffers`` (see
+    :class:`ResultMessageBuilder`) the messages' data are views of reused arrays.
     """
+    z = _depth_nan(depth, buffers)  # [H, W], shared by the depth image and the points' z
     return {
-        "depth": depth_image(depth, header, types),
+        "depth": _image_msg(z, "32FC1", header, types),
         "disparity": disparity_image(disparity, mask, header, calibration, types, search_range=search_range,
-                                     delta_d=delta_d),
-        "points": point_cloud2(depth, header, calibration, types, colors),
-        "mask": mask_image(mask, header, types),
+                                     delta_d=delta_d, buffers=buffers),
+        "points": _point_cloud2(z, header, calibration, types, colors, buffers),
+        "mask": mask_image(mask, header, types, buffers=buffers),
     }
+
+
+class ResultMessageBuilder:
+    """:func:`result_messages` without a new array per call: the arrays are reused from call to call.
+
+    The same messages as :func:`result_messages` (same fields, same bytes), but their ``data`` are
+    views of this builder's arrays, overwritten by the next call: serialise (or copy) the messages
+    of one call before the next, and use one builder per thread. For a stream of equal-sized
+    results this saves allocating (and, on many machines, page-faulting) the 7.6 MB of output
+    arrays of a 640x480 pair every time.
+    """
+
+    def __init__(self) -> None:
+        self.buffers: dict[str, np.ndarray] = {}
+
+    def __call__(self, disparity: np.ndarray, mask: np.ndarray, depth: np.ndarray, header: Any,
+                 calibration: StereoCalibration, types: MessageTypes, **options: Any) -> dict[str, Any]:
+        """:func:`result_messages` (same arguments) into the reused arrays."""
+        return result_messages(disparity, mask, depth, header, calibration, types, buffers=self.buffers, **options)

@@ -25,13 +25,16 @@ image topics hold ``sensor_msgs/Image`` or ``CompressedImage`` (:mod:`dtd_runtim
 from __future__ import annotations
 
 import bisect
+import collections
 import contextlib
 import functools
+import io
 import os
 import queue
 import re
 import shutil
 import struct
+import sys
 import tempfile
 import threading
 import time
@@ -42,6 +45,7 @@ from typing import Any, Callable, Iterator, Sequence
 import numpy as np
 
 from dtd_runtime import ros
+from dtd_runtime.backends import backend_label
 from dtd_runtime.calibration import StereoCalibration
 from dtd_runtime.errors import CalibrationError, DTDError, InputError, OutputError, UsageError, first_line
 from dtd_runtime.geometry import disparity_to_depth
@@ -164,11 +168,111 @@ def _typestore(ros_version: int) -> Any:
     return get_typestore(Stores.ROS2_HUMBLE if ros_version == 2 else Stores.ROS1_NOETIC)
 
 
-class _OutBag:
-    """A rosbags writer of ``kind`` at ``path``, its typestore and serializer."""
+#: build, serialise and write the output messages into reused buffers, large MCAP records straight
+#: to the file (:class:`_OutBag`); False: rosbags' own path (a new array and bytes object per message)
+FAST_OUTPUT = True
+#: rosbags versions whose McapWriter chunking :func:`_mcap_direct_writer` reproduces byte for byte (tested)
+_MCAP_DIRECT_VERSIONS = ("0.11.",)
 
-    def __init__(self, kind: BagKind, path: Path) -> None:
-        self.kind = kind
+
+class _ReusedSerializer:
+    """``typestore.serialize_cdr`` / ``serialize_ros1`` into one reused buffer per message type.
+
+    The returned memoryview is overwritten by the next call for the same type, so the writer must
+    have copied it by then (the rosbags writers copy the data in ``write``). The buffer is zeroed
+    before each use, as rosbags' fresh ``bytearray`` is (alignment padding is never written).
+    """
+
+    def __init__(self, typestore: Any, ros_version: int) -> None:
+        self.typestore, self.ros2 = typestore, ros_version == 2
+        self.buffers: dict[str, tuple[bytearray, np.ndarray]] = {}
+
+    def __call__(self, msg: Any, typename: str) -> memoryview:
+        ts = self.typestore
+        msgdef = ts.get_msgdef(typename)
+        size = 4 + msgdef.getsize_cdr(0, msg, ts) if self.ros2 else msgdef.getsize_ros1(0, msg, ts)
+        buf, zero = self.buffers.get(typename, (None, None))
+        if buf is None or len(buf) != size:
+            buf = bytearray(size)
+            self.buffers[typename] = buf, np.frombuffer(buf, np.uint8)
+        else:
+            zero.fill(0)
+        view = memoryview(buf)
+        if self.ros2:  # CDR encapsulation header: plain CDR, native byte order
+            view[0], view[1] = 0, int(sys.byteorder == "little")
+            func = msgdef.serialize_cdr_le if sys.byteorder == "little" else msgdef.serialize_cdr_be
+            end = 4 + func(view[4:], 0, msg, ts)
+        else:
+            end = msgdef.serialize_ros1(view, 0, msg, ts)
+        if end != size:
+            raise OutputError(f"serialising {typename}: {end} bytes written, {size} expected")
+        return view
+
+
+@functools.lru_cache(maxsize=None)
+def _rosbags_version() -> str:
+    from importlib.metadata import version
+
+    return version("rosbags")
+
+
+def _mcap_direct_writer(storage: Any) -> Callable[[Any, int, Any], None] | None:
+    """A ``write`` for rosbags' McapWriter ``storage`` that writes a message which closes the chunk
+    (the chunk would exceed 1 MiB) straight to the file, byte for byte what ``McapWriter.write``
+    followed by ``close_chunk`` writes, without copying the data through three ``BytesIO``.
+    None where this rosbags' writer is not the one reproduced (version, compression, attributes)."""
+    needed = ("chunk", "chunks", "bio", "channel_stats", "compression", "message_start_time", "message_end_time")
+    if (type(storage).__name__ != "McapWriter" or not all(hasattr(storage, a) for a in needed)
+            or storage.compression != "" or not _rosbags_version().startswith(_MCAP_DIRECT_VERSIONS)):
+        return None
+    buffered = storage.write
+    limit = 2 ** 20  # McapWriter closes the chunk once it holds more
+
+    def write(connection: Any, timestamp: int, data: Any) -> None:
+        chunk, st, cid = storage.chunk, storage, connection.id
+        head = struct.pack("<BQHIQQ", 0x05, 22 + len(data), cid, 0, timestamp, timestamp)  # Message record
+        if chunk.bio.tell() + len(head) + len(data) <= limit:
+            buffered(connection, timestamp, data)
+            return
+        st.message_start_time = min(timestamp, st.message_start_time)
+        st.message_end_time = max(timestamp, st.message_end_time)
+        st.channel_stats[cid] += 1
+        chunk.message_start_time = min(timestamp, chunk.message_start_time)
+        chunk.message_end_time = max(timestamp, chunk.message_end_time)
+        chunk.msgs[cid].append((timestamp, chunk.bio.tell()))
+        pending = chunk.bio.getvalue()
+        size = len(pending) + len(head) + len(data)  # uncompressed = "compressed" (no compression)
+        fields = struct.pack("<QQQIIQ", chunk.message_start_time, chunk.message_end_time, size, 0, 0, size)
+        chunk_start = st.bio.tell()
+        st.bio.write(struct.pack("<BQ", 0x06, len(fields) + size) + fields + pending + head)  # Chunk record
+        st.bio.write(data)
+        chunk_end = st.bio.tell()
+        offsets = []
+        for channel, msgs in chunk.msgs.items():  # MessageIndex records
+            offsets.append((channel, st.bio.tell()))
+            entries = b"".join(struct.pack("<QQ", t, o) for t, o in msgs)
+            st.bio.write(struct.pack("<BQHI", 0x07, 6 + len(entries), channel, len(entries)) + entries)
+        index = io.BytesIO()  # the ChunkIndex record's body, written by McapWriter.close
+        index.write(struct.pack("<QQQQI", chunk.message_start_time, chunk.message_end_time, chunk_start,
+                                chunk_end - chunk_start, 10 * len(offsets)))
+        index.write(b"".join(struct.pack("<HQ", channel, o) for channel, o in offsets))
+        index.write(struct.pack("<QIQQ", st.bio.tell() - chunk_end, 0, size, size))
+        st.chunks.append(index)
+        st.chunk = type(chunk)(2 ** 63 - 1, 0, io.BytesIO(), collections.defaultdict(list))
+
+    return write
+
+
+class _OutBag:
+    """A rosbags writer of ``kind`` at ``path``, its typestore and serializer.
+
+    With ``fast`` (:data:`FAST_OUTPUT`), messages are serialised into reused buffers
+    (:class:`_ReusedSerializer`) and an MCAP writer's large records go straight to the file
+    (:func:`_mcap_direct_writer`); the bag's bytes are the same as rosbags' own path gives.
+    """
+
+    def __init__(self, kind: BagKind, path: Path, fast: bool = True) -> None:
+        self.kind, self.fast = kind, fast
         self.typestore = _typestore(kind.ros_version)
         if kind.ros_version == 2:
             from rosbags.rosbag2 import StoragePlugin, Writer
@@ -181,6 +285,18 @@ class _OutBag:
 
             self.writer = Writer1(path)
             self.serialize = self.typestore.serialize_ros1
+        if fast:
+            self.serialize = _ReusedSerializer(self.typestore, kind.ros_version)
+
+    def open(self) -> None:
+        self.writer.open()
+        storage = getattr(self.writer, "storage", None)
+        direct = _mcap_direct_writer(storage) if self.fast and storage is not None else None
+        if direct is not None:
+            storage.write = direct  # rosbags' Writer.write (checks, counts) calls storage.write
+
+    def write(self, conn: Any, t: int, msg: Any, msgtype: str) -> None:
+        self.writer.write(conn, t, self.serialize(msg, msgtype))
 
     def add(self, topic: str, msgtype: str) -> Any:
         return self.writer.add_connection(topic, msgtype, typestore=self.typestore)
@@ -487,6 +603,8 @@ class _Sink:
 
     def __init__(self, kind: BagKind, path: Path, output_ns: str, copy_from: Sequence[Any], depth: int = 2) -> None:
         self.out: _OutBag | None = None
+        #: the output arrays, reused from pair to pair (this thread serialises a pair's messages before the next)
+        self.build = ros.ResultMessageBuilder() if FAST_OUTPUT else ros.result_messages
         self.conns: dict[str, Any] = {}
         self.copies: dict[int, Any] = {}
         self.queue: queue.Queue = queue.Queue(maxsize=depth)
@@ -496,8 +614,8 @@ class _Sink:
         self.put(functools.partial(self._open, kind, path, output_ns, copy_from))
 
     def _open(self, kind: BagKind, path: Path, output_ns: str, copy_from: Sequence[Any]) -> None:
-        self.out = _OutBag(kind, path)
-        self.out.writer.open()
+        self.out = _OutBag(kind, path, fast=FAST_OUTPUT)
+        self.out.open()
         self.conns = {name: self.out.add(f"{output_ns}/{name}", msgtype) for name, msgtype in OUTPUT_TYPES.items()}
         self.copies = {c.id: self.out.copy(c) for c in copy_from}
 
@@ -537,10 +655,10 @@ class _Sink:
 
 def _publish(job: _Job, sink: _Sink, t_left: int, header: Any, result: Any, depth: np.ndarray) -> None:
     """The four output messages of a pair, written at the left image's bag time (on the sink's thread)."""
-    msgs = ros.result_messages(result.disparity, result.mask, depth, header, job.calibration, job.types,
-                               colors=result.left_rgb, search_range=job.search_range, delta_d=job.delta_d)
+    msgs = sink.build(result.disparity, result.mask, depth, header, job.calibration, job.types,
+                      colors=result.left_rgb, search_range=job.search_range, delta_d=job.delta_d)
     for name, msg in msgs.items():
-        sink.out.writer.write(sink.conns[name], t_left, sink.out.serialize(msg, OUTPUT_TYPES[name]))
+        sink.out.write(sink.conns[name], t_left, msg, OUTPUT_TYPES[name])
 
 
 @dataclass
@@ -550,6 +668,8 @@ class _Stats:
     latency: float = 0.0
     wall: float = 0.0
     written: int = 0
+    #: backend_label of what ran each pair (``onnx (cpu)``, ``sgm``), in order of first use
+    backends: dict[str, None] = field(default_factory=dict)
 
 
 def _emit_pair(job: _Job, reader: Any, plan: _Plan, stats: _Stats, sink: _Sink, left: tuple[int, int, Any, str],
@@ -574,6 +694,7 @@ def _emit_pair(job: _Job, reader: Any, plan: _Plan, stats: _Stats, sink: _Sink, 
     stats.done += 1
     stats.written += len(OUTPUT_TYPES)
     stats.latency += latency
+    stats.backends.setdefault(backend_label(result.backend, result.provider))
 
 
 def _write(reader: Any, job: _Job, plan: _Plan, connections: Sequence[Any], sink: _Sink, copy_input: bool,
@@ -630,13 +751,16 @@ class BagSummary:
     mean_pair_s: float
     messages_written: int
     calibration: str
+    #: what ran the pairs, as the image-file summary names it (:func:`dtd_runtime.backends.backend_label`):
+    #: ``onnx (cpu)``, ``onnx (cuda)``, ``openvino``, ``sgm`` (comma-separated if it changed)
+    backend: str = ""
 
     def lines(self) -> list[str]:
         """The summary as printed by ``dtd-infer --bag``: one line, then one per skipped pair."""
         head = (f"{self.input} -> {self.output} ({self.kind}): {self.pairs_done} pairs done, {len(self.skipped)} "
-                f"skipped, unmatched frames: {self.unmatched_left} left, {self.unmatched_right} right; mean latency "
-                f"{self.mean_latency_s * 1000:.1f} ms (StereoDepth), {self.mean_pair_s * 1000:.1f} ms per pair; "
-                f"calibration: {self.calibration}")
+                f"skipped, unmatched frames: {self.unmatched_left} left, {self.unmatched_right} right; "
+                f"{self.backend}: mean latency {self.mean_latency_s * 1000:.1f} ms (StereoDepth), "
+                f"{self.mean_pair_s * 1000:.1f} ms per pair; calibration: {self.calibration}")
         return [head, *(f"  skipped: {s.reason}" for s in self.skipped)]
 
 
@@ -703,4 +827,4 @@ def process_bag(in_path: str | os.PathLike, out_path: str | os.PathLike, engine:
     return BagSummary(input=src, output=str(out), kind=kind, pairs_done=n, skipped=skipped,
                       unmatched_left=plan.unmatched["left"], unmatched_right=plan.unmatched["right"],
                       mean_latency_s=stats.latency / n, mean_pair_s=stats.wall / n,
-                      messages_written=stats.written, calibration=calib.source)
+                      messages_written=stats.written, calibration=calib.source, backend=", ".join(stats.backends))

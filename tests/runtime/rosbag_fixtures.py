@@ -8,7 +8,8 @@ Used by tests/runtime/test_rosbag.py and benchmarks/bag_throughput.py::
     topics = read_bag(out_bag)                      # topic -> [(msgtype, bag time, message)]
 
 Message builders return (msgtype, builder) where builder(typestore) makes the message, so one
-description serves ROS 1 and ROS 2 typestores.
+description serves ROS 1 and ROS 2 typestores. Needs rosbags, not pytest (the benchmark runs
+without the test extra); test modules skip on a missing rosbags before importing this one.
 """
 
 from __future__ import annotations
@@ -17,20 +18,28 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pytest
+from rosbags.highlevel import AnyReader
+from rosbags.rosbag1 import Writer as Writer1
+from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
+from rosbags.typesys import Stores, get_typestore
 
-pytest.importorskip("rosbags")
-
-from rosbags.highlevel import AnyReader  # noqa: E402
-from rosbags.rosbag1 import Writer as Writer1  # noqa: E402
-from rosbags.rosbag2 import StoragePlugin, Writer as Writer2  # noqa: E402
-from rosbags.typesys import Stores, get_typestore  # noqa: E402
+from tests.runtime import synthetic
 
 LEFT, RIGHT = "/stereo/left/image_raw", "/stereo/right/image_raw"
 LEFT_INFO, RIGHT_INFO = "/stereo/left/camera_info", "/stereo/right/camera_info"
 MS = 1_000_000
 #: right messages reach the bag this much after the left ones (bag time, not header stamp)
 RIGHT_DELAY = 2 * MS
+
+
+def scaled_rig(width: int, height: int) -> synthetic.Rig:
+    """The default synthetic rig at ``width`` x ``height`` (K scaled, distortion and pose kept)."""
+    base = synthetic.default_rig()
+    K1, K2 = base.K1.copy(), base.K2.copy()
+    for K in (K1, K2):
+        K[0] *= width / base.size[0]
+        K[1] *= height / base.size[1]
+    return synthetic.Rig(K1, base.D1, K2, base.D2, base.R, base.T, (width, height))
 
 
 def camera_infos(rig) -> list[dict[str, np.ndarray]]:

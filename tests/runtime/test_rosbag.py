@@ -29,7 +29,7 @@ from dtd_runtime.sgm import SGMParams  # noqa: E402
 from dtd_runtime.stereo import StereoDepth  # noqa: E402
 from tests.runtime import synthetic  # noqa: E402
 from tests.runtime.rosbag_fixtures import (LEFT, LEFT_INFO, MS, RIGHT, RIGHT_INFO, camera_infos, compressed_msg,  # noqa: E402
-                                           image_msg, read_bag, stereo_messages, write_bag)
+                                           image_msg, read_bag, scaled_rig, stereo_messages, write_bag)
 
 KINDS = ("mcap", "sqlite3", "ros1")
 SGM = ["--backend", "sgm", "--num-disparities", "48", "--no-progress"]
@@ -40,11 +40,7 @@ T0 = 1_700_000_000 * 1_000_000_000  # stamps of a 2023 drive
 @pytest.fixture(scope="module")
 def scene():
     """320x240 version of the synthetic rig (K scaled by 1/2), its raw views, true depth and CameraInfo pair."""
-    base = synthetic.default_rig()
-    K1, K2 = base.K1.copy(), base.K2.copy()
-    K1[:2] *= 0.5
-    K2[:2] *= 0.5
-    rig = synthetic.Rig(K1, base.D1, K2, base.D2, base.R, base.T, (320, 240))
+    rig = scaled_rig(320, 240)
     left, right = synthetic.render_pair(rig)
     z_true, plane = synthetic.true_rectified_depth(rig)
     infos = camera_infos(rig)
