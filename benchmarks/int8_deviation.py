@@ -13,6 +13,7 @@ Run from the repository root:
     python -m benchmarks.int8_deviation [--fp32 model.onnx] [--variants dynamic:encoder,static:all,openvino:bf16]
     python -m benchmarks.int8_deviation --fp32 standin.onnx --weights standin \
         --task-data HELD_BACK_DIR --task-data ../shared/data/stereo --variants dynamic:encoder,openvino:bf16
+    python -m benchmarks.int8_deviation --fp32 standin.onnx --nncf standin.nncf_int8.onnx --variants nncf:openvino ...
 
 With ``--task-data`` (folders of cases with GT) each mode also gets its task error (EPE, bad-1,
 bad-3 against GT, :func:`task_errors`) and its change against fp32, beside the deviation: with a
@@ -147,14 +148,26 @@ def _task_rows(result: dict, sessions: dict, task_sets: dict) -> None:
 
 #: benchmarks/latency.py backend -> fast mode (the default export is the fused one: "-mha")
 LATENCY_MODES = {"ov-bf16": "openvino-bf16", "ov-bf16-encoder": "openvino-bf16-encoder", "ort-int8-mha": "onnx-int8",
-                 "ov-fp32": "openvino-fp32", "ort-fp32-mha": "onnx-fp32"}
+                 "ov-fp32": "openvino-fp32", "ort-fp32-mha": "onnx-fp32", "ov-int8": "openvino-nncf-int8"}
 #: result key -> (mode, backend, precision, model_file, needs); int8 keys are handled by :func:`mode_of_key`
 RESULT_MODES = {
     "fp32": ("onnx-fp32", "onnx", "fp32", "fp32", []),
     "openvino_fp32": ("openvino-fp32", "openvino", "fp32", "fp32", []),
     "openvino_bf16-encoder": ("openvino-bf16-encoder", "openvino", "bf16-encoder", "fp32", ["native_bf16", "encoder_outputs"]),
     "openvino_bf16": ("openvino-bf16", "openvino", "bf16", "fp32", ["native_bf16"]),
+    "nncf_openvino": ("openvino-nncf-int8", "openvino", "fp32", "nncf-int8", []),
+    "nncf_onnx": ("onnx-nncf-int8", "onnx", "fp32", "nncf-int8", []),
 }
+
+
+def nncf_quantization(path: Path) -> dict:
+    """What the fast mode requires of a ``.nncf_int8.onnx`` file: its ``dtd.quantization_deviation``
+    mode's first word and the tool's ("static", "nncf")."""
+    from dtd_runtime.backends.model_file import read_model_file
+    from dtd_runtime.contract import parse_contract
+
+    q = parse_contract(read_model_file(path, 1)[1], source=str(path)).quantization_deviation
+    return {k: str(q.get(k, "")).replace(":", " ").split(" ")[0] for k in ("mode", "tool")}
 
 
 def task_label(folder: str) -> str:
@@ -204,6 +217,8 @@ def contract_modes(file: str, result: dict) -> tuple[str, dict, dict]:
         if entry is None:
             continue
         name = entry.pop("name")
+        if "quantization" in m:  # a given int8 file: what its metadata said
+            entry["quantization"] = m["quantization"]
         task = {}
         for folder, t in m.get("task", {}).items():
             f = {"epe_px": t["mean"]["epe_px"], "bad3_pct": t["mean"]["bad3_pct"]}
@@ -217,27 +232,50 @@ def contract_modes(file: str, result: dict) -> tuple[str, dict, dict]:
     return mid, rec, modes
 
 
+def _latency_records(d: dict) -> dict[str, dict]:
+    """{latency.py mode: record with p50 (and ratio_to_ort_fp32)} of one latency file: the per-run format
+    (``modes``) or the older one-backend-per-file format (top-level ``backend``/``p50``)."""
+    if "modes" in d:
+        return {name: rec for name, rec in d["modes"].items() if isinstance(rec, dict) and "p50" in rec}
+    return {d["backend"]: d} if "backend" in d and "p50" in d else {}
+
+
 def speed_order_from_latency(files: list[str], modes: dict) -> dict:
-    """The modes of ``modes`` ordered by p50 in benchmarks/latency.py files of one run (fastest first);
-    the fp32 reference last if the files lack it."""
-    p50, machines, inputs = {}, set(), set()
+    """The modes of ``modes`` ordered fastest first by benchmarks/latency.py files of one CPU class.
+
+    Per-run files (``modes``): by the median over the runs of each mode's p50 ratio to onnxruntime fp32
+    measured in the same run (runs on a shared machine drift; ratios within a run do not); one run of
+    per-backend files: by p50. The fp32 reference goes last if the files lack it."""
+    import statistics
+
+    p50: dict[str, list[float]] = {}
+    ratio: dict[str, list[float]] = {}
+    machines, inputs = set(), set()
     for f in files:
         d = json.loads(Path(f).read_text())
         machine = d.get("machine", "")
         machines.add(f"{machine.get('cpu', '')} ({machine.get('date', '')[:10]})" if isinstance(machine, dict)
                      else str(machine))
         inputs.add(str(d.get("input", "")))
-        name = LATENCY_MODES.get(d.get("backend"))
-        if name in modes:
-            p50[name] = float(d["p50"])
-    order = sorted(p50, key=p50.get)
+        for backend, rec in _latency_records(d).items():
+            name = LATENCY_MODES.get(backend)
+            if name in modes:
+                p50.setdefault(name, []).append(float(rec["p50"]))
+                if "modes" in d and "ratio_to_ort_fp32" in rec:
+                    ratio.setdefault(name, []).append(float(rec["ratio_to_ort_fp32"]))
+    key = ratio if ratio and set(ratio) == set(p50) else p50
+    order = sorted(p50, key=lambda n: statistics.median(key[n]))
     ref = next(n for n, m in modes.items() if m.get("reference"))
     if ref not in order:
         order.append(ref)
-    machines, inputs = sorted(machines), sorted(inputs)
-    return {"order": order, "basis": "measured", "p50_s": p50, "files": [_rel(Path(f)) for f in files],
-            "source": f"benchmarks/latency.py p50, {', '.join(machines)}, input {', '.join(inputs)}: "
-                      + ", ".join(sorted(Path(f).name for f in files))}
+    out = {"order": order, "basis": "measured", "p50_s": {n: statistics.median(v) for n, v in p50.items()},
+           "files": [_rel(Path(f)) for f in files],
+           "source": f"benchmarks/latency.py {'median p50 ratio to ORT fp32 per run' if key is ratio else 'p50'}, "
+                     f"{', '.join(sorted(machines))}, input {', '.join(sorted(inputs))}: "
+                     + ", ".join(sorted(Path(f).name for f in files))}
+    if key is ratio:
+        out["ratio_to_ort_fp32"] = {n: statistics.median(v) for n, v in ratio.items()}
+    return out
 
 
 def assumed_orders(orders: dict) -> dict:
@@ -272,6 +310,10 @@ def build_contract(results: list[tuple[str, dict]], latency: dict[str, list[str]
             task_sets.setdefault(label, f"{folder} (first measured in {mid})")
         for name, entry in found.items():
             modes.setdefault(name, entry)
+    first = {"held-back": 0, "real": 1}  # the issue's two sets first, in this order
+    task_sets = dict(sorted(task_sets.items(), key=lambda kv: (first.get(kv[0], 2), kv[0])))
+    for entry in modes.values():
+        entry["task"] = {k: entry["task"][k] for k in task_sets if k in entry["task"]} | entry["task"]
     for entry in modes.values():
         entry["passes"], entry["verdict"] = judge(entry, list(task_sets), DEFAULT_LIMITS)
     orders = {cls: speed_order_from_latency(files, modes) for cls, files in latency.items()}
@@ -335,6 +377,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="network input size (the --fp32 model's; default %(default)s)")
     parser.add_argument("--weights", default="reference fixtures (random, ../shared/reference)",
                         help="what --fp32 holds, for the record (e.g. 'standin')")
+    parser.add_argument("--nncf", type=Path, metavar="INT8.onnx",
+                        help="int8 file of benchmarks/nncf_int8.py for the variants nncf:openvino / nncf:onnx")
     parser.add_argument("--write-contract", type=Path, metavar="OUT.json",
                         help="also write the fast mode's contract table (dtd_runtime/fast_contract.json's format)")
     parser.add_argument("--contract-from", type=Path, action="append", default=[], metavar="RESULTS.json",
@@ -389,6 +433,19 @@ def main(argv: list[str] | None = None) -> int:
     sessions = {"fp32": ort_session(fp32, args.threads)}
     result["models"] = {"fp32": {"size_bytes": fp32.stat().st_size}}
     for mode, scope in variants:
+        if mode == "nncf":  # a given int8 file (benchmarks/nncf_int8.py) on onnxruntime or OpenVINO
+            if args.nncf is None or scope not in ("openvino", "onnx"):
+                parser.error("variant nncf:openvino|onnx needs --nncf FILE")
+            key = f"nncf_{scope}"
+            sessions[key] = (OpenVinoSession(args.nncf, args.threads, "fp32") if scope == "openvino"
+                             else ort_session(args.nncf, args.threads))
+            dev = measure_deviation(sessions["fp32"], sessions[key], pairs, data=str(args.stereo))
+            dev["held_out_mean_abs_px"] = float(np.mean([dev["per_case"][n]["mean_abs_px"] for n in held_out]))
+            result["models"][key] = {"size_bytes": args.nncf.stat().st_size, "deviation": dev, "file": str(args.nncf),
+                                     "quantization": nncf_quantization(args.nncf)}
+            print(f"{key}: mean abs diff {dev['mean_abs_px']:.4f} px, share > 1 px {100 * dev['share_gt_1px']:.3f}%, "
+                  f"max {dev['max_abs_px']:.3f} px over {dev['pairs']} pairs")
+            continue
         if mode in ("openvino", "noise"):
             key = f"{mode}_{scope}"
             sessions[key] = (OpenVinoSession(fp32, args.threads, scope) if mode == "openvino"

@@ -23,10 +23,10 @@ first, with its basis (the latency files it was measured from, or "assumed" and 
 **The resolver** (:func:`resolve_fast`) takes the CPU class of
 :func:`dtd_runtime.backends.capabilities.cpu_capabilities` and walks that class's speed order:
 the first mode that passes the contract and runs here (its backend installed, the CPU has what
-it needs, its model file exists: the model itself, or for ``model_file: "int8"`` the
-``<name>.int8.onnx`` that ``dtd-export --quantize int8`` writes beside it, quantized the way
-the contract measured and from the same weights) is chosen, and one INFO line says what and
-why. Users measure their own model with ``benchmarks/int8_deviation.py --write-contract`` and
+it needs, its model file exists: the model itself, or for an int8 ``model_file`` the file
+beside it (:data:`MODEL_FILES`: ``<name>.int8.onnx`` that ``dtd-export --quantize int8`` writes,
+``<name>.nncf_int8.onnx`` of ``benchmarks/nncf_int8.py``), quantized the way the contract
+measured and from the same weights) is chosen, and one INFO line says what and why. Users measure their own model with ``benchmarks/int8_deviation.py --write-contract`` and
 pass the file (``fast_contract=``, ``--fast-contract``).
 """
 
@@ -40,6 +40,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
+from dtd_runtime.backends import NETWORK_BACKENDS as _BACKENDS
 from dtd_runtime.backends import capabilities as cpu
 from dtd_runtime.backends.capabilities import CPU_CLASSES, CpuCapabilities
 from dtd_runtime.contract import ENCODER_OUTPUTS, MODEL_PRECISIONS, PRECISIONS, ModelContract, parse_contract
@@ -55,21 +56,34 @@ CONTRACT_FORMAT_VERSION = 1
 DEFAULT_LIMITS = {"epe_relative_max": 0.02, "bad3_points_max": 0.5}
 #: what a mode may need beyond its backend -> words for a skip reason
 NEEDS = {"native_bf16": "native bf16 on this CPU", "encoder_outputs": "a model that names the encoder outputs"}
-#: which model file a mode runs: the model given, or its int8 version beside it
-MODEL_FILES = ("fp32", "int8")
+#: which model file a mode runs -> the suffix of its name beside the model ("": the model given):
+#: ``int8``: ``dtd-export --quantize int8`` (onnxruntime dynamic or static QDQ); ``nncf-int8``:
+#: ``benchmarks/nncf_int8.py`` (NNCF post-training QDQ, OpenVINO's int8 kernels)
+MODEL_FILES = {"fp32": "", "int8": ".int8", "nncf-int8": ".nncf_int8"}
 #: largest contract file read, bytes
 MAX_CONTRACT_BYTES = 4_000_000
-_BACKENDS = ("onnx", "openvino")
 
 
 class FastContractError(UsageError):
     """A fast-mode contract table that is missing, not JSON, or not a valid table (names the file and the field)."""
 
 
-def int8_path(model: str | os.PathLike) -> Path:
-    """Where ``dtd-export --quantize int8`` writes the int8 version of ``model``: ``<stem>.int8<suffix>`` beside it."""
+def int8_path(model: str | os.PathLike, kind: str = "int8") -> Path:
+    """The int8 version of ``model`` beside it: ``<stem>.int8<suffix>`` (what ``dtd-export --quantize int8``
+    writes) or, for ``kind="nncf-int8"``, ``<stem>.nncf_int8<suffix>``."""
     p = Path(model)
-    return p.with_name(p.stem + ".int8" + (p.suffix or ".onnx"))
+    return p.with_name(p.stem + MODEL_FILES[kind] + (p.suffix or ".onnx"))
+
+
+def quantization_matches(have: Mapping[str, Any], want: Mapping[str, str]) -> bool:
+    """Whether an int8 file's ``dtd.quantization_deviation`` is what ``want`` asks: each value of ``want``
+    is the field's value or its first word ("dynamic" matches "dynamic: encoder weight MatMuls ...",
+    "nncf" matches "nncf 3.4.0 post-training ...")."""
+    for key, value in want.items():
+        field = str(have.get(key, ""))
+        if field != value and field.replace(":", " ").split(" ")[0] != value:
+            return False
+    return True
 
 
 @dataclass(frozen=True)
@@ -81,7 +95,8 @@ class FastMode:
     precision: str  # one of dtd_runtime.contract.PRECISIONS
     model_file: str  # one of MODEL_FILES
     needs: tuple[str, ...] = ()
-    #: for model_file "int8": {"mode": "dynamic"|"static", "scope": "encoder"|"all"} the int8 file must have
+    #: for an int8 model_file: what its ``dtd.quantization_deviation`` must say (:func:`quantization_matches`),
+    #: e.g. {"mode": "dynamic", "scope": "encoder"} or {"mode": "static", "tool": "nncf"}
     quantization: Mapping[str, str] | None = None
     #: the fp32 reference every change is measured against (passes by definition)
     reference: bool = False
@@ -197,12 +212,12 @@ def _mode(name: str, raw: Any, table: dict, path: str) -> FastMode:
     if unknown:
         raise _err(path, f"{where}.needs has {unknown[0]!r}, expected among {', '.join(map(repr, NEEDS))}")
     quant = raw.get("quantization")
-    if model_file == "int8":
-        quant = _obj(quant, path, f"{where}.quantization (a mode running the int8 file says how it was quantized)")
-        if not all(isinstance(quant.get(k), str) for k in ("mode", "scope")):
-            raise _err(path, f"{where}.quantization needs string 'mode' and 'scope'")
+    if model_file != "fp32":
+        quant = _obj(quant, path, f"{where}.quantization (a mode running an int8 file says how it was quantized)")
+        if not isinstance(quant.get("mode"), str) or not all(isinstance(v, str) for v in quant.values()):
+            raise _err(path, f"{where}.quantization needs a string 'mode' (and string values)")
     elif quant is not None:
-        raise _err(path, f"{where}.quantization is only for model_file 'int8'")
+        raise _err(path, f"{where}.quantization is only for an int8 model_file")
     task = _obj(raw.get("task", {}), path, f"{where}.task")
     for set_name, f in task.items():
         f = _obj(f, path, f"{where}.task.{set_name}")
@@ -330,7 +345,7 @@ def _model_contract(path: Path) -> ModelContract:
 
 def _int8_file(mode: FastMode, model: Path, own: ModelContract) -> tuple[Path | None, str]:
     """(the int8 file to run, "") or (None, why not): the model itself if int8, else the file beside it."""
-    path = model if own.precision == "int8" else int8_path(model)
+    path = model if own.precision == "int8" else int8_path(model, mode.model_file)
     if own.precision != "int8":
         if not path.is_file():
             return None, f"no {path.name} beside the model"
@@ -347,11 +362,9 @@ def _int8_file(mode: FastMode, model: Path, own: ModelContract) -> tuple[Path | 
     else:
         q = own
     want = mode.quantization or {}
-    have_mode = str(q.quantization_deviation.get("mode", "")).split(":")[0].strip()
-    have_scope = str(q.quantization_deviation.get("scope", ""))
-    if (have_mode, have_scope) != (want.get("mode"), want.get("scope")):
-        return None, (f"{path.name} is quantized {have_mode or '?'}/{have_scope or '?'}, the contract measured "
-                      f"{want.get('mode')}/{want.get('scope')}")
+    if not quantization_matches(q.quantization_deviation, want):
+        have = "/".join(str(q.quantization_deviation.get(k, "?")).replace(":", " ").split(" ")[0] or "?" for k in want)
+        return None, f"{path.name} is quantized {have}, the contract measured {'/'.join(want.values())}"
     return path, ""
 
 
@@ -364,7 +377,7 @@ def _runnable(mode: FastMode, model: Path, own: ModelContract, caps: CpuCapabili
         return None, f"backend {mode.backend} not installed"
     if "native_bf16" in mode.needs and not caps.native_bf16:
         return None, "no native bf16 on this CPU"
-    if mode.model_file == "int8":
+    if mode.model_file != "fp32":
         path, why = _int8_file(mode, model, own)
         if path is None:
             return None, why
@@ -413,7 +426,7 @@ def resolve_fast(model: str | os.PathLike, *, backend: str | None = None,
             continue
         basis = order.basis + (f" ({order.source})" if order.source else "")
         choice = FastChoice(mode=name, backend=mode.backend, precision=mode.precision, model=str(path),
-                            model_precision="int8" if mode.model_file == "int8" else mode.precision,
+                            model_precision="int8" if mode.model_file != "fp32" else mode.precision,
                             requested_model=str(model), cpu_class=caps.cpu_class, cpu=caps.describe(),
                             order_class=order_class, order_basis=basis, figures=mode.figures(), task=mode.task,
                             deviation_px=mode.deviation_px, limits=table.limits,

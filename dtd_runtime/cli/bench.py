@@ -67,7 +67,7 @@ def format_report(r: BenchReport) -> str:
     lines.append(f"  peak RSS {r.peak_rss_mb:.0f} MiB")
     if r.fast is not None:
         f = r.fast
-        lines += [f"  fast: mode {f['mode']} = {f['backend']} {f['precision']} on {f['model']}",
+        lines += [f"  fast: mode {f['mode']} = {f['backend']} {f['model_precision']} on {f['model']}",
                   f"    CPU {f['cpu']}; speed order {f['order_class']}: {f['order_basis']}"]
         lines += [f"    skipped {mode}: {why}" for mode, why in f["skipped"]]
         m = f["measurement"]

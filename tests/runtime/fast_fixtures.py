@@ -39,6 +39,17 @@ def write_int8(path: Path, *, mode: str = "dynamic", scope: str = "encoder", hei
     answers differently from the fp32 file, so a test sees which one ran)."""
     over: dict[str, Any] = {KEY_PRECISION: "int8", KEY_QUANT_DEVIATION: json.dumps(
         {"mode": f"{mode}: encoder weight MatMuls u8s8", "scope": scope, "mean_abs_px": 0.02})}
+    return _write_int8(path, over, height, width, sha, scale)
+
+
+def write_nncf(path: Path, *, tool: str = "nncf 3.4.0 post-training quantization", scale: float = 12.0) -> Path:
+    """A tiny file labelled as benchmarks/nncf_int8.py labels its output (scale 12)."""
+    over: dict[str, Any] = {KEY_PRECISION: "int8", KEY_QUANT_DEVIATION: json.dumps(
+        {"mode": "static: NNCF QDQ (OpenVINO int8)", "tool": tool, "calibration_pairs": 8})}
+    return _write_int8(path, over, H, W, None, scale)
+
+
+def _write_int8(path: Path, over: dict, height: int, width: int, sha: str | None, scale: float) -> Path:
     if sha is not None:
         over["dtd.source_sha256"] = json.dumps({"head": sha})
     return write_model(path, height, width, scale=scale, metadata=contract_metadata(height, width, **over))
@@ -59,6 +70,9 @@ MODES = {
     "openvino-bf16-encoder": {"backend": "openvino", "precision": "bf16-encoder", "model_file": "fp32",
                               "needs": ["native_bf16", "encoder_outputs"], "deviation_px": 0.0065,
                               "task": {"held-back": _figures(0.0001, 0.0), "real": _figures(0.0002, 0.02)}},
+    "openvino-nncf-int8": {"backend": "openvino", "precision": "fp32", "model_file": "nncf-int8",
+                           "quantization": {"mode": "static", "tool": "nncf"}, "deviation_px": 0.03,
+                           "task": {"held-back": _figures(0.001, 0.1), "real": _figures(0.001, 0.0)}},
     "openvino-bf16": {"backend": "openvino", "precision": "bf16", "model_file": "fp32", "needs": ["native_bf16"],
                       "deviation_px": 0.67, "task": {"held-back": _figures(0.021, 1.59), "real": _figures(0.008, -1.69)}},
 }

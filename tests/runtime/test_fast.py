@@ -19,7 +19,7 @@ from dtd_runtime.contract import PRECISIONS
 from dtd_runtime.errors import ModelError, UsageError
 from dtd_runtime.fast import FastContractError, load_contract, parse_contract_table, resolve_fast
 from dtd_runtime.stereo import StereoDepth
-from tests.runtime.fast_fixtures import AMX, AVX2, H, VNNI, W, table, write_fp32, write_int8, write_table
+from tests.runtime.fast_fixtures import AMX, AVX2, H, VNNI, W, table, write_fp32, write_int8, write_nncf, write_table
 
 HAS_OV = importlib.util.find_spec("openvino") is not None
 
@@ -225,6 +225,23 @@ def test_an_int8_file_that_is_not_what_the_contract_measured_is_skipped(tmp_path
     assert choice.mode == "openvino-fp32" and dict(choice.skipped) == {"onnx-int8": reason}
 
 
+@pytest.mark.parametrize("tool,want,reason", [
+    ("nncf 3.4.0 post-training quantization", "openvino-nncf-int8", None),
+    ("other-quantizer 1.0", "onnx-int8", "m.nncf_int8.onnx is quantized static/other-quantizer, the contract "
+                                         "measured static/nncf"),
+])
+def test_the_nncf_file_beside_the_model(tmp_path, tool, want, reason):
+    model = write_fp32(tmp_path / "m.onnx")
+    write_int8(tmp_path / "m.int8.onnx")
+    write_nncf(tmp_path / "m.nncf_int8.onnx", tool=tool)
+    t = table()
+    t["speed_order"]["avx2"]["order"].insert(0, "openvino-nncf-int8")
+    choice = resolve_fast(model, contract=parse_contract_table(t), capabilities=AVX2)
+    assert choice.mode == want and dict(choice.skipped).get("openvino-nncf-int8") == reason
+    assert choice.model == str(tmp_path / ("m.nncf_int8.onnx" if reason is None else "m.int8.onnx"))
+    assert fast.int8_path(model, "nncf-int8") == tmp_path / "m.nncf_int8.onnx"
+
+
 def test_an_int8_model_runs_itself_and_no_fp32_mode(tmp_path, contract):
     model = write_int8(tmp_path / "q.onnx")
     choice = resolve_fast(model, contract=contract, capabilities=AVX2)
@@ -330,6 +347,7 @@ def test_each_mode_is_deterministic_across_calls_and_threads(tmp_path, monkeypat
     spec = table()["modes"][mode]
     model = write_fp32(tmp_path / "m.onnx", encoder_outputs=True)
     write_int8(tmp_path / "m.int8.onnx")
+    write_nncf(tmp_path / "m.nncf_int8.onnx")
     needs_bf16 = "native_bf16" in spec.get("needs", [])
     if needs_bf16:  # claim native bf16 so the resolver picks the mode; the backend then asks OpenVINO itself
         monkeypatch.setattr(capabilities, "cpu_capabilities", lambda: AMX)
@@ -368,7 +386,7 @@ def test_each_mode_is_deterministic_across_calls_and_threads(tmp_path, monkeypat
         np.testing.assert_array_equal(d, first.disparity)
     # the int8 file answers with its own scale (11 vs 10): the file the mode names is the one that ran
     expected = np.abs(left.astype(np.float32) - right.astype(np.float32)).mean(axis=2) / 255
-    scale = 11.0 if spec["model_file"] == "int8" else 10.0
+    scale = {"int8": 11.0, "nncf-int8": 12.0}.get(spec["model_file"], 10.0)
     valid = first.mask
     np.testing.assert_allclose(first.disparity[valid], (scale * expected)[valid], rtol=1e-2, atol=1e-2)
 

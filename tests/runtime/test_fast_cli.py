@@ -56,7 +56,7 @@ def test_clis_accept_fast_and_say_the_choice(setup, tmp_path, capsys, prog):
     out, err = capsys.readouterr()
     choice = fast.resolve_fast(model, contract=contract)
     if prog == "dtd-bench":  # in the report: configuration, why, contract figures
-        assert f"fast: mode {choice.mode} = {choice.backend} {choice.precision} on {choice.model}" in out
+        assert f"fast: mode {choice.mode} = {choice.label} on {choice.model}" in out
         assert f"contract (EPE <= +2%, bad-3 <= +0.5 points vs fp32): {choice.figures}" in out
     else:  # one line on stderr
         lines = [line for line in err.splitlines() if "precision fast" in line]
@@ -142,6 +142,34 @@ def _latency(tmp_path, p50s: dict) -> list[str]:
                                  "input": "1x3x192x320"}))
         files.append(str(f))
     return files
+
+
+def _latency_runs(tmp_path, runs: list[dict]) -> list[str]:
+    """Per-run latency files (benchmarks/latency.py's newer format: one file, every mode under "modes")."""
+    files = []
+    for i, ratios in enumerate(runs):
+        f = tmp_path / f"latency_run-{i}.json"
+        f.write_text(json.dumps({"machine": {"cpu": "AMD (test)", "date": "2026-12-17"}, "input": "1x3x192x320",
+                                 "modes": {m: {"p50": 10.0 * (i + 1) * r, "ratio_to_ort_fp32": r}
+                                           for m, r in ratios.items()}}))
+        files.append(str(f))
+    return files
+
+
+@pytest.mark.parametrize("runs,order", [
+    # run 1 is twice as slow throughout (drift): the ratios within each run decide, not the raw p50s
+    ([{"ort-fp32": 1.0, "ov-fp32": 0.70, "ort-int8-mha": 0.66, "ort-fp32-mha": 0.9},
+      {"ort-fp32": 1.0, "ov-fp32": 0.64, "ort-int8-mha": 0.68, "ort-fp32-mha": 0.9},
+      {"ort-fp32": 1.0, "ov-fp32": 0.65, "ort-int8-mha": 0.67, "ort-fp32-mha": 0.9}],
+     ("openvino-fp32", "onnx-int8", "onnx-fp32")),
+    ([{"ort-fp32": 1.0, "ov-fp32": 0.70, "ort-int8-mha": 0.66}], ("onnx-int8", "openvino-fp32", "onnx-fp32")),
+])
+def test_generator_orders_per_run_latency_files_by_their_ratios(tmp_path, runs, order):
+    from benchmarks.int8_deviation import build_contract
+
+    t = build_contract([("r.json", _result("amd", 0.0))], {"avx2": _latency_runs(tmp_path, runs)})
+    avx2 = fast.parse_contract_table(json.loads(json.dumps(t))).speed_orders["avx2"]
+    assert avx2.modes == order and avx2.basis == "measured" and "ratio to ORT fp32" in avx2.source
 
 
 @pytest.mark.parametrize("bf16_epe,bf16_passes", [(0.021, False), (0.019, True)])
