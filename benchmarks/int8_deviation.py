@@ -272,7 +272,8 @@ def speed_order_from_latency(files: list[str], modes: dict) -> dict:
            "files": [_rel(Path(f)) for f in files],
            "source": f"benchmarks/latency.py {'median p50 ratio to ORT fp32 per run' if key is ratio else 'p50'}, "
                      f"{', '.join(sorted(machines))}, input {', '.join(sorted(inputs))}: "
-                     + ", ".join(sorted(Path(f).name for f in files))}
+                     + (", ".join(sorted(Path(f).name for f in files)) if len(files) <= 3 else
+                        f"{len(files)} files, {min(Path(f).name for f in files)} ...")}
     if key is ratio:
         out["ratio_to_ort_fp32"] = {n: statistics.median(v) for n, v in ratio.items()}
     return out
@@ -348,7 +349,33 @@ def write_contract(out: Path, results: list[tuple[str, dict]], latency_args: lis
     for cls, o in table["speed_order"].items():
         print(f"speed order {cls} ({o['basis']}): {' > '.join(o['order'])}")
     print(f"wrote {out}")
+    print(contract_markdown(table))
     return table
+
+
+def contract_markdown(table: dict) -> str:
+    """The contract table as markdown (README's fast-mode table): per mode its figures, verdict and source,
+    then the speed order per CPU class."""
+    sets = list(table["task_sets"])
+    head = "| mode | runs | " + " | ".join(f"{s} EPE change | {s} bad-3 change (points)" for s in sets) + \
+        " | mean deviation px | contract | measured on |"
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for name, m in table["modes"].items():
+        src = table["measurements"].get(m.get("measurement", ""), {})
+        cells = []
+        for s in sets:
+            f = m.get("task", {}).get(s, {})
+            cells += (["-", "-"] if m.get("reference") or "epe_relative" not in f else
+                      [f"{100 * f['epe_relative']:+.2f}%", f"{f['bad3_points']:+.2f}"])
+        runs = f"{m['backend']} {m['precision'] if m['model_file'] == 'fp32' else m['model_file']}"
+        dev = "-" if m.get("deviation_px") is None else f"{m['deviation_px']:.4f}"
+        verdict = "reference" if m.get("reference") else ("passes" if m["passes"] else f"**fails** ({m['verdict']})")
+        lines.append(f"| {name} | {runs} | " + " | ".join(cells) +
+                     f" | {dev} | {verdict} | {src.get('machine', '')} {str(src.get('date', ''))[:10]} |")
+    lines += ["", "| CPU class | speed order (fastest first) | basis |", "|---|---|---|"]
+    for cls, o in table["speed_order"].items():
+        lines.append(f"| {cls} | {' > '.join(o['order'])} | {o['basis']}: {o.get('source', '')} |")
+    return "\n".join(lines)
 
 
 def _rel(path: Path) -> str:

@@ -404,3 +404,18 @@ def test_cache_dir_reaches_the_chosen_backend(tmp_path, mode):
     left, right = _pair(2)
     np.testing.assert_array_equal(first.predict(left, right).disparity, again.predict(left, right).disparity)
     assert StereoDepth(model, precision="fast", fast_contract=contract).network.cache_entry == ""
+
+
+def test_fast_imports_no_torch(tmp_path):
+    import subprocess
+    import sys
+
+    model = write_fp32(tmp_path / "m.onnx")
+    code = ("import sys; sys.modules['torch'] = None\n"
+            "from dtd_runtime.stereo import StereoDepth\n"
+            "e = StereoDepth(sys.argv[1], precision='fast')\n"
+            "assert e.fast_choice is not None and 'torch' not in [m for m in sys.modules if sys.modules[m]]\n"
+            "print(e.fast_choice.mode)")
+    proc = subprocess.run([sys.executable, "-c", code, str(model)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == resolve_fast(model).mode
