@@ -174,6 +174,33 @@ def ceiling(path: str | Path, *, threads: int = 2, runs: int = 5) -> dict:
             "skipped_nodes": skipped}
 
 
+def whole_graph(path: str | Path, threads: int) -> dict:
+    """name -> () -> None: the whole file through the runtime's backends (onnxruntime; OpenVINO fp32 if installed)."""
+    from dtd_runtime.backends.onnxruntime import OnnxBackend
+    from dtd_runtime.backends.openvino import openvino_version
+
+    from benchmarks.latency import reference_feeds
+
+    nets = {"onnxruntime": OnnxBackend(path, threads=threads)}
+    if openvino_version():
+        from dtd_runtime.backends.openvino import OpenVinoBackend
+
+        nets["openvino"] = OpenVinoBackend(path, threads=threads)
+    w, h = nets["onnxruntime"].input_size
+    feeds = reference_feeds(h, w)
+    for net in nets.values():
+        net.run_graph(feeds)  # warm
+    return {name: (lambda n: lambda: n.run_graph(feeds))(net) for name, net in nets.items()}
+
+
+def _time_whole(calls: dict, runs: int, into: dict) -> None:
+    for _ in range(runs):
+        for name, fn in calls.items():
+            t0 = time.perf_counter()
+            fn()
+            into.setdefault(name, []).append(time.perf_counter() - t0)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("model", help="fp32 ONNX export")
@@ -181,11 +208,23 @@ def main(argv=None) -> int:
     p.add_argument("--runs", type=int, default=5)
     p.add_argument("--gemm", type=int, default=2048, help="size n of the n^3 reference MatMul (0: skip)")
     p.add_argument("--json", help="output path (default benchmarks/results/ceiling_<machine>_fp32_<date>.json)")
+    p.add_argument("--whole", type=int, default=3,
+                   help="whole-graph runs per runtime before and again after the kernels (0: none); the "
+                        "whole-graph p50 over both halves is reported against the ceiling of the same run")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     from dtd_runtime.bench import machine_info, machine_slug
 
+    whole: dict[str, list[float]] = {}
+    calls = whole_graph(args.model, args.threads) if args.whole else {}
+    _time_whole(calls, args.whole, whole)
     result = ceiling(args.model, threads=args.threads, runs=args.runs)
+    _time_whole(calls, args.whole, whole)
+    if whole:
+        total = result["total_seconds"]
+        result["whole_graph"] = {name: {"times": t, "p50": float(np.median(t)),
+                                        "ratio_to_ceiling": float(np.median(t)) / total if total else None}
+                                 for name, t in whole.items()}
     if args.gemm:
         result["reference_gemm"] = {"n": args.gemm,
                                     "gflops_per_s": reference_gemm(args.gemm, args.threads, args.runs, timers())}
@@ -199,6 +238,11 @@ def main(argv=None) -> int:
     if "reference_gemm" in result:
         print(f"reference {args.gemm}^3 MatMul GFLOP/s: " + ", ".join(
             f"{k} {v:.0f}" for k, v in result["reference_gemm"]["gflops_per_s"].items()))
+    for name, w in result.get("whole_graph", {}).items():
+        if w["ratio_to_ceiling"] is None:
+            continue
+        print(f"whole graph on {name}: p50 {w['p50']:.3f} s = {w['ratio_to_ceiling']:.3f}x the kernel ceiling "
+              f"({result['total_seconds']:.3f} s) of this run")
     out = Path(args.json) if args.json else HERE / "results" / f"ceiling_{machine_slug()}_fp32_{date.today()}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")

@@ -1,17 +1,22 @@
-"""Side-by-side latency at 192x320 on N CPU threads, one run on one machine.
+"""Every mode side by side at 192x320 on N CPU threads, interleaved in one run on one machine.
 
-    python benchmarks/latency.py --model fp32.onnx [--int8 int8.onnx] [--dino W --checkpoint C]
-                                 [--threads 2] [--runs 5] [--out benchmarks/results]
+    python benchmarks/latency.py --model plain.onnx [--int8 plain.int8.onnx] [--ov-int8 dtd.nncf_int8.onnx]
+                                 [--modes a,b] [--runs 5] [--label all] [--out benchmarks/results]
 
-Each backend runs in its own subprocess (so peak RSS is its own): onnxruntime fp32, fp32 with
-the encoder attention fused into com.microsoft.MultiHeadAttention and the GELUs into BiasGelu
-(export/optimize.py, as the default export), that fused file on OpenVINO fp32 and bf16 (when the
-``[openvino]`` extra is installed; bf16-encoder when the file names the encoder outputs), int8, int8 + the same fusions, the same weights in
-torch eager fp32 and with bf16 autocast, and OpenCV SGBM. Input: the recorded Oxford night pair of ../shared/reference (or a synthetic pair).
-Every time is reported with its ratio to onnxruntime fp32 measured in the same run, since
-absolute times drift on shared machines; deviations are vs onnxruntime fp32 in input pixels.
-Writes latency_<machine>_<backend>_<date>.json per backend and prints the markdown table
-(``render_table``) that README.md shows.
+Each mode runs in its own process (so peak RSS is its own), all loaded at once and driven round
+by round: every round times one call of every mode, in an order rotated each round, so drift
+on a shared machine hits every mode alike. Modes: the straightforward export
+(``dtd-export --no-fuse-attention``) on onnxruntime, the baseline of every ratio; the same graph
+with the default export's fusions (attention in com.microsoft.MultiHeadAttention, GELUs in
+BiasGelu; export/optimize.py) on onnxruntime and on OpenVINO fp32; OpenVINO bf16 and
+bf16-encoder where the CPU has native bf16 (else listed as not run, with why); int8 (dynamic,
+the dtd-export kind) plain and fused; a static int8 file on OpenVINO (``--ov-int8``); the same
+weights in torch eager fp32 (and bf16 autocast with native bf16); OpenCV SGBM. The network
+modes run through the runtime's backends (dtd_runtime.backends). Cold start: constructing the
+backend to the first result, each process loading alone. Input: the recorded Oxford night pair
+of ../shared/reference (or a synthetic pair); deviations are vs the baseline in input pixels.
+Writes ``latency_<machine>_run-<label>_<date>.json`` and prints its markdown table
+(``render_table``), which benchmarks/README.md shows.
 """
 
 from __future__ import annotations
@@ -32,40 +37,32 @@ HERE = Path(__file__).resolve().parent
 REFERENCE = HERE.parent.parent / "shared" / "reference"
 
 
-def _pair(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+def reference_feeds(height: int, width: int) -> dict[str, np.ndarray]:
+    """{"left", "right"} of shape (1, 3, H, W): the recorded night pair of ../shared/reference at
+    192x320 (its size), else a seeded random pair."""
     ref = REFERENCE / "dtd_reference.npz"
-    if ref.is_file():
+    if ref.is_file() and (height, width) == (192, 320):
         z = np.load(ref)
-        return z["input_left_0"], z["input_right_0"]
+        return {"left": z["input_left_0"], "right": z["input_right_0"]}
     rng = np.random.default_rng(0)
-    return (rng.random((1, 3, height, width), dtype=np.float32), rng.random((1, 3, height, width), dtype=np.float32))
+    return {k: rng.random((1, 3, height, width), dtype=np.float32) for k in ("left", "right")}
 
 
-def worker(kind: str, path: str, threads: int, runs: int, warmup: int, pair_file: str, out_file: str,
-           dino: str | None, checkpoint: str | None) -> None:
-    """Runs in a fresh process: time one backend, save its disparity and timings."""
-    import time
+def _runner(kind: str, path: str, threads: int, left: np.ndarray, right: np.ndarray, dino: str | None,
+            checkpoint: str | None):
+    """() -> disparity of shape (1, 1, H, W) for one mode, loaded (the load is part of the cold start)."""
+    feeds = {"left": left, "right": right}
+    if kind.startswith("ort"):  # through the runtime's backend, as users run it
+        from dtd_runtime.backends.onnxruntime import OnnxBackend
 
-    from dtd_runtime.bench import peak_rss_mb
-
-    z = np.load(pair_file)
-    left, right = z["left"], z["right"]
-    if kind.startswith("ort"):
-        import onnxruntime as ort
-
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = threads
-        so.inter_op_num_threads = 1
-        sess = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
-        feeds = {"left": left, "right": right}
-        fn = lambda: sess.run(["disparity"], feeds)[0]  # noqa: E731
-    elif kind.startswith("ov"):  # the fused export on OpenVINO's CPU plugin, through the runtime's backend
+        net = OnnxBackend(path, threads=threads)
+        return lambda: net.run_graph(feeds)[0]
+    if kind.startswith("ov"):
         from dtd_runtime.backends.openvino import OpenVinoBackend
 
-        net = OpenVinoBackend(path, threads=threads, precision=OV_PRECISION[kind])
-        feeds = {"left": left, "right": right}
-        fn = lambda: net.run_graph(feeds)[0]  # noqa: E731
-    elif kind.startswith("torch"):
+        net = OpenVinoBackend(path, threads=threads, precision=OV_PRECISION.get(kind, "fp32"))
+        return lambda: net.run_graph(feeds)[0]
+    if kind.startswith("torch"):
         import torch
 
         import export
@@ -77,88 +74,146 @@ def worker(kind: str, path: str, threads: int, runs: int, warmup: int, pair_file
         def fn():
             with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=kind == "torch-bf16"):
                 return model(lt, rt)["disparity"].float().numpy()
-    else:  # OpenCV SGBM through the runtime, on the same 320x192 pair as uint8
-        import cv2
+        return fn
+    import cv2  # OpenCV SGBM through the runtime, on the same 320x192 pair as uint8
 
-        from dtd_runtime.stereo import StereoDepth
+    from dtd_runtime.stereo import StereoDepth
 
-        cv2.setNumThreads(threads)
-        engine = StereoDepth(backend="sgm")
-        l8 = (left[0].transpose(1, 2, 0) * 255).round().astype(np.uint8)
-        r8 = (right[0].transpose(1, 2, 0) * 255).round().astype(np.uint8)
-        fn = lambda: engine.predict(l8, r8).disparity[None, None]  # noqa: E731
-    for _ in range(warmup):
-        out = fn()
-    samples = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        out = fn()
-        samples.append(time.perf_counter() - t0)
-    np.save(out_file + ".npy", np.asarray(out, np.float32))
-    Path(out_file + ".json").write_text(json.dumps({"times": samples, "peak_rss_mb": peak_rss_mb()}))
+    cv2.setNumThreads(threads)
+    engine = StereoDepth(backend="sgm")
+    l8 = (left[0].transpose(1, 2, 0) * 255).round().astype(np.uint8)
+    r8 = (right[0].transpose(1, 2, 0) * 255).round().astype(np.uint8)
+    return lambda: engine.predict(l8, r8).disparity[None, None]
+
+
+def serve(kind: str, path: str, threads: int, pair_file: str, dino: str | None, checkpoint: str | None) -> None:
+    """Runs in a fresh process per mode: load, answer the coordinator's commands on stdin/stdout.
+
+    Prints {"cold_start_s", "load_s"} once loaded (cold start: constructing the backend to the first
+    result); then per line: "run" -> {"t": seconds of one call}; "save FILE" -> the last disparity
+    to FILE.npy and {"peak_rss_mb"}; "quit".
+    """
+    import time
+
+    from dtd_runtime.bench import peak_rss_mb
+
+    z = np.load(pair_file)
+    t0 = time.perf_counter()
+    fn = _runner(kind, path, threads, z["left"], z["right"], dino, checkpoint)
+    t1 = time.perf_counter()
+    out = fn()
+    t2 = time.perf_counter()
+    print(json.dumps({"load_s": t1 - t0, "cold_start_s": t2 - t0}), flush=True)
+    for line in sys.stdin:
+        cmd, _, arg = line.strip().partition(" ")
+        if cmd == "run":
+            t = time.perf_counter()
+            out = fn()
+            print(json.dumps({"t": time.perf_counter() - t}), flush=True)
+        elif cmd == "save":
+            np.save(arg + ".npy", np.asarray(out, np.float32))
+            print(json.dumps({"peak_rss_mb": peak_rss_mb()}), flush=True)
+        else:
+            return
+
+
+class Worker:
+    """One mode's process, driven line by line (so the modes' timed calls interleave)."""
+
+    def __init__(self, cmd: list[str], threads: int) -> None:
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                                     env={**os.environ, "OMP_NUM_THREADS": str(threads)})
+
+    def ask(self, line: str | None = None) -> dict:
+        if line is not None:
+            self.proc.stdin.write(line + "\n")
+            self.proc.stdin.flush()
+        reply = self.proc.stdout.readline()
+        if not reply:
+            raise RuntimeError(f"worker {self.proc.args[-6]} exited with {self.proc.wait()}")
+        return json.loads(reply)
+
+    def close(self) -> None:
+        try:
+            self.proc.stdin.write("quit\n")
+            self.proc.stdin.close()
+        except OSError:
+            pass
+        self.proc.wait(timeout=60)
 
 
 #: latency.py backend -> OpenVinoBackend precision
-OV_PRECISION = {"ov-fp32": "fp32", "ov-bf16": "bf16", "ov-bf16-encoder": "bf16-encoder"}
-ORDER = ["ort-fp32", "ort-fp32-mha", "ov-fp32", "ort-int8", "ort-int8-mha", "ov-bf16-encoder", "ov-bf16", "torch-fp32",
-         "torch-bf16", "sgbm"]
+OV_PRECISION = {"ov-fp32": "fp32", "ov-int8": "fp32", "ov-bf16": "bf16", "ov-bf16-encoder": "bf16-encoder"}
+ORDER = ["ort-fp32", "ort-fp32-mha", "ov-fp32", "ort-int8", "ort-int8-mha", "ov-int8", "ov-bf16-encoder", "ov-bf16",
+         "torch-fp32", "torch-bf16", "sgbm"]
 LABELS = {"ort-fp32": "onnxruntime fp32 (plain graph)", "ort-fp32-mha": "onnxruntime fp32, fused attention + GELU",
           "ort-int8": "onnxruntime int8 (dynamic, encoder MatMuls)", "ort-int8-mha": "onnxruntime int8, fused attention + GELU",
           "ov-fp32": "OpenVINO fp32, same fused file", "ov-bf16": "OpenVINO bf16 (AMX), same fused file",
           "ov-bf16-encoder": "OpenVINO bf16 ViT + fp32 head, same fused file",
+          "ov-int8": "OpenVINO int8 (NNCF static QDQ of the fused file)",
           "torch-fp32": "torch eager fp32", "torch-bf16": "torch eager bf16 autocast", "sgbm": "OpenCV SGBM (8-path)"}
+BF16_MODES = ("ov-bf16", "ov-bf16-encoder", "torch-bf16")
+
+
+def _dev(r: dict) -> str:
+    return f"{r['vs_ort_fp32_mean_px']:.2g} / {r['vs_ort_fp32_max_px']:.2g}" if "vs_ort_fp32_mean_px" in r else "n/a"
+
+
+def _order(kind: str) -> int:
+    return ORDER.index(kind) if kind in ORDER else 99
+
+
+def _render_run(r: dict) -> str:
+    """One interleaved run (a ``latency_<machine>_run-<label>_<date>.json``)."""
+    lines = ["| mode | p50 (s) | p90 (s) | min (s) | ratio to the plain export on ORT (p50) | cold start (s) | "
+             "peak RSS (MB) | mean / max diff vs ORT fp32 (px) |", "|---|---|---|---|---|---|---|---|"]
+    for kind in sorted(r["modes"], key=_order):
+        m = r["modes"][kind]
+        lines.append(f"| {LABELS.get(kind, kind)} | {m['p50']:.3f} | {m['p90']:.3f} | {m['min']:.3f} | "
+                     f"{m['ratio_to_ort_fp32']:.2f} | {m['cold_start_s']:.1f} | {m['peak_rss_mb']:.0f} | {_dev(m)} |")
+    for kind, why in sorted(r.get("not_run", {}).items(), key=lambda kv: _order(kv[0])):
+        lines.append(f"| {LABELS.get(kind, kind)} | not run | | | | | | {why} |")
+    mach = r["machine"]
+    lines.append(f"\nRun {r['label']!r}: {r['threads']} threads, input {r['input']}, {r['pair']}, p50/p90 of "
+                 f"{r['runs']} interleaved rounds (mode order rotated each round); {mach['cpu']}, onnxruntime "
+                 f"{mach['onnxruntime']}, openvino {mach.get('openvino')}, {mach['date'][:10]}. "
+                 f"Command: `{r['command']}`")
+    return "\n".join(lines)
 
 
 def render_table(paths) -> str:
-    """Markdown table from latency_*.json files of one run (README's latency table)."""
-    rows = {}
-    for p in paths:
+    """Markdown from latency_*.json files: one table per interleaved run file, and one table of the
+    older per-backend files of one run (README's latency tables)."""
+    runs, rows = [], {}
+    for p in sorted(paths):
         r = json.loads(Path(p).read_text())
-        rows[r["backend"]] = r
-    lines = ["| backend | p50 (s) | p90 (s) | ratio to ORT fp32 | mean / max diff vs ORT fp32 (px) | peak RSS (MB) |",
-             "|---|---|---|---|---|---|"]
-    for kind in sorted(rows, key=lambda k: ORDER.index(k) if k in ORDER else 99):
-        r = rows[kind]
-        dev = (f"{r['vs_ort_fp32_mean_px']:.2g} / {r['vs_ort_fp32_max_px']:.2g}" if "vs_ort_fp32_mean_px" in r
-               else "n/a")
-        lines.append(f"| {LABELS.get(kind, kind)} | {r['p50']:.3f} | {r['p90']:.3f} | {r['ratio_to_ort_fp32']:.2f} | "
-                     f"{dev} | {r['peak_rss_mb']:.0f} |")
+        if "modes" in r:
+            runs.append(r)
+        else:
+            rows[r["backend"]] = r
+    parts = [_render_run(r) for r in runs]
     if rows:
+        lines = ["| backend | p50 (s) | p90 (s) | ratio to ORT fp32 | mean / max diff vs ORT fp32 (px) | peak RSS (MB) |",
+                 "|---|---|---|---|---|---|"]
+        for kind in sorted(rows, key=_order):
+            r = rows[kind]
+            lines.append(f"| {LABELS.get(kind, kind)} | {r['p50']:.3f} | {r['p90']:.3f} | "
+                         f"{r['ratio_to_ort_fp32']:.2f} | {_dev(r)} | {r['peak_rss_mb']:.0f} |")
         any_row = next(iter(rows.values()))
         m = any_row["machine"]
         lines.append(f"\n{any_row['threads']} threads, input {any_row['input']}, {any_row['pair']}; {m['cpu']}, "
                      f"onnxruntime {m['onnxruntime']}, openvino {m.get('openvino')}, {m['date'][:10]}. Command: `{any_row['command']}`")
-    return "\n".join(lines)
+        parts.append("\n".join(lines))
+    return "\n\n".join(parts)
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--model", required=True, help="fp32 ONNX export")
-    p.add_argument("--int8", help="int8 ONNX export")
-    p.add_argument("--dino", default=str(REFERENCE / "dino_vits8_random_fp16.pth"))
-    p.add_argument("--checkpoint", default=str(REFERENCE / "dtd_head_random.pth"))
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--runs", type=int, default=5)
-    p.add_argument("--warmup", type=int, default=1)
-    p.add_argument("--skip", default="", help="comma-separated backends to skip")
-    p.add_argument("--out", default=str(HERE / "results"))
-    p.add_argument("--worker", nargs=9, help=argparse.SUPPRESS)
-    args = p.parse_args(argv)
-    if args.worker:
-        w = args.worker
-        worker(w[0], w[1], int(w[2]), int(w[3]), int(w[4]), w[5], w[6], w[7] or None, w[8] or None)
-        return 0
-
+def _models(args, tmp: Path) -> tuple[dict[str, str], dict[str, str], int]:
+    """mode -> model file for the modes this machine can run; mode -> why not for the others; fused op count."""
     import onnx
 
-    from dtd_runtime.bench import Timing, machine_info, machine_slug
     from export.optimize import fuse_contrib_ops
 
-    left, right = _pair(192, 320)
-    tmp = Path(tempfile.mkdtemp(prefix="dtd-latency-"))
-    pair_file = tmp / "pair.npz"
-    np.savez(pair_file, left=left, right=right)
-    models = {"ort-fp32": args.model}
+    models, not_run = {"ort-fp32": args.model}, {}
     fused, n = fuse_contrib_ops(onnx.load(args.model))
     onnx.save(fused, tmp / "fp32_mha.onnx")
     models["ort-fp32-mha"] = str(tmp / "fp32_mha.onnx")
@@ -167,32 +222,93 @@ def main(argv=None) -> int:
         fused8, _ = fuse_contrib_ops(onnx.load(args.int8))
         onnx.save(fused8, tmp / "int8_mha.onnx")
         models["ort-int8-mha"] = str(tmp / "int8_mha.onnx")
-    from dtd_runtime.backends.openvino import openvino_version
+    from dtd_runtime.backends.openvino import import_openvino, native_bf16, openvino_version
 
     if openvino_version():  # optional extra [openvino]
         from dtd_runtime.contract import ENCODER_OUTPUTS
 
-        models["ov-fp32"] = models["ov-bf16"] = models["ort-fp32-mha"]
-        if set(ENCODER_OUTPUTS) <= {o for node in fused.graph.node for o in node.output}:
-            models["ov-bf16-encoder"] = models["ort-fp32-mha"]
+        models["ov-fp32"] = models["ort-fp32-mha"]
+        if args.ov_int8:
+            models["ov-int8"] = args.ov_int8
+        core = import_openvino().Core()
+        if not native_bf16(core):
+            caps = list(core.get_property("CPU", "OPTIMIZATION_CAPABILITIES"))
+            why = (f"no native bf16 on this CPU (OpenVINO capabilities {caps}): the bf16 hint compiles to f32, "
+                   "the runtime refuses the mode")
+            not_run.update({"ov-bf16": why, "ov-bf16-encoder": why})
         else:
-            print(f"{args.model} does not name {ENCODER_OUTPUTS} (exported before dtd-export named them): "
-                  "no bf16-encoder row", file=sys.stderr)
-    backends = list(models) + ["torch-fp32", "torch-bf16", "sgbm"]
+            models["ov-bf16"] = models["ort-fp32-mha"]
+            if set(ENCODER_OUTPUTS) <= {o for node in fused.graph.node for o in node.output}:
+                models["ov-bf16-encoder"] = models["ort-fp32-mha"]
+            else:
+                not_run["ov-bf16-encoder"] = f"{args.model} does not name {ENCODER_OUTPUTS}"
+            models["torch-bf16"] = ""
+    else:
+        not_run["ov-fp32"] = "openvino not installed"
+    if "torch-bf16" not in models:
+        not_run["torch-bf16"] = "no native bf16 on this CPU (autocast would emulate it)"
+    models.update({"torch-fp32": "", "sgbm": ""})
+    return models, not_run, n
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--model", required=True, help="fp32 ONNX export, dtd-export --no-fuse-attention (the baseline)")
+    p.add_argument("--int8", help="int8 ONNX export of the same (dtd-export --no-fuse-attention --quantize int8)")
+    p.add_argument("--ov-int8", help="static int8 file for OpenVINO (python -m benchmarks.nncf_int8)")
+    p.add_argument("--dino", default=str(REFERENCE / "dino_vits8_random_fp16.pth"))
+    p.add_argument("--checkpoint", default=str(REFERENCE / "dtd_head_random.pth"))
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--runs", type=int, default=5, help="timed rounds (every mode once per round)")
+    p.add_argument("--warmup", type=int, default=1, help="untimed rounds after the first (cold-start) call")
+    p.add_argument("--modes", default="", help="comma-separated modes to run (default: all this machine runs); "
+                                               "the baseline ort-fp32 always runs")
+    p.add_argument("--skip", default="", help="comma-separated modes to skip")
+    p.add_argument("--label", default="all", help="run name in the result file name")
+    p.add_argument("--out", default=str(HERE / "results"))
+    p.add_argument("--serve", nargs=6, help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.serve:
+        w = args.serve
+        serve(w[0], w[1], int(w[2]), w[3], w[4] or None, w[5] or None)
+        return 0
+
+    from dtd_runtime.bench import Timing, machine_info, machine_slug
+
+    feeds = reference_feeds(192, 320)
+    left, right = feeds["left"], feeds["right"]
+    tmp = Path(tempfile.mkdtemp(prefix="dtd-latency-"))
+    pair_file = tmp / "pair.npz"
+    np.savez(pair_file, left=left, right=right)
+    models, not_run, n = _models(args, tmp)
+    wanted = set(filter(None, args.modes.split(","))) or set(models)
     skip = set(filter(None, args.skip.split(",")))
-    results = {}
-    for kind in backends:
-        if kind in skip:
-            continue
-        out = str(tmp / kind)
-        cmd = [sys.executable, str(Path(__file__).resolve()), "--model", args.model, "--worker", kind,
-               models.get(kind, ""), str(args.threads), str(args.runs), str(args.warmup), str(pair_file), out,
-               args.dino, args.checkpoint]
-        print(f"running {kind} ...", file=sys.stderr, flush=True)
-        subprocess.run(cmd, check=True, env={**os.environ, "OMP_NUM_THREADS": str(args.threads)})
-        info = json.loads(Path(out + ".json").read_text())
-        results[kind] = {**asdict(Timing.of(info["times"])), "peak_rss_mb": info["peak_rss_mb"]}
-        results[kind]["_disp"] = np.load(out + ".npy")
+    kinds = [k for k in models if k == "ort-fp32" or (k in wanted and k not in skip)]
+    workers, info = {}, {}
+    try:
+        for kind in kinds:  # one at a time, so each cold start has the machine to itself
+            print(f"loading {kind} ...", file=sys.stderr, flush=True)
+            workers[kind] = Worker([sys.executable, str(Path(__file__).resolve()), "--model", args.model, "--serve",
+                                    kind, models[kind], str(args.threads), str(pair_file), args.dino, args.checkpoint],
+                                   args.threads)
+            info[kind] = {**workers[kind].ask(), "times": []}
+        for r in range(args.warmup + args.runs):
+            order = kinds[r % len(kinds):] + kinds[:r % len(kinds)]  # rotate: no mode always runs first
+            for kind in order:
+                t = workers[kind].ask("run")["t"]
+                if r >= args.warmup:
+                    info[kind]["times"].append(t)
+            print(f"round {r + 1}: " + ", ".join(f"{k} {info[k]['times'][-1]:.2f}" if r >= args.warmup else k
+                                                  for k in kinds), file=sys.stderr, flush=True)
+        results = {}
+        for kind in kinds:
+            rss = workers[kind].ask(f"save {tmp / kind}")["peak_rss_mb"]
+            results[kind] = {**asdict(Timing.of(info[kind]["times"])), "times": info[kind]["times"],
+                             "peak_rss_mb": rss, "cold_start_s": info[kind]["cold_start_s"],
+                             "load_s": info[kind]["load_s"], "_disp": np.load(tmp / f"{kind}.npy")}
+    finally:
+        for w in workers.values():
+            w.close()
     base = results["ort-fp32"]
     ref_disp = base["_disp"]
     for kind, r in results.items():
@@ -203,19 +319,18 @@ def main(argv=None) -> int:
             r["vs_ort_fp32_mean_px"] = float(diff.mean())
             r["vs_ort_fp32_max_px"] = float(diff.max())
             r["vs_ort_fp32_share_gt_1px"] = float((diff > 1).mean())
-    common = {"machine": machine_info(), "threads": args.threads, "input": "1x3x192x320",
+    record = {"machine": machine_info(), "label": args.label, "threads": args.threads, "input": "1x3x192x320",
               "pair": "recorded oxford_night_00094 (dtd_reference.npz)"
               if (REFERENCE / "dtd_reference.npz").is_file() else "synthetic",
-              "fused_ops": n, "baseline": "ort-fp32", "baseline_p50": base["p50"],
-              "command": "python benchmarks/latency.py " + " ".join(sys.argv[1:])}
+              "runs": args.runs, "warmup": args.warmup, "fused_ops": n, "baseline": "ort-fp32",
+              "baseline_p50": base["p50"], "command": "python benchmarks/latency.py " + " ".join(sys.argv[1:] if argv is None else argv),
+              "modes": results, "not_run": not_run}
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    day = date.today().isoformat()
-    for kind, r in results.items():  # one file per backend/precision, all from this one run
-        path = out_dir / f"latency_{machine_slug()}_{kind}_{day}.json"
-        path.write_text(json.dumps({**common, "backend": kind, **r}, indent=2) + "\n")
-    print(render_table(sorted(out_dir.glob(f"latency_{machine_slug()}_*_{day}.json"))))
-    print(f"wrote {len(results)} files to {out_dir}", file=sys.stderr)
+    path = out_dir / f"latency_{machine_slug()}_run-{args.label}_{date.today().isoformat()}.json"
+    path.write_text(json.dumps(record, indent=2) + "\n")
+    print(_render_run(record))
+    print(f"wrote {path}", file=sys.stderr)
     return 0
 
 

@@ -41,15 +41,41 @@ def _load(pattern: str) -> dict:
     return json.loads(files[-1].read_text())
 
 
-def latency() -> str:
+#: the Intel Xeon (AMX) VM of 2026-12-14/15, whose tables stay as they were measured
+INTEL = "intel-xeon-processor-2c"
+#: the AMD EPYC (Zen 3, AVX2 only) VM of 2026-12-17
+AMD = "amd-epyc-2c"
+
+
+def latency(machine: str = INTEL) -> str:
     from benchmarks.latency import render_table
 
-    return render_table(newest("latency_*.json"))
+    return render_table(newest(f"latency_{machine}_*.json"))
+
+
+def latency_amd() -> str:
+    return latency(AMD)
+
+
+def latency_summary() -> str:
+    """README.md's short table: the reference AMD run's modes, p50, ratio, RSS (benchmarks/latency.py)."""
+    from benchmarks.latency import LABELS, _order
+
+    runs = [json.loads(f.read_text()) for f in newest(f"latency_{AMD}_run-all_*.json")]
+    if not runs:
+        raise FileNotFoundError(f"no latency_{AMD}_run-all_*.json")
+    r = runs[-1]
+    lines = ["| mode | p50 (s) | ratio to the plain export | peak RSS (MB) |", "|---|---|---|---|"]
+    for kind in sorted(r["modes"], key=_order):
+        m = r["modes"][kind]
+        lines.append(f"| {LABELS.get(kind, kind)} | {m['p50']:.2f} | {m['ratio_to_ort_fp32']:.2f} | "
+                     f"{m['peak_rss_mb']:.0f} |")
+    return "\n".join(lines)
 
 
 def stages() -> str:
     """onnxruntime profiler time per stage, unfused and fused fp32 (benchmarks/stages.py)."""
-    unfused, fused = _load("stages_*_fp32-unfused_*.json"), _load("stages_*_fp32_*.json")
+    unfused, fused = _load(f"stages_{INTEL}_fp32-unfused_*.json"), _load(f"stages_{INTEL}_fp32_*.json")
     peak = fused["peak_gflops"]
     lines = ["| stage | unfused fp32 (ms) | fused fp32 (ms) | share | GFLOP | GFLOP/s (fused) | "
              f"of {peak:.0f} GFLOP/s peak |", "|---|---|---|---|---|---|---|"]
@@ -66,7 +92,7 @@ def stages() -> str:
 
 def stages_openvino() -> str:
     """OpenVINO per-node counters per stage, fp32 and bf16 (benchmarks/stages.py --backend openvino)."""
-    f32, bf16 = _load("stages_*_openvino-fp32_*.json"), _load("stages_*_openvino-bf16_*.json")
+    f32, bf16 = _load(f"stages_{INTEL}_openvino-fp32_*.json"), _load(f"stages_{INTEL}_openvino-bf16_*.json")
     peak = f32["peak_gflops"]
 
     def rate(r):  # GFLOP/s only where the stage has FLOPs and OpenVINO reports its own time
@@ -87,14 +113,105 @@ def stages_openvino() -> str:
     return "\n".join(lines)
 
 
-def ceiling() -> str:
+def ceiling(machine: str = INTEL) -> str:
     """Best isolated kernel time per stage (python -m benchmarks.ceiling)."""
-    c = _load("ceiling_*.json")
+    c = _load(f"ceiling_{machine}_*.json")
     lines = ["| stage | GFLOP | best kernels (ms) | GFLOP/s |", "|---|---|---|---|"]
     for r in c["stages"]:
         lines.append(f"| {r['stage']} | {r['gflop']:.1f} | {r['seconds'] * 1e3:.0f} | {r['gflops_per_s']:.0f} |")
     lines.append(f"| total (lower bound) | {c['total_gflop']:.1f} | {c['total_seconds'] * 1e3:.0f} | "
                  f"{c['total_gflops_per_s']:.0f} |")
+    return "\n".join(lines)
+
+
+def ceiling_amd() -> str:
+    """The kernel ceiling on the AMD VM, with the whole graph of the same run against it."""
+    c = _load(f"ceiling_{AMD}_*.json")
+    lines = [ceiling(AMD), ""]
+    for name, w in c.get("whole_graph", {}).items():
+        lines.append(f"- whole graph on {name}, same run: p50 {w['p50']:.3f} s = **{w['ratio_to_ceiling']:.2f}x** "
+                     f"the ceiling ({c['total_seconds']:.3f} s)")
+    gemm = c.get("reference_gemm")
+    if gemm:
+        lines.append(f"- reference {gemm['n']}^3 MatMul: " + ", ".join(
+            f"{k} {v:.0f} GFLOP/s" for k, v in gemm["gflops_per_s"].items()))
+    lines.append(f"\n{c['machine']['cpu']}, {c['machine']['date'][:10]}. Command: `{c['command']}`")
+    return "\n".join(lines)
+
+
+#: stages_amd's columns: result file kind -> header
+AMD_STAGE_RUNS = {"onnxruntime-int8": "ORT int8, fused (fastest)", "onnxruntime-fp32": "ORT fp32, fused",
+                  "openvino-fp32": "OpenVINO fp32", "openvino-int8": "OpenVINO int8 (NNCF)"}
+
+
+def stages_amd() -> str:
+    """Time per stage on the AMD VM of the fastest modes: onnxruntime profiler / OpenVINO counters (stages.py)."""
+    runs = {}
+    for kind in AMD_STAGE_RUNS:
+        try:
+            runs[kind] = _load(f"stages_{AMD}_{kind}_*.json")
+        except FileNotFoundError:
+            continue
+    if not runs:
+        raise FileNotFoundError(f"no stages_{AMD}_*.json")
+    first = next(iter(runs.values()))
+    lines = ["| stage | GFLOP | " + " | ".join(f"{AMD_STAGE_RUNS[k]} (ms)" for k in runs) + " |",
+             "|---|---|" + "---|" * len(runs)]
+    by_stage = {k: {r["stage"]: r for r in v["stages"]} for k, v in runs.items()}
+    for r in first["stages"]:
+        cells = " | ".join(f"{by_stage[k][r['stage']]['seconds'] * 1e3:.0f}" for k in runs)
+        lines.append(f"| {r['stage']} | {r['gflop']:.1f} | {cells} |")
+    totals = {k: sum(r["seconds"] for r in v["stages"]) for k, v in runs.items()}
+    gflop = sum(r["gflop"] for r in first["stages"])
+    lines.append(f"| total ({gflop:.0f} GFLOP) | | " + " | ".join(
+        f"{t * 1e3:.0f} ({gflop / t:.0f} GFLOP/s)" for t in totals.values()) + " |")
+    lines.append(f"\n{first['machine']['cpu']}, {first['machine']['date'][:10]}, mean of {first['runs']} runs "
+                 "(onnxruntime: profiler kernel time; OpenVINO: per-node counters). Commands: " +
+                 "; ".join(f"`{v['command']}`" for v in runs.values()))
+    return "\n".join(lines)
+
+
+def coldstart_amd() -> str:
+    """Construct-to-first-result of each backend, no cache / first start / warm cache (benchmarks/coldstart.py)."""
+    c = _load(f"coldstart_{AMD}_*.json")
+    lines = ["| mode | model | load, no cache (s) | load, warm cache (s) | cold start, no cache (s) | "
+             "first start, empty cache (s) | cold start, warm cache (s) |", "|---|---|---|---|---|---|---|"]
+    for mode, r in c["modes"].items():
+        lines.append(f"| {mode} | {Path(r['model']).name} | {r['none_load_s']:.2f} | {r['warm_load_s']:.2f} | "
+                     f"{r['none_cold_start_s']:.2f} | {r['first_cold_start_s']:.2f} | {r['warm_cold_start_s']:.2f} |")
+    lines.append(f"\nBest of the starts of each kind; {c['machine']['cpu']}, {c['machine']['date'][:10]}. "
+                 f"Command: `{c['command']}`")
+    return "\n".join(lines)
+
+
+def levers_amd() -> str:
+    """Runtime levers on the AMD VM, onnxruntime and OpenVINO (benchmarks/ort_levers.py)."""
+    lines = ["| runtime | variant | session start (s) | p50 (s) | p90 (s) | vs the first row |", "|---|---|---|---|---|---|"]
+    cmds = []
+    for runtime in ("onnxruntime", "openvino"):
+        files = [f for f in newest(f"levers_{AMD}_*.json") if json.loads(f.read_text())["runtime"] == runtime]
+        if not files:
+            continue
+        r = json.loads(files[-1].read_text())
+        cmds.append(f"`{r['command']}`")
+        for name, v in r["results"].items():
+            lines.append(f"| {runtime} | {name} | {v['session_start_s']:.2f} | {v['p50']:.3f} | {v['p90']:.3f} | "
+                         f"{v['ratio_to_first']:.3f}x |")
+    lines.append(f"\nCommands: {'; '.join(cmds)}")
+    return "\n".join(lines)
+
+
+def prepost_amd() -> str:
+    """StereoDepth.predict's own cost around the network (benchmarks/prepost.py)."""
+    c = _load(f"prepost_{AMD}_*.json")
+    lines = ["| size | input | rectify (ms) | preprocess (ms) | postprocess (ms) | depth (ms) | around the network (ms) |",
+             "|---|---|---|---|---|---|---|"]
+    for r in c["rows"]:
+        m = r["ms"]
+        lines.append(f"| {r['size']} | {r['input']} | {m['rectify']:.1f} | {m['preprocess']:.1f} | "
+                     f"{m['postprocess']:.1f} | {m['depth']:.1f} | {m['around_network']:.1f} |")
+    lines.append(f"\nMedian of {c['runs']} calls, {c['threads']} threads; {c['machine']['cpu']}, "
+                 f"{c['machine']['date'][:10]}. Command: `{c['command']}`")
     return "\n".join(lines)
 
 
@@ -124,10 +241,24 @@ def parity() -> str:
     return render_table(_load("parity_*.json"))
 
 
+def _or_missing(render: Callable[[], str]) -> Callable[[], str]:
+    """``render``, or a line saying that its results are not measured yet (no result file)."""
+    def wrapped() -> str:
+        try:
+            return render()
+        except FileNotFoundError as exc:
+            return f"(not measured yet: {exc})"
+    return wrapped
+
+
 TABLES: dict[Path, dict[str, Callable[[], str]]] = {
-    HERE / "README.md": {"latency": latency, "stages": stages, "stages-openvino": stages_openvino,
+    HERE / "README.md": {"latency-amd": latency_amd, "coldstart-amd": _or_missing(coldstart_amd),
+                         "levers-amd": _or_missing(levers_amd), "ceiling-amd": ceiling_amd,
+                         "stages-amd": _or_missing(stages_amd), "prepost-amd": _or_missing(prepost_amd),
+                         "latency": latency, "stages": stages, "stages-openvino": stages_openvino,
                          "ceiling": ceiling, "eval-sgm": eval_sgm, "sgm-accuracy": sgm_accuracy},
     HERE.parent / "models" / "README.md": {"parity": parity},
+    HERE.parent / "README.md": {"latency-summary": latency_summary},
 }
 
 

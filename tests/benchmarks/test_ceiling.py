@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -86,3 +87,19 @@ def test_timers_return_a_positive_time(timer):
     one = one_node_model(node, {"a": [64, 64], "w": [64, 64]}, {"w"}, [helper.make_opsetid("", 17)])
     t = timer(one, 1, 2)
     assert math.isfinite(t) and t > 0
+
+
+def test_main_times_the_whole_graph_in_the_same_run(tmp_path):
+    """--whole N: each runtime runs the whole file N times before and N after the kernels; JSON has both halves."""
+    from benchmarks import ceiling as ceiling_mod
+    from tests.runtime.test_model_cache import conv_model
+
+    model = conv_model(tmp_path / "m.onnx")
+    out = tmp_path / "c.json"
+    assert ceiling_mod.main([str(model), "--runs", "1", "--gemm", "0", "--whole", "2", "--threads", "1",
+                             "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert "onnxruntime" in r["whole_graph"]
+    for w in r["whole_graph"].values():
+        assert len(w["times"]) == 4 and w["p50"] > 0
+        assert r["total_seconds"] > 0 and w["ratio_to_ceiling"] == pytest.approx(w["p50"] / r["total_seconds"])
