@@ -69,7 +69,8 @@ def ort_variants(model: str, threads: int, feeds: dict, tmp: str) -> tuple[dict,
     outs = {o.name: np.empty([d if isinstance(d, int) else 1 for d in o.shape], np.float32) for o in sess_b.get_outputs()}
     for name, buf in outs.items():
         binding.bind_output(name, "cpu", 0, np.float32, list(buf.shape), buf.ctypes.data)
-    calls["level=all + IO binding, preallocated outputs"] = lambda: sess_b.run_with_iobinding(binding)
+    # the bound output buffers must outlive this function: the lambda holds them
+    calls["level=all + IO binding, preallocated outputs"] = lambda _keep=(outs, feeds): sess_b.run_with_iobinding(binding)
     for name, cfg in (("level=all, denormals as zero", {"session.set_denormal_as_zero": "1"}),
                       ("level=all, no spinning", {"session.intra_op.allow_spinning": "0"})):
         s, starts[name] = _session(model, _options(threads, "all", **cfg))
