@@ -22,7 +22,14 @@ The goal is ``bag / inference - 1 <= 5 %`` over the whole run (``overhead_bag_vs
 the bag's fixed costs included); exit code 1 otherwise. The fixed costs (rosbags opening the
 bag, scanning it, writing its index and metadata.yaml) do not grow with the bag: per pair, a bag
 costs ``(bag - bag1) / (pairs - 1)`` (``overhead_bag_per_pair_vs_inference`` against
-``inference / pairs``), and ``bag_fixed_s = bag1 - that``.
+``inference / pairs``), and ``bag_fixed_s = bag1 - that``. ``overhead_bag_vs_inference_median_paired``: the median over
+repeats of each repeat's bag / inference (both measured back to back).
+``overhead_bag_outside_stereodepth_median``: within each bag run, its wall time over its own
+StereoDepth time (``BagSummary.mean_latency_s``), median over repeats: what the bag path adds
+around inference, free of the load changing between runs; ``stereodepth_in_bag_vs_inference``:
+the bag runs' StereoDepth time against the inference path's (the output thread's interference). ``cpu_overhead_bag_vs_inference`` compares the process CPU time
+(all threads): the extra work, which the bag path's output thread does beside the inference.
+On a shared machine, run it at a raised priority (``nice -n -10``) when the other jobs are niced.
 """
 
 from __future__ import annotations
@@ -30,6 +37,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
+import os
 import shutil
 import sys
 import tempfile
@@ -79,12 +87,15 @@ def run_files(engine: StereoDepth, files: list[tuple[Path, Path]], out: Path) ->
     return time.perf_counter() - t0
 
 
-def run_bag(engine: StereoDepth, bag: Path, out: Path) -> float:
+def run_bag(engine: StereoDepth, bag: Path, out: Path, stereo: list[float] | None = None) -> float:
+    """Wall time of ``process_bag``; appends its StereoDepth time (sum over the pairs) to ``stereo``."""
     shutil.rmtree(out, ignore_errors=True)
     t0 = time.perf_counter()
     summary = process_bag(bag, out, engine, LEFT, RIGHT, progress=False)
     elapsed = time.perf_counter() - t0
     assert summary.pairs_done and not summary.skipped, summary.lines()
+    if stereo is not None:
+        stereo.append(summary.mean_latency_s * summary.pairs_done)
     return elapsed
 
 
@@ -112,34 +123,62 @@ def measure(name: str, make_engine, calib, pairs, files, bags, folder: Path, rep
     calibrated.predict(*pairs[0])  # warm-up (first onnxruntime run, SGBM allocation)
     plain.predict(*pairs[0])
     times: dict[str, list[float]] = {k: [] for k in PATHS}
+    cpu: dict[str, list[float]] = {k: [] for k in PATHS}  # process CPU time (all threads, user + system)
+    stereo_in_bag: list[float] = []  # the bag runs' own StereoDepth time (BagSummary.mean_latency_s * pairs)
     (folder / "files_out").mkdir(exist_ok=True)
     runs = {"inference": lambda: run_inference(calibrated, pairs),
             "files": lambda: run_files(calibrated, files, folder / "files_out"),
-            "bag": lambda: run_bag(plain, bags[0], folder / "out"),
+            "bag": lambda: run_bag(plain, bags[0], folder / "out", stereo_in_bag),
             "bag1": lambda: run_bag(plain, bags[1], folder / "out")}
+    def timed(path: str) -> None:
+        c0 = _cpu_seconds()
+        times[path].append(runs[path]())
+        cpu[path].append(_cpu_seconds() - c0)
+
     for rep in range(repeats):
         k = rep % 3  # rotate inference / files / bag+bag1, so drift hits every path alike
         for path in (PATHS[k:3] + PATHS[:k]):
-            times[path].append(runs[path]())
+            timed(path)
             if path == "bag":
-                times["bag1"].append(runs["bag1"]())
+                timed("bag1")
     best = {k: min(v) for k, v in times.items()}
     n = len(pairs)
     per_pair = (best["bag"] - best["bag1"]) / (n - 1) if n > 1 else float("nan")
     row = {"engine": name, "backend": calibrated.backend, "provider": calibrated.provider,
            "precision": calibrated.precision, "pairs": n, "repeats": repeats,
-           "seconds_min": best, "seconds_all": times,
+           "seconds_min": best, "seconds_all": times, "cpu_seconds_all": cpu,
+           "bag_stereodepth_seconds_all": stereo_in_bag,
            "pairs_per_s": {k: n / best[k] for k in PATHS[:3]},
            "bag_per_pair_s": per_pair, "bag_fixed_s": best["bag1"] - per_pair,
            "overhead_bag_vs_inference": best["bag"] / best["inference"] - 1,
            "overhead_bag_per_pair_vs_inference": per_pair / (best["inference"] / n) - 1,
            "overhead_files_vs_inference": best["files"] / best["inference"] - 1,
-           "overhead_bag_vs_files": best["bag"] / best["files"] - 1}
+           "overhead_bag_vs_files": best["bag"] / best["files"] - 1,
+           # the same repeat's bag / inference, median over repeats (robust to load that changes between repeats)
+           "overhead_bag_vs_inference_median_paired": float(np.median(np.array(times["bag"])
+                                                                      / np.array(times["inference"]))) - 1,
+           # within each bag run: the time around its StereoDepth calls (reading, decoding, pairing, fixed
+           # costs, waiting for the output thread) over those calls, median over repeats; and the bag's
+           # StereoDepth time against the inference path's (the output thread slowing inference down)
+           "overhead_bag_outside_stereodepth_median": float(np.median(np.array(times["bag"]) / np.array(stereo_in_bag)))
+           - 1,
+           "stereodepth_in_bag_vs_inference": min(stereo_in_bag) / best["inference"] - 1,
+           # extra CPU work of the bag path (its output thread overlaps the next pair's inference)
+           "cpu_overhead_bag_vs_inference": min(cpu["bag"]) / min(cpu["inference"]) - 1}
     print(f"{name}: inference {n / best['inference']:.2f} pairs/s, files {n / best['files']:.2f}, bag "
           f"{n / best['bag']:.2f}; bag overhead {row['overhead_bag_vs_inference'] * 100:+.1f} % over inference, "
           f"per pair {row['overhead_bag_per_pair_vs_inference'] * 100:+.1f} % (fixed {row['bag_fixed_s']:.2f} s "
-          f"per bag), {row['overhead_bag_vs_files'] * 100:+.1f} % over files", flush=True)
+          f"per bag), {row['overhead_bag_vs_files'] * 100:+.1f} % over files; median of the repeats' bag / "
+          f"inference {row['overhead_bag_vs_inference_median_paired'] * 100:+.1f} %; around StereoDepth "
+          f"{row['overhead_bag_outside_stereodepth_median'] * 100:+.1f} %, its StereoDepth vs inference "
+          f"{row['stereodepth_in_bag_vs_inference'] * 100:+.1f} %; CPU time "
+          f"{row['cpu_overhead_bag_vs_inference'] * 100:+.1f} %", flush=True)
     return row
+
+
+def _cpu_seconds() -> float:
+    t = os.times()
+    return t.user + t.system
 
 
 def _size(text: str) -> tuple[int, int]:

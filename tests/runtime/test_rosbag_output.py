@@ -201,3 +201,8 @@ def test_bag_throughput_benchmark_runs_without_pytest(tmp_path):
     per_pair = best["bag"] - best["bag1"]  # 2 pairs: one more pair than bag1
     assert row["overhead_bag_per_pair_vs_inference"] == pytest.approx(per_pair / (best["inference"] / 2) - 1)
     assert row["bag_fixed_s"] == pytest.approx(best["bag1"] - per_pair)
+    stereo = np.array(row["bag_stereodepth_seconds_all"])  # the bag runs' own StereoDepth time, < their wall time
+    assert stereo.shape == (2,) and (0 < stereo).all() and (stereo < np.array(row["seconds_all"]["bag"])).all()
+    assert row["overhead_bag_outside_stereodepth_median"] == pytest.approx(
+        np.median(np.array(row["seconds_all"]["bag"]) / stereo) - 1)
+    assert sorted(row["cpu_seconds_all"]) == sorted(row["seconds_all"])
