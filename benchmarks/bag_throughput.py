@@ -37,7 +37,6 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
-import os
 import shutil
 import sys
 import tempfile
@@ -164,7 +163,7 @@ def measure(name: str, make_engine, calib, pairs, files, bags, folder: Path, rep
            - 1,
            "stereodepth_in_bag_vs_inference": min(stereo_in_bag) / best["inference"] - 1,
            # extra CPU work of the bag path (its output thread overlaps the next pair's inference)
-           "cpu_overhead_bag_vs_inference": min(cpu["bag"]) / min(cpu["inference"]) - 1}
+           "cpu_overhead_bag_vs_inference": min(cpu["bag"]) / max(min(cpu["inference"]), 1e-9) - 1}
     print(f"{name}: inference {n / best['inference']:.2f} pairs/s, files {n / best['files']:.2f}, bag "
           f"{n / best['bag']:.2f}; bag overhead {row['overhead_bag_vs_inference'] * 100:+.1f} % over inference, "
           f"per pair {row['overhead_bag_per_pair_vs_inference'] * 100:+.1f} % (fixed {row['bag_fixed_s']:.2f} s "
@@ -177,8 +176,7 @@ def measure(name: str, make_engine, calib, pairs, files, bags, folder: Path, rep
 
 
 def _cpu_seconds() -> float:
-    t = os.times()
-    return t.user + t.system
+    return time.process_time()  # the process's CPU time, all threads, user + system
 
 
 def _size(text: str) -> tuple[int, int]:
