@@ -162,12 +162,13 @@ RESULT_MODES = {
 
 def nncf_quantization(path: Path) -> dict:
     """What the fast mode requires of a ``.nncf_int8.onnx`` file: its ``dtd.quantization_deviation``
-    mode's first word and the tool's ("static", "nncf")."""
+    mode's first word ("static") and the whole tool line (NNCF version, preset, scope: another preset or
+    scope is another configuration, with figures of its own)."""
     from dtd_runtime.backends.model_file import read_model_file
     from dtd_runtime.contract import parse_contract
 
     q = parse_contract(read_model_file(path, 1)[1], source=str(path)).quantization_deviation
-    return {k: str(q.get(k, "")).replace(":", " ").split(" ")[0] for k in ("mode", "tool")}
+    return {"mode": str(q.get("mode", "")).replace(":", " ").split(" ")[0], "tool": str(q.get("tool", ""))}
 
 
 def task_label(folder: str) -> str:

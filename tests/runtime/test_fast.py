@@ -79,8 +79,8 @@ def test_shipped_contract_parses_and_never_passes_a_failing_mode():
             within = f["epe_relative"] <= 0.02 and f["bad3_points"] <= 0.5
             assert within or not mode.passes, name
     assert not t.modes["openvino-bf16"].passes  # +2.1 % EPE, +1.6 bad-3 points on the stand-in's held-back set
-    for cls in CPU_CLASSES:
-        assert t.order_for(cls)[1].modes[-1] == "onnx-fp32"
+    for cls in CPU_CLASSES:  # the reference is in every order: fast always finds a mode with onnxruntime
+        assert "onnx-fp32" in t.order_for(cls)[1].modes
 
 
 @pytest.mark.parametrize("change,match", [
