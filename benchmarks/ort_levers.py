@@ -111,7 +111,10 @@ def main(argv=None) -> int:
     p.add_argument("--warmup", type=int, default=1)
     p.add_argument("--json")
     args = p.parse_args(argv)
-    from benchmarks.latency import reference_feeds
+    try:
+        from benchmarks.latency import reference_feeds
+    except ModuleNotFoundError:  # run as a script (python benchmarks/ort_levers.py): its folder is on sys.path
+        from latency import reference_feeds
 
     shape = [d if isinstance(d, int) else 1 for d in
              ort.InferenceSession(args.model, providers=["CPUExecutionProvider"]).get_inputs()[0].shape]
