@@ -101,11 +101,14 @@ def load_into(module: torch.nn.Module, state: Mapping[str, torch.Tensor], path: 
 
 
 def load_head_weights(model: torch.nn.Module, state: Mapping[str, torch.Tensor], path: str | os.PathLike) -> None:
-    """Load DTD head weights (our key names, no ``encoder.*``) into a DTDNet strictly."""
+    """Load DTD head weights (our key names) into a DTDNet strictly: the head and, when its config
+    trains the last encoder blocks (``trainable_encoder_blocks``), those blocks' ``encoder.blocks.N.*``,
+    which replace the encoder file's (so load the encoder first). Exactly the keys of
+    ``model.head_state_dict()``; anything else is a ModelError."""
     full = model.state_dict()
-    expected = {k: v for k, v in full.items() if not k.startswith("encoder.")}
+    expected = model.head_state_dict()
     check_state(expected, state, path, "DTD head")
-    merged = {k: v for k, v in full.items() if k.startswith("encoder.")}
+    merged = dict(full)
     merged.update({k: v.to(expected[k].dtype) for k, v in state.items()})
     model.load_state_dict(merged, strict=True)
 
@@ -200,8 +203,9 @@ class Checkpoint:
 def save_checkpoint(path: str | os.PathLike, model: torch.nn.Module, config: DTDConfig, *,
                     optimizer: torch.optim.Optimizer | None = None, step: int = 0,
                     extra: Mapping[str, Any] | None = None) -> None:
-    """Write a package checkpoint atomically: head weights, config, optimizer state, step."""
-    head = {k: v.detach().cpu() for k, v in model.state_dict().items() if not k.startswith("encoder.")}
+    """Write a package checkpoint atomically: head weights (with the trained encoder blocks, if
+    any: ``model.head_state_dict()``), config, optimizer state, step."""
+    head = {k: v.detach().cpu() for k, v in model.head_state_dict().items()}
     payload: dict[str, Any] = {"format": PACKAGE_FORMAT, "config": config.to_dict(), "model": head, "step": int(step)}
     if optimizer is not None:
         payload["optimizer"] = optimizer.state_dict()

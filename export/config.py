@@ -41,6 +41,7 @@ class DTDConfig:
     split_block: int = 6  # blocks run on the fine grid; its output is the fine feature, then [::2, ::2]
     layer_scale: bool = False  # DINOv2 blocks carry LayerScale (ls1/ls2.gamma)
     freeze_encoder: bool = True  # encoder computed under no_grad and never trained
+    trainable_encoder_blocks: int = 0  # last N ViT blocks trained with the head (0 = the paper: encoder frozen)
     normalization: str = "none"  # "none" (authors' test.py) or "imagenet" (their train.py)
     # --- head ----------------------------------------------------------------------------
     proj_hidden: int = 256  # projection head: 1x1 conv 384 -> 256, ReLU, 1x1 conv 256 -> 128
@@ -68,6 +69,13 @@ class DTDConfig:
             raise UsageError(f"disparity_units={self.disparity_units!r}, expected one of {DISPARITY_UNITS}")
         if not 0 < self.split_block < self.depth:
             raise UsageError(f"split_block={self.split_block} must lie in (0, depth={self.depth})")
+        if not 0 <= self.trainable_encoder_blocks <= self.depth - self.split_block:
+            raise UsageError(f"trainable_encoder_blocks={self.trainable_encoder_blocks} must lie in "
+                             f"[0, depth - split_block = {self.depth - self.split_block}] (only coarse-branch "
+                             "blocks can be trained: the fine feature stays the frozen blocks' output)")
+        if self.trainable_encoder_blocks and not self.freeze_encoder:
+            raise UsageError(f"trainable_encoder_blocks={self.trainable_encoder_blocks} needs freeze_encoder=True "
+                             "(freeze_encoder=False trains the whole encoder)")
         if self.patch_size % self.patch_stride:
             raise UsageError(f"patch_stride={self.patch_stride} must divide patch_size={self.patch_size}")
         if self.embed_dim % self.num_heads:
@@ -94,6 +102,13 @@ class DTDConfig:
                     freeze_encoder=True)
         base.update(overrides)
         return cls(**base)
+
+    @property
+    def first_trained_block(self) -> int:
+        """Index (0-based) of the first encoder block trained with the head; ``depth`` when none is."""
+        if not self.freeze_encoder:
+            return 0
+        return self.depth - self.trainable_encoder_blocks
 
     @property
     def size_multiple(self) -> int:

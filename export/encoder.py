@@ -7,6 +7,11 @@ CLS) is the *fine* feature. The grid is then subsampled [::2, ::2] (24 x 40),
 CLS kept, and blocks 7..12 run on it; their output (before the final
 LayerNorm, without CLS) is the *coarse* feature.
 
+``DTDConfig.trainable_encoder_blocks`` = N > 0 trains the last N blocks with the head (the
+coarse branch only; the patch embedding and the blocks before stay frozen): :meth:`frozen_part`
+then stops at the tokens entering the first trained block, :meth:`trained_part` runs the rest.
+The graph is the same for every N; only which weights are trained differs.
+
 Parameter names follow the official checkpoints (``cls_token``, ``pos_embed``,
 ``patch_embed.proj.*``, ``blocks.N.*``, ``norm.*``), so a DINO state dict loads
 with ``strict=True``.
@@ -129,6 +134,7 @@ class ViTEncoder(nn.Module):
         self.stride = cfg.patch_stride
         self.split_block = cfg.split_block
         self.freeze = cfg.freeze_encoder
+        self.trainable_blocks = cfg.trainable_encoder_blocks if cfg.freeze_encoder else 0
         self.patch_embed = PatchEmbed(dim, cfg.patch_size, cfg.patch_stride)
         self.cls_token = nn.Parameter(torch.zeros(1, 1, dim))
         self.pos_embed = nn.Parameter(torch.zeros(1, 1 + cfg.pretrain_grid**2, dim))
@@ -145,6 +151,8 @@ class ViTEncoder(nn.Module):
         self.register_buffer("baked_pos_embed", torch.zeros(0), persistent=False)
         if self.freeze:
             self.requires_grad_(False)
+            for blk in self.blocks[cfg.depth - self.trainable_blocks:]:
+                blk.requires_grad_(True)  # the last blocks trained with the head (trainable_encoder_blocks)
 
     def grid_size(self, height: int, width: int) -> tuple[int, int]:
         """Token grid of the strided patch convolution for an (height, width) input."""
@@ -162,8 +170,14 @@ class ViTEncoder(nn.Module):
         return interpolate_pos_embed(self.pos_embed, grid_h, grid_w)
 
     def train(self, mode: bool = True) -> "ViTEncoder":
-        # a frozen encoder stays in eval mode whatever its parent does
+        # a frozen encoder stays in eval mode whatever its parent does (no block has dropout,
+        # so the trained last blocks, if any, compute the same in either mode)
         return super().train(mode and not self.freeze)
+
+    def trained_block_keys(self) -> list[str]:
+        """State-dict keys (without ``encoder.``) of the blocks trained with the head."""
+        first = len(self.blocks) - self.trainable_blocks
+        return [k for k in self.state_dict() if k.startswith("blocks.") and int(k.split(".")[1]) >= first]
 
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Images of shape (B, 3, H, W) -> (coarse (B, C, ceil(h/2), ceil(w/2)), fine (B, C, h+1, w+1)).
@@ -171,12 +185,22 @@ class ViTEncoder(nn.Module):
         h, w is the stride grid (47 x 79 for 192 x 320); the fine feature is zero-padded by one
         row and column (48 x 80), the coarse one is the [::2, ::2] subsampled grid (24 x 40).
         """
+        return self.trained_part(*self.frozen_part(images))
+
+    def frozen_part(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """What the frozen blocks compute (under no_grad when frozen): (boundary, fine).
+
+        ``fine`` (B, C, h+1, w+1) as in :meth:`forward`. ``boundary``: with every block frozen
+        (``trainable_encoder_blocks`` 0) the coarse feature (B, C, ch, cw) itself; else the tokens
+        entering the first trained block, (B, 1 + ch*cw, C), CLS first. This is what the feature
+        cache stores.
+        """
         if self.freeze:
             with torch.no_grad():
-                return self._features(images)
-        return self._features(images)
+                return self._frozen(images)
+        return self._frozen(images)
 
-    def _features(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _frozen(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         b = images.shape[0]
         gh, gw = self.grid_size(images.shape[2], images.shape[3])
         x = self.patch_embed(images)  # [B, gh*gw, C]
@@ -189,8 +213,21 @@ class ViTEncoder(nn.Module):
         sub = fine[:, :, ::2, ::2]  # [B, C, ceil(gh/2), ceil(gw/2)]
         ch, cw = sub.shape[2], sub.shape[3]
         x = torch.cat((x[:, :1], sub.flatten(2).transpose(1, 2)), dim=1)  # [B, 1 + ch*cw, C]
-        for blk in self.blocks[self.split_block:]:
+        for blk in self.blocks[self.split_block: len(self.blocks) - self.trainable_blocks]:
             x = blk(x)
-        coarse = x[:, 1:].transpose(1, 2).reshape(b, c, ch, cw)  # [B, C, ch, cw]
         fine = F.pad(fine, (0, 1, 0, 1))  # [B, C, gh+1, gw+1], zero row and column
-        return coarse, fine
+        if self.trainable_blocks:
+            return x, fine  # [B, 1 + ch*cw, C], [B, C, gh+1, gw+1]
+        return x[:, 1:].transpose(1, 2).reshape(b, c, ch, cw), fine  # [B, C, ch, cw], [B, C, gh+1, gw+1]
+
+    def trained_part(self, boundary: torch.Tensor, fine: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(boundary, fine) of :meth:`frozen_part` -> (coarse, fine) of :meth:`forward`: runs the
+        trained last blocks on the boundary tokens (identity when every block is frozen)."""
+        if not self.trainable_blocks:
+            return boundary, fine
+        x = boundary  # [B, 1 + ch*cw, C]
+        for blk in self.blocks[len(self.blocks) - self.trainable_blocks:]:
+            x = blk(x)
+        b, _, c = x.shape
+        ch, cw = fine.shape[2] // 2, fine.shape[3] // 2  # ceil(gh/2) with fine = gh + 1 rows
+        return x[:, 1:].transpose(1, 2).reshape(b, c, ch, cw), fine  # [B, C, ch, cw]

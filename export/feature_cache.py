@@ -3,15 +3,21 @@
 With ``DTDConfig.freeze_encoder`` the encoder's output depends only on the image it sees, so the
 tensors at the encoder/head boundary (:meth:`export.model.DTDNet.encode`; ``encoder_coarse`` /
 ``encoder_fine`` in the ONNX export) are computed once per image and read back memory-mapped.
+With ``trainable_encoder_blocks`` = N > 0 (the last N blocks trained with the head) the cache
+holds what the frozen part computes (:meth:`export.model.DTDNet.encode_frozen`): the fine
+feature and the coarse-branch tokens entering the first trained block; the trained blocks run
+every step.
 
 Layout of a cache folder::
 
     manifest.json            format, dtype, and one record per encoder context (see below)
     <key>.coarse.npy         (C_enc, H/8, W/8) of one image, in the manifest's dtype
     <key>.fine.npy           (C_enc, H/4 + 1, W/4 + 1) (the encoder's zero-padded fine grid)
+    <key>.coarse_in.npy      instead of coarse.npy with trained encoder blocks: (1 + H/8*W/8, C_enc),
+                             the tokens (CLS first) entering the first trained block
 
-``key`` = sha256 of (the encoder weights' sha256, the input size H x W, the input normalisation,
-the image's float32 bytes), so a changed image, encoder or size is a different key, never a
+``key`` = sha256 of (the frozen encoder weights' sha256, the input size H x W, the input normalisation,
+the number of trained blocks when not 0, the image's float32 bytes), so a changed image, encoder or size is a different key, never a
 stale hit. ``dtype`` is "float32" (bit-exact: the head sees the same numbers as without the
 cache when the training batch is one pair, see below) or "float16" (half the disk and memory;
 the features are rounded to fp16 before the head casts them back to fp32). One folder has one
@@ -52,9 +58,14 @@ MANIFEST = "manifest.json"
 
 
 def encoder_sha256(encoder: torch.nn.Module) -> str:
-    """sha256 over the encoder's state (names, dtypes, shapes and fp32 values, in key order)."""
+    """sha256 over the encoder's frozen state (names, dtypes, shapes and fp32 values, in key order);
+    the blocks trained with the head (``trainable_encoder_blocks``) are left out, so the key of an
+    image stays the same while they train and across resumed runs."""
     digest = hashlib.sha256()
+    trained = set(encoder.trained_block_keys()) if hasattr(encoder, "trained_block_keys") else set()
     for name, value in sorted(encoder.state_dict().items()):
+        if name in trained:
+            continue
         t = value.detach().cpu().contiguous()
         digest.update(f"{name}|{t.dtype}|{tuple(t.shape)}".encode())
         digest.update(t.float().numpy().tobytes())
@@ -80,6 +91,9 @@ class FeatureCache:
         cfg = model.config
         self.context = {"encoder_sha256": encoder_sha256(model.encoder), "encoder": cfg.encoder,
                         "input_size": [cfg.input_height, cfg.input_width], "normalization": cfg.normalization}
+        self.trained_blocks = cfg.trainable_encoder_blocks
+        if self.trained_blocks:  # another boundary (tokens), so another key; absent for 0 (older caches stay valid)
+            self.context["trainable_encoder_blocks"] = self.trained_blocks
         try:
             self.root.mkdir(parents=True, exist_ok=True)
         except OSError as e:
@@ -103,6 +117,8 @@ class FeatureCache:
         if self.context not in manifest["contexts"]:
             manifest["contexts"].append(self.context)
             manifest["layout"] = {"coarse": "<key>.coarse.npy (C, H/8, W/8)",
+                                  "coarse_in": "<key>.coarse_in.npy (1 + H/8*W/8, C): tokens entering the first "
+                                               "trained block (contexts with trainable_encoder_blocks)",
                                   "fine": "<key>.fine.npy (C, H/4+1, W/4+1)",
                                   "key": "sha256(encoder_sha256, HxW, normalization, float32 image bytes)"}
             write_bytes_atomic(path, (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode())
@@ -112,14 +128,18 @@ class FeatureCache:
         digest = hashlib.sha256()
         c = self.context
         digest.update(f"{c['encoder_sha256']}|{c['input_size']}|{c['normalization']}|{tuple(image.shape)}".encode())
+        if self.trained_blocks:
+            digest.update(f"|trainable_encoder_blocks={self.trained_blocks}".encode())
         digest.update(image.detach().cpu().float().contiguous().numpy().tobytes())
         return digest.hexdigest()
 
     def _paths(self, key: str) -> tuple[Path, Path]:
-        return self.root / f"{key}.coarse.npy", self.root / f"{key}.fine.npy"
+        first = "coarse_in" if self.trained_blocks else "coarse"
+        return self.root / f"{key}.{first}.npy", self.root / f"{key}.fine.npy"
 
     def get(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
-        """(coarse, fine) of one image as float32 tensors (copies of the memory-mapped files), or None."""
+        """(coarse, fine) of one image as float32 tensors (copies of the memory-mapped files), or None;
+        with trained encoder blocks (coarse_in, fine): see :meth:`DTDNet.encode_frozen`."""
         coarse_p, fine_p = self._paths(self.key(image))
         if not (coarse_p.is_file() and fine_p.is_file()):
             self.misses += 1
@@ -146,7 +166,7 @@ class FeatureCache:
                 cached += 1
                 continue
             left, right = item["left"][None].to(device), item["right"][None].to(device)  # [1, 3, H, W]
-            coarse, fine = self.model.encode(left, right)  # [2, C, h8, w8], [2, C, h4, w4]; left first
+            coarse, fine = self.model.encode_frozen(left, right)  # [2, C, h8, w8] (or [2, 1+h8*w8, C]), [2, C, h4, w4]
             for v, key in enumerate(keys):
                 self._store(key, coarse[v], fine[v])
             computed += 1
@@ -156,7 +176,8 @@ class FeatureCache:
 
 class CachedFeatures(Dataset):
     """``dataset`` with each item's cached encoder features added, where both views are cached:
-    ``feat_coarse`` float32 (2, C, H/8, W/8) and ``feat_fine`` (2, C, H/4+1, W/4+1), left view first.
+    ``feat_coarse`` float32 (2, C, H/8, W/8) (with trained encoder blocks: the tokens entering the
+    first, (2, 1 + H/8*W/8, C)) and ``feat_fine`` (2, C, H/4+1, W/4+1), left view first.
     Items that miss carry no feature keys (their batch runs the encoder)."""
 
     def __init__(self, dataset: Dataset, cache: FeatureCache) -> None:
@@ -175,12 +196,13 @@ class CachedFeatures(Dataset):
 
 
 def batch_features(batch: Mapping[str, torch.Tensor], device) -> tuple[torch.Tensor, torch.Tensor] | None:
-    """The :meth:`DTDNet.encode` layout of a collated batch's cached features: (coarse (2B, C, h8, w8),
-    fine (2B, C, h4, w4)), the B left views first; None when the batch has none."""
+    """The :meth:`DTDNet.encode_frozen` layout of a collated batch's cached features: (coarse (2B, C, h8, w8)
+    or the coarse-branch tokens (2B, 1 + h8*w8, C), fine (2B, C, h4, w4)), the B left views first;
+    None when the batch has none."""
     if "feat_coarse" not in batch:
         return None
     out = []
     for k in ("feat_coarse", "feat_fine"):
-        f = batch[k].to(device)  # [B, 2, C, h, w]
-        out.append(torch.cat((f[:, 0], f[:, 1]), dim=0))  # [2B, C, h, w], left views first
+        f = batch[k].to(device)  # [B, 2, C, h, w] (tokens: [B, 2, N, C])
+        out.append(torch.cat((f[:, 0], f[:, 1]), dim=0))  # [2B, C, h, w] (tokens: [2B, N, C]), left views first
     return out[0], out[1]

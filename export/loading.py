@@ -32,7 +32,9 @@ class LoadedModel:
     "random" when no checkpoint supplied them, "unknown" for a file that cannot tell
     (the authors' flat layout). ``provenance``: where the encoder and the head came from
     (``{"encoder": "dino_weights" | "checkpoint" | "random", "head": "checkpoint" | "random",
-    "dino_weights": {"file", "sha256"}, "checkpoint": {"file", "sha256", "layout", "weights", "use"}}``).
+    "dino_weights": {"file", "sha256"}, "checkpoint": {"file", "sha256", "layout", "weights", "use"}}``,
+    and ``"encoder_trained_blocks": {"blocks": [7, ..., 12], "from": "checkpoint"}`` when the
+    checkpoint's config trains the last encoder blocks: those replace the DINO file's).
     """
 
     model: DTDNet
@@ -110,6 +112,11 @@ def load_model(dino_weights: str | os.PathLike | None = None,
         load_head_weights(model, checkpoint.head_state, checkpoint.path)
         weights = checkpoint.weights
         provenance.update(head="checkpoint", checkpoint={**checkpoint.describe(), "use": "weights"})
+        n = config.trainable_encoder_blocks if config.freeze_encoder else 0
+        if n and provenance["encoder"] != "checkpoint":  # the checkpoint's blocks replaced the file's
+            provenance["encoder_trained_blocks"] = {
+                "blocks": list(range(config.depth - n + 1, config.depth + 1)),  # 1-based, as the paper counts
+                "from": "checkpoint"}
     else:
         provenance["head"] = "random"
     model.eval()

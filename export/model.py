@@ -60,8 +60,10 @@ class DTDNet(nn.Module):
 
     # ------------------------------------------------------------------------------------
     def head_state_dict(self) -> dict[str, torch.Tensor]:
-        """Trainable state (everything but the frozen encoder)."""
-        return {k: v for k, v in self.state_dict().items() if not k.startswith("encoder.")}
+        """Trained state: everything but the frozen encoder, i.e. the head and, with
+        ``trainable_encoder_blocks`` > 0, the trained last encoder blocks (``encoder.blocks.N.*``)."""
+        trained = {"encoder." + k for k in self.encoder.trained_block_keys()}
+        return {k: v for k, v in self.state_dict().items() if not k.startswith("encoder.") or k in trained}
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         return [p for p in self.parameters() if p.requires_grad]
@@ -70,7 +72,7 @@ class DTDNet(nn.Module):
     def forward(self, left: torch.Tensor, right: torch.Tensor,
                 features: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict[str, torch.Tensor | list[torch.Tensor]]:
         """Left/right RGB images in [0, 1] of shape (B, 3, H, W); ``features``: their
-        :meth:`encode` output when already computed (None: run the encoder).
+        :meth:`encode_frozen` output when already computed (None: run the encoder).
 
         Returns a dict with ``disparity`` (B, 1, H, W) in input pixels, ``disparity_raw``
         (B, 1, H, W) in native units and ``mask`` (B, 1, H, W) (1 = distinctive feature),
@@ -98,23 +100,34 @@ class DTDNet(nn.Module):
         """Encoder features of both views (the encoder/head boundary, ``encoder_coarse``/``encoder_fine``
         in the ONNX export): left/right (B, 3, H, W) in [0, 1] -> (coarse (2B, C_enc, H/8, W/8),
         fine (2B, C_enc, H/4, W/4)), the left views first."""
+        return self.encoder(self._encoder_input(left, right))  # [2B, 384, H/8, W/8], [2B, 384, H/4, W/4]
+
+    def _encoder_input(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         images = torch.cat((left, right), dim=0)  # [2B, 3, H, W], both views in one encoder call
         if self.config.normalization == "imagenet":
             images = (images - self.image_mean) / self.image_std
-        return self.encoder(images)  # [2B, 384, H/8, W/8], [2B, 384, H/4, W/4]
+        return images
+
+    def encode_frozen(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """What the frozen part of the encoder computes for both views (the feature cache's content):
+        :meth:`export.encoder.ViTEncoder.frozen_part` of the images, left views first. Equal to
+        :meth:`encode` when no encoder block is trained; else (tokens entering the first trained
+        block (2B, 1 + H/8*W/8, C_enc), fine (2B, C_enc, H/4, W/4))."""
+        return self.encoder.frozen_part(self._encoder_input(left, right))
 
     def stages(self, left: torch.Tensor, right: torch.Tensor, with_train_preds: bool = False,
                features: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict:
         """Every intermediate tensor of one forward pass (used by forward and the parity tests).
 
-        ``features``: the output of :meth:`encode` for these images, computed earlier (a frozen
-        encoder's feature cache); None runs the encoder.
+        ``features``: the output of :meth:`encode_frozen` for these images, computed earlier (a
+        frozen encoder's feature cache); the trained encoder blocks, if any, run on it. None runs
+        the encoder.
         """
         cfg = self.config
         b, _, height, width = left.shape
         cfg.check_input_size(height, width)
         s: dict = {}
-        coarse, fine = self.encode(left, right) if features is None else features
+        coarse, fine = self.encode(left, right) if features is None else self.encoder.trained_part(*features)
         s["dino_coarse"], s["dino_fine"] = coarse, fine
         train_preds = []
 

@@ -51,6 +51,7 @@ from export.model import DTDNet
 
 log = logging.getLogger(__name__)
 
+LR_SCHEDULES = ("constant", "cosine")
 LAST = "last.pth"
 BEST = "best.pth"
 LOG_NAME = "train_log.jsonl"
@@ -60,7 +61,9 @@ LOG_NAME = "train_log.jsonl"
 class TrainConfig:
     """Every training choice; defaults follow the authors' train.py where they have one."""
 
-    lr: float = 1e-4  # Adam learning rate, constant (authors)
+    lr: float = 1e-4  # Adam learning rate (authors: constant); the peak of a schedule
+    lr_schedule: str = "constant"  # "constant" (authors) or "cosine": decays to 0 at the last step (see lr_at)
+    warmup_steps: int = 0  # linear warm-up from lr / warmup_steps over the first steps (either schedule)
     batch_size: int = 8  # pairs per step and per process (paper: 8)
     epochs: int = 20  # passes over the training pairs
     max_steps: int | None = None  # stop after this many optimizer steps in all (None: epochs decide)
@@ -88,10 +91,12 @@ class TrainConfig:
             raise UsageError(f"units={self.units!r}, expected one of {UNITS}")
         if not (math.isfinite(self.lr) and self.lr > 0):
             raise UsageError(f"lr must be a positive number, got {self.lr}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise UsageError(f"lr_schedule={self.lr_schedule!r}, expected one of {LR_SCHEDULES}")
         for name in ("batch_size", "epochs", "log_every"):
             if getattr(self, name) < 1:
                 raise UsageError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("num_workers", "val_every", "save_every"):
+        for name in ("num_workers", "val_every", "save_every", "warmup_steps"):
             if getattr(self, name) < 0:
                 raise UsageError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.time_limit_s is not None and not self.time_limit_s > 0:
@@ -110,6 +115,20 @@ class TrainConfig:
         out = dataclasses.asdict(self)
         out["smooth_weights"] = list(self.smooth_weights)
         return out
+
+    def lr_at(self, step: int, total_steps: int) -> float:
+        """Learning rate of optimizer step ``step`` (0-based) of a run of ``total_steps`` steps.
+
+        "constant": ``lr``. "cosine": ``lr * (1 + cos(pi * step / total_steps)) / 2``, from ``lr``
+        at step 0 towards 0 at the end. Warm-up multiplies by ``(step + 1) / warmup_steps`` while
+        ``step < warmup_steps``. A function of the step alone, so a resumed run continues the curve.
+        """
+        lr = self.lr
+        if self.lr_schedule == "cosine":
+            lr *= 0.5 * (1.0 + math.cos(math.pi * min(step, total_steps) / max(total_steps, 1)))
+        if step < self.warmup_steps:
+            lr *= (step + 1) / self.warmup_steps
+        return lr
 
 
 @dataclass(frozen=True)
@@ -466,9 +485,10 @@ class _State:
 
 def _resume_into(optimizer: torch.optim.Optimizer, payload: Mapping[str, Any], train_cfg: TrainConfig,
                  ctx: _Dist) -> _State:
-    """Optimizer state, counters and RNG states of a resumed checkpoint (the lr stays this run's)."""
+    """Optimizer state, counters and RNG states of a resumed checkpoint (the lr is this run's:
+    :meth:`TrainConfig.lr_at` sets it before every step)."""
     optimizer.load_state_dict(payload["optimizer"])
-    for group in optimizer.param_groups:  # the lr of this run (constant), not the stored one
+    for group in optimizer.param_groups:  # the lr of this run, not the stored one
         group["lr"] = train_cfg.lr
     extra = payload.get("extra", {})
     state = _State(step=int(payload["step"]), epoch=int(extra.get("epoch", 0)),
@@ -530,6 +550,7 @@ class _Run:
                                  collate_fn=collate_pairs, num_workers=train_cfg.num_workers,
                                  generator=self.loader_gen, pin_memory=ctx.device.type == "cuda")
         self.t_run = 0.0
+        self.lr = train_cfg.lr  # of the last step
 
     @classmethod
     def start(cls, model_cfg, train_cfg: TrainConfig, dataset, val_dataset, dino_weights, resume, init_checkpoint,
@@ -598,6 +619,9 @@ class _Run:
         left = batch["left"].to(dev, non_blocking=True)
         right = batch["right"].to(dev, non_blocking=True)
         self.optimizer.zero_grad(set_to_none=True)
+        self.lr = tc.lr_at(self.state.step, self.total_steps)
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.lr
         losses, _ = step_losses(self.net, self.cfg, left, right, units=tc.units, beta1=tc.beta1, beta2=tc.beta2,
                                 smooth_weights=tc.smooth_weights, features=batch_features(batch, dev))
         losses["total"].backward()
@@ -613,7 +637,7 @@ class _Run:
         if not self.rank0:
             return
         if st.step % tc.log_every == 0 or st.step == self.total_steps:
-            self.runlog.write({"kind": "train", "step": st.step, "epoch": st.epoch, "lr": tc.lr,
+            self.runlog.write({"kind": "train", "step": st.step, "epoch": st.epoch, "lr": self.lr,
                                "pairs_per_s": pairs_per_s, "time": time.time(),
                                "elapsed_s": time.perf_counter() - self.t_run, **rec})
         bar.set_description_str(f"loss {rec['total']:.4f} (photo {rec['photo_sum']:.4f} dist {rec['distance']:.4f} "

@@ -49,13 +49,19 @@ def build_parser() -> argparse.ArgumentParser:
     model.add_argument("--dino-weights", metavar="PATH", help="official DINO checkpoint for the frozen encoder")
     model.add_argument("--random-encoder", action="store_true", help="random (seeded) encoder instead of DINO weights")
     model.add_argument("--arch", choices=sorted(ARCHS), help="architecture of a new model (default vits8)")
+    model.add_argument("--trainable-encoder-blocks", type=int, metavar="N",
+                       help="train the encoder's last N blocks with the head (coarse branch; default 0: "
+                            "the paper's frozen encoder); a new model's architecture, or the authors' checkpoint's")
     model.add_argument("--checkpoint", metavar="PATH", help="initial head weights (the authors' or ours)")
     model.add_argument("--resume", metavar="PATH", help="resume from a last.pth/best.pth of dtd-train")
     run = p.add_argument_group("training")
     run.add_argument("--epochs", type=int, default=TrainConfig.epochs)
     run.add_argument("--max-steps", type=int, help="stop after this many optimizer steps in all")
     run.add_argument("--batch-size", type=int, default=TrainConfig.batch_size, help="pairs per step and per process")
-    run.add_argument("--lr", type=float, default=TrainConfig.lr, help="Adam learning rate, constant")
+    run.add_argument("--lr", type=float, default=TrainConfig.lr, help="Adam learning rate (peak of a schedule)")
+    run.add_argument("--lr-schedule", choices=("constant", "cosine"), default=TrainConfig.lr_schedule,
+                     help="constant (authors) or cosine decay to 0 at the last step (needs --max-steps or --epochs)")
+    run.add_argument("--warmup-steps", type=int, default=TrainConfig.warmup_steps, help="linear lr warm-up steps")
     run.add_argument("--units", choices=("pixels", "reference"), default=TrainConfig.units,
                      help="pixels: output is disparity in pixels (exact warp); reference: the authors' units")
     run.add_argument("--out", metavar="DIR", default=TrainConfig.out_dir, help="checkpoints and log (default %(default)s)")
@@ -88,10 +94,16 @@ def _model_config(args: argparse.Namespace) -> tuple[DTDConfig | None, DTDConfig
                 if arch_cfg.replace(disparity_units="pixels") != ckpt_cfg.replace(disparity_units="pixels", extra={}):
                     raise UsageError(f"--arch {args.arch} contradicts the architecture stored in {source!r}; "
                                      "omit --arch to use the checkpoint's")
+            n = args.trainable_encoder_blocks
+            if n is not None and n != ckpt_cfg.trainable_encoder_blocks:
+                raise UsageError(f"--trainable-encoder-blocks {n} contradicts {source!r} "
+                                 f"({ckpt_cfg.trainable_encoder_blocks}); omit it to use the checkpoint's")
             return None, ckpt_cfg, None if args.resume else ckpt
         if args.resume:
             raise UsageError(f"--resume needs a dtd-train checkpoint; {source!r} has no config (use --checkpoint)")
     cfg = ARCHS[args.arch or "vits8"]()
+    if args.trainable_encoder_blocks is not None:
+        cfg = cfg.replace(trainable_encoder_blocks=args.trainable_encoder_blocks)
     return cfg, cfg, ckpt
 
 
@@ -125,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--dino-weights and --random-encoder exclude each other")
     if not args.resume and not args.dino_weights and not args.random_encoder:
         raise UsageError("give --dino-weights PATH (the official DINO file) or --random-encoder")
-    train_cfg = TrainConfig(lr=args.lr, batch_size=args.batch_size, epochs=args.epochs, max_steps=args.max_steps,
+    train_cfg = TrainConfig(lr=args.lr, lr_schedule=args.lr_schedule, warmup_steps=args.warmup_steps, batch_size=args.batch_size, epochs=args.epochs, max_steps=args.max_steps,
                             seed=args.seed, num_workers=args.workers, units=args.units, out_dir=args.out,
                             val_fraction=args.val_fraction, val_every=args.val_every, save_every=args.save_every,
                             progress=False if args.no_progress else None, cache_features=args.cache_features,

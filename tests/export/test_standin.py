@@ -148,3 +148,51 @@ def test_feature_cache_keys_and_dtype(tmp_path):
     assert other.key(a) != cache.key(a) and "feat_coarse" not in CachedFeatures(data, other)[0]
     with pytest.raises(UsageError, match="float32 features"):
         FeatureCache(tmp_path, model, "float16")
+
+
+# ------------------------------------------------------------------------------------------
+# trained encoder blocks (DTDConfig.trainable_encoder_blocks): checkpoint -> load_model -> ONNX
+
+
+def test_trained_encoder_blocks_reach_the_loaded_and_exported_model(tmp_path):
+    """A head trained with the encoder's last block: load_model (DINO file + checkpoint) applies
+    the checkpoint's block over the file's, and the ONNX export computes with it."""
+    pytest.importorskip("onnxruntime")
+    import onnxruntime as ort
+
+    from dtd_runtime.contract import KEY_SOURCES
+    from export.loading import load_model
+    from export.onnx_export import export_onnx
+    from export.train import TrainConfig, train
+
+    cfg = DTDConfig.tiny(input_height=32, input_width=64, disparity_units="pixels", trainable_encoder_blocks=1)
+    torch.manual_seed(3)
+    dino = tmp_path / "dino.pth"
+    torch.save(DTDNet(cfg).encoder.state_dict(), dino)  # an official-layout encoder file
+    data = SyntheticStereo(2, 32, 64, seed=5, max_disp=8.0, cache=True)
+    res = train(cfg, TrainConfig(batch_size=2, lr=1e-2, max_steps=3, val_fraction=0.0, out_dir=str(tmp_path / "run"),
+                                 progress=False), data, dino_weights=dino)
+    loaded = load_model(dino, res.last_checkpoint)
+    file_state = torch.load(dino, weights_only=True)
+    enc = loaded.model.encoder.state_dict()
+    assert all(torch.equal(enc[k], res.model.encoder.state_dict()[k]) for k in enc)  # the trained block, exactly
+    assert not torch.equal(enc["blocks.3.attn.qkv.weight"], file_state["blocks.3.attn.qkv.weight"])  # it trained
+    assert all(torch.equal(enc[k], file_state[k]) for k in enc if not k.startswith("blocks.3."))  # the rest: file's
+    assert loaded.provenance["encoder_trained_blocks"] == {"blocks": [4], "from": "checkpoint"}
+
+    left, right = data[0]["left"][None], data[0]["right"][None]
+    res.model.eval()
+    with torch.no_grad():
+        want = res.model(left, right)["disparity"]
+        reverted = load_model(dino, res.last_checkpoint).model
+        reverted.encoder.load_state_dict(file_state)  # the trained head with the file's block 4
+        plain = reverted(left, right)["disparity"]
+    path = tmp_path / "m.onnx"
+    export_onnx(loaded, path)
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    names = [i.name for i in sess.get_inputs()]
+    got = sess.run(["disparity"], dict(zip(names, (left.numpy(), right.numpy()))))[0]
+    np.testing.assert_allclose(got, want.numpy(), atol=1e-3)
+    assert float(np.abs(got - plain.numpy()).max()) > 1e-2  # the trained block matters
+    meta = sess.get_modelmeta().custom_metadata_map
+    assert json.loads(meta[KEY_SOURCES])["encoder_trained_blocks"]["blocks"] == [4]

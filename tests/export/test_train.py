@@ -123,15 +123,19 @@ def _train_losses(log_path) -> list[float]:
     return [r["total"] for r in map(json.loads, open(log_path).read().splitlines()) if r["kind"] == "train"]
 
 
+@pytest.mark.parametrize("blocks", [0, 1, 2])  # tiny: depth 4, split 2, so 2 is the whole coarse branch
 @pytest.mark.parametrize("dtype, rtol", [("float32", 0.0), ("float16", 1e-3)])
-def test_feature_cache_gives_the_uncached_losses(tmp_path, dtype, rtol):
+def test_feature_cache_gives_the_uncached_losses(tmp_path, dtype, rtol, blocks):
     # fp32 cache at batch 1: the head sees bit-identical features, so the losses are equal;
-    # fp16 rounds the features (relative 2^-11), which moves the loss by well under 1e-3
+    # fp16 rounds the features (relative 2^-11), which moves the loss by well under 1e-3.
+    # With trained encoder blocks the cache holds the tokens entering the first of them, the
+    # blocks run (and train) every step: the two paths still agree, and the blocks' weights too
     data = tiny_pairs(3)
-    plain = train(tiny_cfg(), tcfg(tmp_path / "a", batch_size=1, max_steps=2), data)
+    cfg = tiny_cfg().replace(trainable_encoder_blocks=blocks)
+    plain = train(cfg, tcfg(tmp_path / "a", batch_size=1, max_steps=2), data)
     cache_dir = tmp_path / "cache"
-    cached = train(tiny_cfg(), tcfg(tmp_path / "b", batch_size=1, max_steps=2, cache_features=str(cache_dir),
-                                    cache_dtype=dtype), data)
+    cached = train(cfg, tcfg(tmp_path / "b", batch_size=1, max_steps=2, cache_features=str(cache_dir),
+                             cache_dtype=dtype), data)
     a, b = _train_losses(plain.log_path), _train_losses(cached.log_path)
     assert len(a) == len(b) == 2
     np.testing.assert_allclose(b, a, rtol=rtol, atol=0)
@@ -139,9 +143,53 @@ def test_feature_cache_gives_the_uncached_losses(tmp_path, dtype, rtol):
         assert b == a  # exact
     else:
         assert b != a  # the fp16 cache did round: the test can tell the two paths apart
-    assert len(list(cache_dir.glob("*.coarse.npy"))) == 2 * len(data)  # one entry per image
+    name = "coarse_in" if blocks else "coarse"
+    assert len(list(cache_dir.glob(f"*.{name}.npy"))) == 2 * len(data)  # one entry per image
+    assert not list(cache_dir.glob(f"*.{'coarse' if blocks else 'coarse_in'}.npy"))
     manifest = json.loads((cache_dir / "manifest.json").read_text())
     assert manifest["dtype"] == dtype and len(manifest["contexts"]) == 1
+    if dtype == "float32":
+        sa, sb = plain.model.state_dict(), cached.model.state_dict()
+        assert all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+def test_trained_encoder_blocks_train_and_the_rest_stays(tmp_path):
+    """Only the last N blocks change; they are in the checkpoint's head weights and a resumed run
+    (which loads the encoder from the checkpoint, then those blocks) continues exactly."""
+    cfg = tiny_cfg().replace(trainable_encoder_blocks=1)
+    data = tiny_pairs(4)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)  # build_model's seed: the same initial weights
+        before = export.DTDNet(cfg)
+    straight = train(cfg, tcfg(tmp_path / "a", max_steps=4), data)
+    after = straight.model.encoder.state_dict()
+    first = before.encoder.state_dict()
+    changed = sorted({k.split(".")[1] for k in after if k.startswith("blocks.") and not torch.equal(after[k], first[k])})
+    assert changed == ["3"]  # the last block (0-based 3 of depth 4)
+    assert all(torch.equal(after[k], first[k]) for k in after if not k.startswith("blocks.3."))
+    head = read_package_checkpoint(tmp_path / "a" / LAST)["model"]
+    assert {k for k in head if k.startswith("encoder.")} == {"encoder." + k for k in after if k.startswith("blocks.3.")}
+    train(cfg, tcfg(tmp_path / "b", max_steps=2), data)
+    resumed = train(None, tcfg(tmp_path / "b", max_steps=4), data, resume=tmp_path / "b" / LAST)
+    sa, sb = straight.model.state_dict(), resumed.model.state_dict()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+def test_cosine_schedule_decays_to_zero(tmp_path):
+    t = TrainConfig(lr=1e-3, lr_schedule="cosine", warmup_steps=2)
+    lrs = [t.lr_at(s, 10) for s in range(10)]
+    assert lrs[0] == pytest.approx(0.5e-3 * 0.5 * (1 + np.cos(0.0)))  # half of the warm-up
+    assert lrs[1] == pytest.approx(1e-3 * 0.5 * (1 + np.cos(np.pi / 10)))
+    assert all(a > b for a, b in zip(lrs[1:], lrs[2:])) and lrs[-1] < 0.03e-3
+    assert TrainConfig(lr=1e-3).lr_at(7, 10) == 1e-3  # constant: the authors'
+    data = tiny_pairs(6)
+    run = dict(max_steps=4, lr_schedule="cosine", warmup_steps=1)
+    straight = train(tiny_cfg(), tcfg(tmp_path / "a", **run), data)
+    logged = [r["lr"] for r in map(json.loads, open(straight.log_path).read().splitlines()) if r["kind"] == "train"]
+    cos = TrainConfig(lr=1e-3, **{k: v for k, v in run.items() if k != "max_steps"})
+    assert logged == [cos.lr_at(s, 4) for s in range(4)]
+    with pytest.raises(UsageError, match="lr_schedule"):
+        TrainConfig(lr_schedule="step")
 
 
 def test_feature_cache_refuses_a_trained_encoder(tmp_path):
@@ -271,3 +319,22 @@ def test_cli_vits8_with_dino_weights_and_cache(tmp_path, reference_dir):
     assert train_main(argv) == 0
     assert len(list(cache.glob("*.coarse.npy"))) == 4
     assert read_package_checkpoint(tmp_path / "run" / "last.pth")["extra"]["encoder_sha256"]
+
+
+def test_cli_trainable_encoder_blocks_and_cosine(tmp_path):
+    argv = ["--synthetic", "2", "--random-encoder", "--arch", "tiny", "--batch-size", "2", "--val-fraction", "0",
+            "--no-progress", "--max-steps", "2", "--trainable-encoder-blocks", "1", "--lr-schedule", "cosine",
+            "--warmup-steps", "1", "--out", str(tmp_path / "a")]
+    assert train_main(argv) == 0
+    ckpt = read_package_checkpoint(tmp_path / "a" / LAST)
+    assert ckpt["config"]["trainable_encoder_blocks"] == 1
+    assert any(k.startswith("encoder.blocks.3.") for k in ckpt["model"])
+    lrs = [r["lr"] for r in map(json.loads, (tmp_path / "a" / "train_log.jsonl").read_text().splitlines())
+           if r["kind"] == "train"]
+    assert lrs == [TrainConfig(lr_schedule="cosine", warmup_steps=1).lr_at(s, 2) for s in range(2)]
+    # the checkpoint's architecture wins; a contradicting count is a usage error
+    bad = argv[:-1] + [str(tmp_path / "b"), "--checkpoint", str(tmp_path / "a" / LAST)]
+    bad[bad.index("--trainable-encoder-blocks") + 1] = "2"
+    assert train_main([a for a in bad if a not in ("--arch", "tiny")]) == EXIT_CODES["usage"]
+    with pytest.raises(UsageError, match="trainable_encoder_blocks"):
+        DTDConfig.tiny(trainable_encoder_blocks=3)  # depth 4 - split 2 = 2 at most
