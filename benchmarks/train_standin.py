@@ -1,4 +1,4 @@
-"""Train the stand-in DTD model: the full-size ViT-S/8 architecture, frozen encoder, head trained on CPU.
+"""Train the stand-in DTD model: the full-size ViT-S/8 architecture, frozen encoder (or its last blocks trained), on CPU.
 
 The stand-in is a measurement instrument, not a model for users: a trained head of the paper's
 architecture (``DTDConfig()``, 192x320, pixel disparity units) that this machine can build
@@ -9,18 +9,24 @@ Recipe: the frozen encoder (the DINO file given, e.g. the random-weight fixture 
 layout, or ``--random-encoder``), the authors' self-supervised losses (photometric + smoothness +
 distance regulariser, pixel units, exact warp), and the feature cache
 (:mod:`export.feature_cache`): every training and held-back pair is encoded once, then a step
-costs only the head. Training data: synthetic pairs (``SyntheticStereo`` seed 1, day and night
+costs only the head. ``--trainable-encoder-blocks N`` trains the encoder's last N blocks (the
+coarse branch, blocks 7-12 for N = 6) with the head: the cache then holds the tokens entering
+the first trained block and those blocks run every step (``DTDConfig.trainable_encoder_blocks``).
+``--lr-schedule cosine`` decays the lr to 0 over ``--steps``; without ``--steps`` the length is
+planned from the measured cached step rate and re-planned after each segment from the rate
+measured over it (load and pauses included), so the schedule ends near the wall budget. Training data: synthetic pairs (``SyntheticStereo`` seed 1, day and night
 renderings alternating) plus the real pairs without ground truth of ``--real-pairs`` (unlabelled;
 pairs with GT are never trained on). Held-back set: ``SyntheticStereo`` seed 1001 (day and
 night), never trained on, written to ``--eval-dir`` in the layout ``dtd-eval`` reads; its EPE is
-the curve. The wall budget ``--minutes`` covers caching and training.
+the curve (choose settings on another ``--eval-seed``, never on it). The wall budget
+``--minutes`` covers caching and training.
 
     python benchmarks/train_standin.py --dino-weights ../shared/reference/dino_vits8_random_fp16.pth \\
         --real-pairs ../shared/data/stereo --cache /tmp/standin-cache --eval-dir /tmp/standin-eval
 
-Writes the head as an fp16 package checkpoint (``--checkpoint-out``, default
-``models/standin/dtd_standin_head_fp16.pt``; ``extra["weights"] = "standin"``, the DINO file's
-sha256) and ``benchmarks/results/train_standin_<machine>_<date>.json`` (command, seed, data, the
+Writes the head (with the trained encoder blocks, if any) as an fp16 package checkpoint
+(``--checkpoint-out``, default ``models/standin/dtd_standin_head_fp16.pt``; ``extra["weights"] =
+"standin"``, the DINO file's sha256, ``extra["encoder_trained_blocks"]``) and ``benchmarks/results/train_standin_<machine>_<date>.json`` (command, seed, data, the
 curve of steps / minutes / held-back EPE, cached and uncached step rates).
 """
 
@@ -54,12 +60,14 @@ TRAIN_SEED, EVAL_SEED = 1, 1001
 #: the held-back set's rig: fx of the authors' K at 320 px and the RobotCar wide baseline
 EVAL_FOCAL_PX, EVAL_BASELINE_M = 245.761, 0.239983
 log = logging.getLogger("train_standin")
+_VAL_S_PER_PAIR = 1.0  # about what one held-back pair's validation forward costs at 96x160 on a loaded core
 
 
 def held_back_set(n: int, size: tuple[int, int] = (192, 320), max_disp: float = 24.0,
-                  min_disp: float = 2.0) -> SyntheticStereo:
-    """The fixed held-back synthetic set (day and night alternating), 8-bit like its PNGs."""
-    return SyntheticStereo(n, *size, seed=EVAL_SEED, lighting="mixed", quantize=True, cache=True,
+                  min_disp: float = 2.0, seed: int = EVAL_SEED) -> SyntheticStereo:
+    """The fixed held-back synthetic set (day and night alternating), 8-bit like its PNGs.
+    Another ``seed`` gives a validation set for choosing settings (never the held-back one)."""
+    return SyntheticStereo(n, *size, seed=seed, lighting="mixed", quantize=True, cache=True,
                            max_disp=max_disp, min_disp=min_disp)
 
 
@@ -113,7 +121,17 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--min-disp", type=float, default=1.0, help="smallest synthetic training disparity, px")
     p.add_argument("--eval-pairs", type=int, default=16, help="held-back pairs (day and night)")
     p.add_argument("--batch-size", type=int, default=1)
-    p.add_argument("--lr", type=float, default=2e-4)
+    p.add_argument("--lr", type=float, default=2e-4, help="peak learning rate")
+    p.add_argument("--lr-schedule", choices=("constant", "cosine"), default="constant")
+    p.add_argument("--warmup-steps", type=int, default=0)
+    p.add_argument("--steps", type=int, help="optimizer steps of this phase (the cosine schedule's length); "
+                                             "the wall budget still stops the run. Default: as many as the "
+                                             "cached step rate measured at the start fits into the budget")
+    p.add_argument("--trainable-encoder-blocks", type=int, default=0, metavar="N",
+                   help="train the encoder's last N blocks with the head (default 0: frozen encoder)")
+    p.add_argument("--eval-seed", type=int, default=EVAL_SEED,
+                   help="seed of the curve's synthetic set (default %(default)s, the held-back set; "
+                        "another seed for a validation set when choosing settings)")
     p.add_argument("--val-every", type=int, default=100)
     p.add_argument("--uncached-steps", type=int, default=2, help="uncached steps timed for the rate comparison")
     p.add_argument("--rate-steps", type=int, default=3, help="cached steps timed for the rate comparison")
@@ -147,9 +165,14 @@ def _threads(requested: int) -> int:
 
 
 def _train_in_segments(cfg: DTDConfig, tcfg: TrainConfig, train_set, held_back, dino, seconds: float,
-                       segment_s: float, requested: int, init=None) -> tuple[object, list[dict]]:
+                       segment_s: float, requested: int, init=None, replan: bool = False) -> tuple[object, list[dict]]:
     """Train for ``seconds`` of wall time as exact-resume segments of ``segment_s`` (the thread
-    count is chosen per segment by :func:`_threads`); returns (last TrainResult, segments)."""
+    count is chosen per segment by :func:`_threads`); returns (last TrainResult, segments).
+
+    ``replan``: after each segment, set the run's length (``max_steps``, which the cosine schedule
+    spans) to the steps done plus what the last segment's rate (pauses and load included) fits
+    into the time left, so the schedule ends near the wall budget on a machine whose speed changes.
+    """
     t_end = time.perf_counter() + seconds
     resume, result, segments = None, None, []
     while result is None or t_end - time.perf_counter() >= 30:  # at least one segment
@@ -157,12 +180,21 @@ def _train_in_segments(cfg: DTDConfig, tcfg: TrainConfig, train_set, held_back, 
         threads = _threads(requested)
         torch.set_num_threads(threads)
         run = TrainConfig(**{**tcfg.to_dict(), "time_limit_s": min(segment_s, left)})
+        t0, step0 = time.perf_counter(), result.step if result is not None else 0
         result = train(None if resume else cfg, run, train_set, val_dataset=held_back, dino_weights=dino,
                        resume=resume, init_checkpoint=None if resume else init)
         resume = result.last_checkpoint
-        segments.append({"threads": threads, "requested": requested, "end_step": result.step,
-                         "load_avg": os.getloadavg()[0]})
+        seg = {"threads": threads, "requested": requested, "end_step": result.step, "max_steps": tcfg.max_steps,
+               "seconds": round(time.perf_counter() - t0, 1), "load_avg": os.getloadavg()[0]}
+        segments.append(seg)
         log.info("segment done: step %d, %d threads", result.step, threads)
+        if tcfg.max_steps is not None and result.step >= tcfg.max_steps:
+            break
+        if replan and result.step > step0:
+            rate = (result.step - step0) / (time.perf_counter() - t0)
+            planned = result.step + max(1, int(rate * max(t_end - time.perf_counter(), 0.0)))
+            tcfg = TrainConfig(**{**tcfg.to_dict(), "max_steps": planned})
+            log.info("re-planned: %d steps in all (%.3f steps/s over the last segment)", planned, rate)
     return result, segments
 
 
@@ -177,13 +209,16 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     torch.set_num_threads(_threads(args.threads))
     t_start = time.perf_counter()
-    cfg = DTDConfig(disparity_units="pixels", input_height=args.model_size[0], input_width=args.model_size[1])
+    cfg = DTDConfig(disparity_units="pixels", input_height=args.model_size[0], input_width=args.model_size[1],
+                    trainable_encoder_blocks=args.trainable_encoder_blocks)
     dino = None if args.random_encoder else args.dino_weights
-    held_back = held_back_set(args.eval_pairs, tuple(args.model_size), args.eval_disp[1], args.eval_disp[0])
+    held_back = held_back_set(args.eval_pairs, tuple(args.model_size), args.eval_disp[1], args.eval_disp[0],
+                              args.eval_seed)
     if not (args.eval_dir / "manifest.json").is_file():
         names = write_cases(args.eval_dir, held_back, EVAL_FOCAL_PX, EVAL_BASELINE_M)
         write_bytes_atomic(args.eval_dir / "manifest.json", (json.dumps(
-            {"set": "standin held-back", "seed": EVAL_SEED, "cases": names}, indent=1) + "\n").encode())
+            {"set": "standin held-back" if args.eval_seed == EVAL_SEED else "standin validation",
+             "seed": args.eval_seed, "cases": names}, indent=1) + "\n").encode())
     size = tuple(args.train_size)
     parts = [SyntheticStereo(args.train_pairs, *size, seed=TRAIN_SEED, lighting="mixed", quantize=True, cache=True,
                              max_disp=args.max_disp, min_disp=args.min_disp)]
@@ -192,7 +227,8 @@ def main(argv: list[str] | None = None) -> int:
         parts.append(real)
     train_set = ConcatDataset(parts)
     run_dir = args.run_dir or Path(tempfile.mkdtemp(prefix="standin-run-"))
-    tcfg = TrainConfig(lr=args.lr, batch_size=args.batch_size, epochs=10_000, units="pixels", seed=0,
+    tcfg = TrainConfig(lr=args.lr, lr_schedule=args.lr_schedule, warmup_steps=args.warmup_steps,
+                       max_steps=args.steps, batch_size=args.batch_size, epochs=10_000, units="pixels", seed=0,
                        val_every=args.val_every, log_every=10, progress=False, cache_features=str(args.cache),
                        cache_dtype=args.cache_dtype, out_dir=str(run_dir))
 
@@ -210,10 +246,17 @@ def main(argv: list[str] | None = None) -> int:
 
     left_s = args.minutes * 60 - (time.perf_counter() - t_start)
     log.info("cache: %d pairs computed in %.0f s; %.0f s left for training", computed, cache_s, left_s)
+    planned = args.steps
+    if planned is None:  # what the measured rate fits into the training time (validations included)
+        planned = max(1, int(rates["cached"] * (left_s - 90)))
+        n_val = planned // args.val_every + 1
+        planned = max(1, int(rates["cached"] * (left_s - 90 - n_val * _VAL_S_PER_PAIR * len(held_back))))
+        tcfg = TrainConfig(**{**tcfg.to_dict(), "max_steps": planned})
+    log.info("planned steps: %d (%s)", planned, "given" if args.steps else "from the measured rate")
     t_train = time.time()
     result, segments = _train_in_segments(cfg, tcfg, train_set, held_back, dino, left_s - 90,
                                           args.segment_minutes * 60, args.threads,
-                                          _init_for(cfg, args.init_checkpoint, run_dir))
+                                          _init_for(cfg, args.init_checkpoint, run_dir), replan=args.steps is None)
     curve = []
     step0 = int(read_package_checkpoint(args.init_checkpoint)["step"]) if args.init_checkpoint else 0
     if args.previous_log is not None:  # an earlier phase: its curve first, minutes from its start
@@ -222,8 +265,15 @@ def main(argv: list[str] | None = None) -> int:
         curve = [c for c in _curve(args.previous_log, t_train, phase=0) if c["step"] <= step0]
     curve += _curve(result.log_path, t_train, step0, phase=1 if curve else 0)
 
+    n_blocks = cfg.trainable_encoder_blocks
+    encoder_note = (f"{dino.name if dino else 'seeded random encoder'}" + (
+        f" with blocks {cfg.depth - n_blocks + 1}-{cfg.depth} trained with the head (their weights are in this "
+        "checkpoint and replace the file's)" if n_blocks else ", frozen"))
     extra = {"weights": "standin", "encoder_sha256": digest, "random_encoder": dino is None,
+             "encoder": encoder_note,
+             "encoder_trained_blocks": list(range(cfg.depth - n_blocks + 1, cfg.depth + 1)),
              "train": {"seed": tcfg.seed, "steps": step0 + result.step, "lr": tcfg.lr, "batch_size": tcfg.batch_size,
+                       "lr_schedule": tcfg.lr_schedule, "warmup_steps": tcfg.warmup_steps,
                        "size": list(size),
                        "data": f"SyntheticStereo(seed {TRAIN_SEED}, {args.train_pairs}, day+night) + unlabelled real"},
              "note": "measurement stand-in (benchmarks/train_standin.py), not a model for users"}
@@ -237,14 +287,15 @@ def main(argv: list[str] | None = None) -> int:
         "platform": platform.platform(), "cpu_count": os.cpu_count(), "torch_threads_requested": args.threads,
         "torch": torch.__version__, "command": "python " + " ".join(shlex.quote(a) for a in sys.argv),
         "model_config": result.config.to_dict(), "train_config": tcfg.to_dict(),
-        "encoder": str(dino) if dino else "random (seeded)", "encoder_sha256": digest,
+        "encoder": str(dino) if dino else "random (seeded)", "encoder_sha256": digest, "encoder_note": encoder_note,
         "data": {"train_synthetic": {"seed": TRAIN_SEED, "pairs": args.train_pairs, "lighting": "mixed",
                                      "size": list(size), "disp_range_px": [args.min_disp, args.max_disp]},
                  "train_real_unlabelled": [p[0] for p in real.pairs] if real is not None else [],
-                 "held_back": {"seed": EVAL_SEED, "pairs": args.eval_pairs, "lighting": "mixed", "dir": str(args.eval_dir),
+                 "held_back": {"seed": args.eval_seed, "pairs": args.eval_pairs, "lighting": "mixed", "dir": str(args.eval_dir),
                                "size": list(args.model_size), "disp_range_px": list(args.eval_disp)}},
         "cache": {"dtype": args.cache_dtype, "pairs_computed_in_run": computed, "seconds": round(cache_s, 1)},
-        "steps_per_s": rates, "segments": segments, "init_checkpoint": str(args.init_checkpoint or ""),
+        "steps_per_s": rates, "steps_planned": planned, "steps_planned_from": "given" if args.steps else "rate",
+        "segments": segments, "init_checkpoint": str(args.init_checkpoint or ""),
         "previous_phase": args.previous_phase,
         "steps": step0 + result.step, "steps_this_phase": result.step, "wall_minutes_this_phase": round((time.perf_counter() - t_start) / 60, 2),
         "epe_untrained_px": epe_untrained, "epe_final_px": curve[-1]["epe_px"],
