@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
-from benchmarks import ort_levers
 from tests.runtime.test_model_cache import conv_model
+
+REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.mark.parametrize("runtime", ["onnxruntime", "openvino"])
@@ -17,7 +21,12 @@ def test_every_variant_runs_and_is_recorded(tmp_path, runtime):
     model = conv_model(tmp_path / "m.onnx")
     out = tmp_path / "levers.json"
     argv = [str(model), "--runs", "2", "--warmup", "1", "--threads", "1", "--json", str(out)]
-    assert ort_levers.main(argv + (["--openvino"] if runtime == "openvino" else [])) == 0
+    # in a child process: OpenVINO's CPU_DENORMALS_OPTIMIZATION variant sets flush-to-zero on the
+    # calling thread, which would leak into later tests (hypothesis refuses to run under FTZ)
+    argv += ["--openvino"] if runtime == "openvino" else []
+    done = subprocess.run([sys.executable, "-m", "benchmarks.ort_levers", *argv], cwd=REPO,
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
     r = json.loads(out.read_text())
     assert r["runtime"] == runtime and len(r["results"]) == 7 - 2 * (runtime == "openvino")
     first = next(iter(r["results"].values()))

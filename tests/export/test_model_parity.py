@@ -135,9 +135,28 @@ BIT_EXACT = [("proj_coarse_left_0", "proj_coarse", 0), ("proj_fine_right_0", "pr
              ("local_match_prob_0", "local_match_prob", None), ("disp_final_0", "disp_final", None)]
 
 
+#: torch's kernel ISA where the reference was recorded and this test found every tensor bit-identical
+#: (Intel Xeon, AVX-512); other ISAs sum fp32 in another order inside the kernels
+RECORDED_CPU_CAPABILITY = "AVX512"
+
+
+def _other_isa_tolerance(name: str) -> float:
+    """The shared reference README's fp32 noise floor for another operation order (its 1-thread run)."""
+    if "disp" in name:
+        return 5e-4
+    if name.startswith(("tr_out", "nn_distance", "local_match", "global_match")):
+        return 1e-4
+    return 1e-5
+
+
 def test_bit_identical_at_the_recorded_thread_count(reference, reference_dir, recorded_threads):
     """At 2 threads (as recorded) the forward is the authors' op for op: training-gradient parity
-    depends on it (see tests/export/test_train.py), so any reordering of the maths fails here."""
+    depends on it (see tests/export/test_train.py), so any reordering of the maths fails here.
+
+    Bit-identity holds on the recording's kernel ISA (:data:`RECORDED_CPU_CAPABILITY`). On another
+    one (an AVX2-only AMD EPYC: projector outputs 7e-7 apart) the same tensors are held to the
+    reference README's noise floor for a different operation order instead."""
+    exact = torch.backends.cpu.get_cpu_capability() == RECORDED_CPU_CAPABILITY
     model = export.load_model(reference_dir / "dino_vits8_random_fp16.pth",
                               reference_dir / "dtd_head_random.pth").model
     with torch.no_grad():
@@ -146,7 +165,11 @@ def test_bit_identical_at_the_recorded_thread_count(reference, reference_dir, re
         ref, idx = _ref(reference, name)
         got = (s[key] if view is None else _view(s[key], view)).numpy()
         got = (got if idx is None else got[:, idx]).reshape(ref.shape)
-        assert np.array_equal(got, ref), f"{name}: {np.mean(got != ref):.1%} differ, max {np.abs(got - ref).max():.3g}"
+        msg = f"{name}: {np.mean(got != ref):.1%} differ, max {np.abs(got - ref).max():.3g}"
+        if exact:
+            assert np.array_equal(got, ref), msg
+        else:
+            assert np.abs(got - ref).max() <= _other_isa_tolerance(name), msg
 
 
 @pytest.mark.parametrize("i", PAIRS)
