@@ -41,3 +41,9 @@ def require_fixture(path: Path, what: str = "fixture") -> Path:
                     f"to the folder holding reference/ and data/)", pytrace=False)
     pytest.skip(f"{what} not found: {path} (set DTD_SHARED; CI=true or DTD_REQUIRE_FIXTURES=1 "
                 f"makes this a failure)")
+
+
+#: torch's kernel ISA (``torch.backends.cpu.get_cpu_capability()``) where the shared reference was
+#: recorded and our torch model reproduced it bit for bit (Intel Xeon, AVX-512); kernels of other
+#: ISAs sum fp32 in another order
+RECORDED_CPU_CAPABILITY = "AVX512"

@@ -17,6 +17,7 @@ from export.config import DTDConfig
 from export.parity import DISPARITIES, FEATURES, PAIRS, RAW_ONLY, VARIANTS, max_abs_diff
 from export.parity import recorded as _ref
 from export.parity import view as _view
+from tests.fixtures import RECORDED_CPU_CAPABILITY
 
 
 @pytest.fixture(scope="module")
@@ -133,11 +134,6 @@ BIT_EXACT = [("proj_coarse_left_0", "proj_coarse", 0), ("proj_fine_right_0", "pr
              ("nn_distance_coarse_0", "nn_distance_coarse", None), ("nn_distance_fine_0", "nn_distance_fine", None),
              ("tr_out_coarse_right_0", "tr_out_coarse", 1), ("tr_out_fine_left_0", "tr_out_fine", 0),
              ("local_match_prob_0", "local_match_prob", None), ("disp_final_0", "disp_final", None)]
-
-
-#: torch's kernel ISA where the reference was recorded and this test found every tensor bit-identical
-#: (Intel Xeon, AVX-512); other ISAs sum fp32 in another order inside the kernels
-RECORDED_CPU_CAPABILITY = "AVX512"
 
 
 def _other_isa_tolerance(name: str) -> float:

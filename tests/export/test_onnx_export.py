@@ -277,9 +277,9 @@ def tiny_int8(tiny_onnx):
 def test_int8_close_to_fp32_and_recorded(tiny_onnx, tiny_int8):
     dev = tiny_int8.deviation
     assert tiny_int8.mode == "dynamic"
-    # onnxruntime's u8s8 int8 GEMM on CPUs without VNNI (AVX2's VPMADDUBSW) saturates its int16
-    # sums, as onnxruntime's quantization docs warn: an AVX2-only AMD EPYC gave 11.2 % of pixels
-    # over 1 px (mean 0.497 px) where VNNI/AMX Xeons stay under 5 %
+    # without VNNI onnxruntime's u8s8 int8 GEMM takes another kernel (AVX2's VPMADDUBSW, whose int16
+    # sums can saturate: the likely cause, not verified here): an AVX2-only AMD EPYC gave 11.2 % of
+    # pixels over 1 px (mean 0.497 px) where the VNNI/AMX Xeon stayed under 5 %
     share_bound = 0.05 if cpu_capabilities().vnni else 0.15
     assert 0 < dev["mean_abs_px"] <= 0.5 and dev["share_gt_1px"] <= share_bound
     c = parse_contract(read_metadata(tiny_int8.path))
