@@ -124,6 +124,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=2e-4, help="peak learning rate")
     p.add_argument("--lr-schedule", choices=("constant", "cosine"), default="constant")
     p.add_argument("--warmup-steps", type=int, default=0)
+    p.add_argument("--distance-coarse", type=float, default=0.0, metavar="W",
+                   help="weight of the distance regulariser on the coarse (1/8) features (dtd-train "
+                        "--distance-coarse; default 0, the authors' loss)")
     p.add_argument("--steps", type=int, help="optimizer steps of this phase (the cosine schedule's length); "
                                              "the wall budget still stops the run. Default: as many as the "
                                              "cached step rate measured at the start fits into the budget")
@@ -228,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
     train_set = ConcatDataset(parts)
     run_dir = args.run_dir or Path(tempfile.mkdtemp(prefix="standin-run-"))
     tcfg = TrainConfig(lr=args.lr, lr_schedule=args.lr_schedule, warmup_steps=args.warmup_steps,
-                       max_steps=args.steps, batch_size=args.batch_size, epochs=10_000, units="pixels", seed=0,
+                       beta_coarse=args.distance_coarse, max_steps=args.steps, batch_size=args.batch_size, epochs=10_000, units="pixels", seed=0,
                        val_every=args.val_every, log_every=10, progress=False, cache_features=str(args.cache),
                        cache_dtype=args.cache_dtype, out_dir=str(run_dir))
 
@@ -274,7 +277,7 @@ def main(argv: list[str] | None = None) -> int:
              "encoder_trained_blocks": list(range(cfg.depth - n_blocks + 1, cfg.depth + 1)),
              "train": {"seed": tcfg.seed, "steps": step0 + result.step, "lr": tcfg.lr, "batch_size": tcfg.batch_size,
                        "lr_schedule": tcfg.lr_schedule, "warmup_steps": tcfg.warmup_steps,
-                       "size": list(size),
+                       "beta_coarse": tcfg.beta_coarse, "size": list(size),
                        "data": f"SyntheticStereo(seed {TRAIN_SEED}, {args.train_pairs}, day+night) + unlabelled real"},
              "note": "measurement stand-in (benchmarks/train_standin.py), not a model for users"}
     write_head_fp16(args.checkpoint_out, result.model, result.config, step0 + result.step, extra)

@@ -7,7 +7,11 @@ Terms (all on [0, 1] RGB images, never ImageNet-normalised ones):
 - distance regulariser on the fine left nearest-neighbour distances ``p``:
   ``-mean((1 - p)^gamma * log(p + 1e-6))``;
 - edge-aware smoothness of each disparity against the left image;
-- ``total = sum(photo) + beta1 * distance + beta2 * sum(w_i * smooth_i)``.
+- ``total = sum(photo) + beta1 * distance + beta2 * sum(w_i * smooth_i)``;
+- optionally (not the authors'; ``beta_coarse`` > 0) the same regulariser on the coarse (1/8)
+  left distances, ``+ beta_coarse * distance_coarse``: the coarse mask multiplies the global
+  matching's disparity, and where every coarse distance stays below zeta (a random encoder) that
+  branch gets no gradient at all (models/README.md, the stand-in).
 
 Disparity units. Two named conventions (``units``):
 
@@ -22,6 +26,7 @@ Disparity units. Two named conventions (``units``):
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -220,7 +225,9 @@ def compute_losses(preds: Sequence[torch.Tensor], left: torch.Tensor, right: tor
                    nn_distance_fine: torch.Tensor | None, *, units: str = "reference",
                    K: torch.Tensor | None = None, pose: torch.Tensor | None = None,
                    beta1: float = 1.0, beta2: float = 0.1,
-                   smooth_weights: Sequence[float] = DEFAULT_SMOOTH_WEIGHTS) -> dict[str, torch.Tensor]:
+                   smooth_weights: Sequence[float] = DEFAULT_SMOOTH_WEIGHTS,
+                   nn_distance_coarse: torch.Tensor | None = None,
+                   beta_coarse: float = 0.0) -> dict[str, torch.Tensor]:
     """All DTD training terms for one batch.
 
     Args:
@@ -238,13 +245,22 @@ def compute_losses(preds: Sequence[torch.Tensor], left: torch.Tensor, right: tor
         beta1: weight of the distance regulariser.
         beta2: weight of the smoothness sum.
         smooth_weights: per-prediction smoothness weights, one per prediction.
+        nn_distance_coarse: coarse (1/8) left nearest-neighbour distances of shape (B, n); used
+            only when ``beta_coarse`` > 0 (then required).
+        beta_coarse: weight of the regulariser on the coarse distances; 0 (default) is the
+            authors' loss, which regularises only the fine distances.
 
     Returns:
         dict of tensors: ``photo`` (N,) per prediction, ``smooth`` (N,) per prediction (before
         any weight), ``distance`` (), ``photo_sum`` (), ``smooth_sum`` () = sum(w_i * smooth_i),
-        and ``total`` () = photo_sum + beta1 * distance + beta2 * smooth_sum.
+        and ``total`` () = photo_sum + beta1 * distance + beta2 * smooth_sum
+        (+ beta_coarse * ``distance_coarse`` (), a key present only when beta_coarse > 0).
     """
     _check_units(units)
+    if not (beta_coarse >= 0 and math.isfinite(beta_coarse)):
+        raise UsageError(f"beta_coarse must be a finite number >= 0, got {beta_coarse}")
+    if beta_coarse > 0 and nn_distance_coarse is None:
+        raise UsageError("beta_coarse > 0 needs nn_distance_coarse (the model's training output)")
     if len(preds) != len(smooth_weights):
         raise InputError(f"got {len(preds)} predictions but {len(smooth_weights)} smoothness weights")
     if left.dim() != 4 or left.shape != right.shape:
@@ -275,8 +291,12 @@ def compute_losses(preds: Sequence[torch.Tensor], left: torch.Tensor, right: tor
     photo_sum = photo_t.sum()
     smooth_sum = (weights * smooth_t).sum()
     total = photo_sum + beta1 * distance + beta2 * smooth_sum
-    return {"photo": photo_t, "smooth": smooth_t, "distance": distance, "photo_sum": photo_sum,
-            "smooth_sum": smooth_sum, "total": total}
+    out = {"photo": photo_t, "smooth": smooth_t, "distance": distance, "photo_sum": photo_sum,
+           "smooth_sum": smooth_sum, "total": total}
+    if beta_coarse > 0:
+        out["distance_coarse"] = distance_regulariser(nn_distance_coarse)
+        out["total"] = total + beta_coarse * out["distance_coarse"]
+    return out
 
 
 class DTDLoss(torch.nn.Module):

@@ -73,6 +73,7 @@ class TrainConfig:
     units: str = "pixels"  # "pixels" (exact warp, runtime units) or "reference" (authors)
     beta1: float = 1.0  # weight of the distance regulariser (authors)
     beta2: float = 0.1  # weight of the smoothness sum (authors)
+    beta_coarse: float = 0.0  # weight of the distance regulariser on the coarse (1/8) distances; 0: authors (fine only)
     smooth_weights: tuple[float, ...] = DEFAULT_SMOOTH_WEIGHTS  # per prediction (authors)
     out_dir: str = "runs/dtd-train"  # last.pth, best.pth and the JSON-lines log go here
     val_fraction: float = 0.05  # held out of the training set when no val_dataset is given
@@ -103,6 +104,8 @@ class TrainConfig:
             raise UsageError(f"time_limit_s must be > 0 or None, got {self.time_limit_s}")
         if self.max_steps is not None and self.max_steps < 1:
             raise UsageError(f"max_steps must be >= 1 or None, got {self.max_steps}")
+        if not (math.isfinite(self.beta_coarse) and self.beta_coarse >= 0):
+            raise UsageError(f"beta_coarse must be a finite number >= 0, got {self.beta_coarse}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise UsageError(f"val_fraction must lie in [0, 1), got {self.val_fraction}")
         if len(self.smooth_weights) != 4:
@@ -170,7 +173,8 @@ def step_losses(model: torch.nn.Module, cfg: DTDConfig, left: torch.Tensor, righ
                 units: str, beta1: float = 1.0, beta2: float = 0.1,
                 smooth_weights: Sequence[float] = DEFAULT_SMOOTH_WEIGHTS, K: torch.Tensor | None = None,
                 pose: torch.Tensor | None = None,
-                features: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[dict[str, torch.Tensor], dict]:
+                features: tuple[torch.Tensor, torch.Tensor] | None = None,
+                beta_coarse: float = 0.0) -> tuple[dict[str, torch.Tensor], dict]:
     """Training forward and every loss term for one batch.
 
     Args:
@@ -181,6 +185,7 @@ def step_losses(model: torch.nn.Module, cfg: DTDConfig, left: torch.Tensor, righ
         K, pose: reference units only; default ``training_intrinsics`` and the unit-baseline pose.
         features: the batch's cached encoder features (:func:`export.feature_cache.batch_features`),
             None to run the encoder.
+        beta_coarse: weight of the regulariser on the coarse distances (0: the authors' loss).
 
     Returns (losses of :func:`export.losses.compute_losses`, the model's output dict).
     """
@@ -189,7 +194,8 @@ def step_losses(model: torch.nn.Module, cfg: DTDConfig, left: torch.Tensor, righ
         b, _, h, w = left.shape
         K = training_intrinsics(cfg, h, w, b, dtype=left.dtype, device=left.device)
     losses = compute_losses(out["preds"], left, right, out["nn_distance_fine"], units=units, K=K, pose=pose,
-                            beta1=beta1, beta2=beta2, smooth_weights=smooth_weights)
+                            beta1=beta1, beta2=beta2, smooth_weights=smooth_weights,
+                            nn_distance_coarse=out["nn_distance_coarse"], beta_coarse=beta_coarse)
     return losses, out
 
 
@@ -372,7 +378,7 @@ def evaluate(model: DTDNet, dataset: Dataset, train_cfg: TrainConfig, device: to
         left, right = batch["left"].to(device), batch["right"].to(device)
         losses, out = step_losses(model, model.config, left, right, units=train_cfg.units, beta1=train_cfg.beta1,
                                   beta2=train_cfg.beta2, smooth_weights=train_cfg.smooth_weights,
-                                  features=batch_features(batch, device))
+                                  features=batch_features(batch, device), beta_coarse=train_cfg.beta_coarse)
         b = left.shape[0]
         for k, v in loss_record(losses, "val_").items():
             sums[k] = sums.get(k, 0.0) + v * b
@@ -623,7 +629,8 @@ class _Run:
         for group in self.optimizer.param_groups:
             group["lr"] = self.lr
         losses, _ = step_losses(self.net, self.cfg, left, right, units=tc.units, beta1=tc.beta1, beta2=tc.beta2,
-                                smooth_weights=tc.smooth_weights, features=batch_features(batch, dev))
+                                smooth_weights=tc.smooth_weights, features=batch_features(batch, dev),
+                                beta_coarse=tc.beta_coarse)
         losses["total"].backward()
         self.optimizer.step()
         self.state.step += 1

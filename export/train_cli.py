@@ -62,6 +62,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--lr-schedule", choices=("constant", "cosine"), default=TrainConfig.lr_schedule,
                      help="constant (authors) or cosine decay to 0 at the last step (needs --max-steps or --epochs)")
     run.add_argument("--warmup-steps", type=int, default=TrainConfig.warmup_steps, help="linear lr warm-up steps")
+    run.add_argument("--distance-coarse", type=float, default=TrainConfig.beta_coarse, metavar="W",
+                     help="weight of the distance regulariser on the coarse (1/8) features too (default 0: "
+                          "the authors' loss, fine only); > 0 lets the global matching learn when every coarse "
+                          "feature starts below the mask threshold (a random encoder)")
     run.add_argument("--units", choices=("pixels", "reference"), default=TrainConfig.units,
                      help="pixels: output is disparity in pixels (exact warp); reference: the authors' units")
     run.add_argument("--out", metavar="DIR", default=TrainConfig.out_dir, help="checkpoints and log (default %(default)s)")
@@ -138,7 +142,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.resume and not args.dino_weights and not args.random_encoder:
         raise UsageError("give --dino-weights PATH (the official DINO file) or --random-encoder")
     train_cfg = TrainConfig(lr=args.lr, lr_schedule=args.lr_schedule, warmup_steps=args.warmup_steps, batch_size=args.batch_size, epochs=args.epochs, max_steps=args.max_steps,
-                            seed=args.seed, num_workers=args.workers, units=args.units, out_dir=args.out,
+                            beta_coarse=args.distance_coarse, seed=args.seed, num_workers=args.workers, units=args.units, out_dir=args.out,
                             val_fraction=args.val_fraction, val_every=args.val_every, save_every=args.save_every,
                             progress=False if args.no_progress else None, cache_features=args.cache_features,
                             cache_dtype=args.cache_dtype)

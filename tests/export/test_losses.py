@@ -201,3 +201,34 @@ def test_bad_arguments_raise_typed_errors():
         compute_losses([torch.ones(1, 2, 8, 8)] * 4, img, img, None)
     with pytest.raises(UsageError):
         DTDLoss(units="px")
+
+
+@pytest.mark.parametrize("beta_coarse", [0.5, 2.0])
+def test_coarse_distance_term_adds_the_regulariser_of_the_coarse_distances(beta_coarse):
+    right = _image(5, h=16, w=40)
+    left = warp_pixels(right, torch.full((1, 16, 40), 3.0))
+    preds = [torch.full((1, 1, 16, 40), 2.0)] * 4
+    fine = torch.rand(1, 40, generator=torch.Generator().manual_seed(0))
+    coarse = torch.tensor([[0.0, 0.1, 0.5, 1.0]])
+    base = compute_losses(preds, left, right, fine, units="pixels")
+    out = compute_losses(preds, left, right, fine, units="pixels", nn_distance_coarse=coarse, beta_coarse=beta_coarse)
+    # hand-computed: -mean((1 - p)^2 * log(p + 1e-6)) over the four coarse distances
+    expected = -sum((1 - p) ** 2 * math.log(p + 1e-6) for p in (0.0, 0.1, 0.5, 1.0)) / 4
+    assert math.isclose(float(out["distance_coarse"]), expected, rel_tol=1e-6)
+    assert math.isclose(float(out["total"]), float(base["total"]) + beta_coarse * expected, rel_tol=1e-6)
+    for key in ("photo_sum", "smooth_sum", "distance"):
+        assert torch.equal(out[key], base[key])
+
+
+def test_coarse_distance_term_is_off_by_default_and_checked():
+    img = _image(6, h=8, w=8)
+    preds = [torch.ones(1, 8, 8)] * 4
+    coarse = torch.full((1, 4), 0.05)
+    default = compute_losses(preds, img, img, None, units="pixels", nn_distance_coarse=coarse)
+    assert "distance_coarse" not in default  # the authors' loss: the coarse distances are not regularised
+    assert torch.equal(default["total"], compute_losses(preds, img, img, None, units="pixels")["total"])
+    with pytest.raises(UsageError, match="nn_distance_coarse"):
+        compute_losses(preds, img, img, None, units="pixels", beta_coarse=1.0)
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(UsageError, match="beta_coarse"):
+            compute_losses(preds, img, img, None, units="pixels", nn_distance_coarse=coarse, beta_coarse=bad)

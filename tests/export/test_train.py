@@ -105,6 +105,33 @@ def test_smoke_run_lowers_the_loss(tmp_path):
     assert (tmp_path / "last.pth").is_file() and (tmp_path / "best.pth").is_file()
 
 
+def test_coarse_distance_regulariser_raises_the_coarse_distances(tmp_path):
+    # the same 4 pairs, seed and steps; only beta_coarse differs. The coarse nearest-neighbour
+    # distances (the input of the 1/8 mask) must rise more with the term than without it.
+    pairs = tiny_pairs(4)
+    batch = {k: torch.stack([pairs[i][k] for i in range(4)]) for k in ("left", "right")}
+    torch.manual_seed(0)
+    start = export.DTDNet(tiny_cfg()).train()
+    _, out0 = step_losses(start, start.config, batch["left"], batch["right"], units="pixels")
+    rise, logged = {}, {}
+    for beta in (0.0, 1.0):
+        run = tmp_path / f"beta{beta}"
+        res = train(tiny_cfg(), tcfg(run, batch_size=4, max_steps=15, lr=2e-3, beta_coarse=beta), pairs)
+        losses, out = step_losses(res.model.train(), res.config, batch["left"], batch["right"], units="pixels",
+                                  beta_coarse=beta)
+        rise[beta] = float((out["nn_distance_coarse"].mean() - out0["nn_distance_coarse"].mean()).detach())
+        lines = [json.loads(s) for s in (run / "train_log.jsonl").read_text().splitlines()]
+        logged[beta] = ("distance_coarse" in losses, all("distance_coarse" in r for r in lines if r["kind"] == "train"))
+    assert logged == {0.0: (False, False), 1.0: (True, True)}
+    assert rise[1.0] > rise[0.0] + 0.05, rise
+
+
+def test_train_config_refuses_a_bad_beta_coarse():
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(UsageError, match="beta_coarse"):
+            TrainConfig(beta_coarse=bad)
+
+
 def _optimizer_tensors(state: dict) -> list[torch.Tensor]:
     return [v for s in state["state"].values() for v in (s["exp_avg"], s["exp_avg_sq"], torch.as_tensor(s["step"]))]
 
@@ -255,6 +282,7 @@ def test_ddp_gloo_two_processes_stay_identical(tmp_path):
     (["--synthetic", "2", "--random-encoder", "--data", "d"], "usage"),
     (["--synthetic", "2", "--random-encoder", "--batch-size", "0"], "usage"),
     (["--synthetic", "2", "--random-encoder", "--arch", "huge"], "usage"),
+    (["--synthetic", "2", "--random-encoder", "--distance-coarse", "-1"], "usage"),
     (["--robotcar", "r", "--random-encoder"], "usage"),  # no --split
     (["--data", "/nonexistent/pairs", "--random-encoder", "--arch", "tiny"], "input"),
     (["--resume", "/nonexistent/last.pth", "--synthetic", "2"], "model"),
