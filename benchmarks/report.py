@@ -241,6 +241,18 @@ def parity() -> str:
     return render_table(_load("parity_*.json"))
 
 
+def mode_table() -> str:
+    """benchmarks/mode_table.py: every mode of the stand-in and SGM on the same GT pixels."""
+    from benchmarks.mode_table import markdown
+
+    files = newest("mode_table_*.json")
+    if not files:
+        raise FileNotFoundError(f"no {RESULTS / 'mode_table_*.json'}")
+    result = json.loads(files[-1].read_text())
+    return markdown(result) + f"\n\n(`{result['command']}`, {result['machine']}, {result['date'][:10]}: " \
+                              f"`benchmarks/results/{files[-1].name}`)"
+
+
 def _or_missing(render: Callable[[], str]) -> Callable[[], str]:
     """``render``, or a line saying that its results are not measured yet (no result file)."""
     def wrapped() -> str:
@@ -258,7 +270,7 @@ TABLES: dict[Path, dict[str, Callable[[], str]]] = {
                          "latency": latency, "stages": stages, "stages-openvino": stages_openvino,
                          "ceiling": ceiling, "eval-sgm": eval_sgm, "sgm-accuracy": sgm_accuracy},
     HERE.parent / "models" / "README.md": {"parity": parity},
-    HERE.parent / "README.md": {"latency-summary": latency_summary},
+    HERE.parent / "README.md": {"latency-summary": latency_summary, "mode-table": _or_missing(mode_table)},
 }
 
 

@@ -23,6 +23,7 @@ warning and listed in the report; a :class:`UsageError` or :class:`ModelError` s
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 from dataclasses import dataclass
@@ -63,6 +64,9 @@ class Method:
     precision: str = "fp32"
     #: StereoDepth's ``cache_dir``: the runtime's compiled-model cache folder
     cache_dir: str | os.PathLike | None = None
+    #: what ``precision="fast"`` resolved to when this method is its result
+    #: (:meth:`dtd_runtime.fast.FastChoice.to_dict`); recorded in the report, not used to run
+    fast: Mapping | None = dataclasses.field(default=None, compare=False)
 
     def __post_init__(self) -> None:
         runs = self.model is not None or self.backend is not None
@@ -72,9 +76,10 @@ class Method:
     @classmethod
     def from_model(cls, path: str | os.PathLike, *, threads: int = 2, name: str | None = None,
                    providers: Sequence | None = None, backend: str | None = None, precision: str = "fp32",
-                   cache_dir: str | os.PathLike | None = None) -> "Method":
+                   cache_dir: str | os.PathLike | None = None, fast: Mapping | None = None) -> "Method":
         return cls(name or Path(path).stem, model=path, backend=backend, threads=threads,
-                   providers=None if providers is None else tuple(providers), precision=precision, cache_dir=cache_dir)
+                   providers=None if providers is None else tuple(providers), precision=precision, cache_dir=cache_dir,
+                   fast=fast)
 
     @classmethod
     def sgm(cls, *, threads: int = 2, name: str = "sgm") -> "Method":
@@ -84,6 +89,19 @@ class Method:
     def from_predictions(cls, folder: str | os.PathLike, *, name: str | None = None) -> "Method":
         return cls(name or Path(folder).name, predictions=folder)
 
+    def describe(self) -> dict:
+        """What ran, as plain JSON types: the files, backend, precision, threads (and the fast choice)."""
+        if self.predictions is not None:
+            return {"predictions": str(self.predictions)}
+        d = {"model": None if self.model is None else str(self.model), "backend": self.backend or "onnx",
+             "precision": self.precision, "threads": self.threads,
+             "providers": None if self.providers is None else [str(p) for p in self.providers]}
+        if self.model is None:
+            d.update(precision=None, providers=None)  # a classical backend (SGM) has neither
+        if self.fast is not None:
+            d["fast"] = dict(self.fast)
+        return d
+
 
 @dataclass(frozen=True)
 class EvaluationResult:
@@ -92,6 +110,8 @@ class EvaluationResult:
 
     aggregation: str
     reports: Mapping[str, EvaluationReport]
+    #: method name -> :meth:`Method.describe` (what ran), for the JSON report
+    runs: Mapping[str, Mapping] = dataclasses.field(default_factory=dict)
 
     @property
     def report(self) -> EvaluationReport:
@@ -119,8 +139,9 @@ def _settings(bins: int, min_depth: float, max_depth: float, fill_invalid: bool,
     return settings
 
 
-def _result(evaluator: DepthEvaluator, aggregation: str) -> EvaluationResult:
-    return EvaluationResult(aggregation, {a: evaluator.report(a) for a in AGGREGATIONS})
+def _result(evaluator: DepthEvaluator, aggregation: str, methods: Sequence[Method] = ()) -> EvaluationResult:
+    return EvaluationResult(aggregation, {a: evaluator.report(a) for a in AGGREGATIONS},
+                            {m.name: m.describe() for m in methods})
 
 
 # --------------------------------------------------------------------------- predictions
@@ -268,7 +289,7 @@ def evaluate(methods: Sequence[Method], dataset: Dataset | str | os.PathLike, *,
                 LOG.warning("skipping case %s: %s", case.name, reason)
                 evaluator.skip(case.name, reason)
             bar.update(1)
-    return _result(evaluator, aggregation)
+    return _result(evaluator, aggregation, methods)
 
 
 def evaluate_authors_files(pred_paths: Sequence[str | os.PathLike], gt_path: str | os.PathLike, *, bins: int = 10,

@@ -16,7 +16,7 @@ import csv
 import io
 import json
 import os
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING, Mapping, Sequence
 
 import numpy as np
 
@@ -75,8 +75,11 @@ def format_table(report: EvaluationReport) -> str:
     return "\n".join(lines)
 
 
-def report_dict(report: EvaluationReport, other: EvaluationReport | None = None) -> dict:
-    """Every number of the report as plain JSON types (no NaN: empty bins are null)."""
+def report_dict(report: EvaluationReport, other: EvaluationReport | None = None,
+                runs: Mapping[str, Mapping] | None = None) -> dict:
+    """Every number of the report as plain JSON types (no NaN: empty bins are null); ``runs``
+    (``EvaluationResult.runs``): what each method ran, its ``run`` entry (with ``fast``: the
+    configuration ``precision="fast"`` chose and its contract figures)."""
     s = report.settings
     by_method = {m.method: m for m in other.methods} if other is not None else {}
     methods = []
@@ -99,6 +102,8 @@ def report_dict(report: EvaluationReport, other: EvaluationReport | None = None)
             "disparity_images": m.disparity_images,
             "per_image": [{"image": n, **v, **per_image_disparity.get(n, {})} for n, v in m.per_image],
         })
+        if runs and m.method in runs:
+            methods[-1]["run"] = dict(runs[m.method])
     return {
         "metrics": list(METRIC_NAMES),
         "disparity_metrics": list(DISPARITY_METRIC_NAMES),
@@ -180,7 +185,7 @@ def write_reports(result: "EvaluationResult", *, json_path: str | os.PathLike | 
     all encoded before the first is written."""
     outputs = []
     if json_path:
-        outputs.append((json_path, json.dumps(report_dict(result.report, result.other), indent=1, allow_nan=False).encode() + b"\n"))
+        outputs.append((json_path, json.dumps(report_dict(result.report, result.other, result.runs), indent=1, allow_nan=False).encode() + b"\n"))
     if csv_path:
         outputs.append((csv_path, format_csv(result.report).encode()))
     if plot_path:

@@ -87,7 +87,7 @@ def _model_method(model: str, args: argparse.Namespace, providers: list | None) 
     choice = resolve_fast(model, contract=args.fast_contract)
     print(fast_choice_line("dtd-eval", choice), file=sys.stderr)
     return Method.from_model(choice.model, threads=args.threads, name=Path(model).stem, backend=choice.backend,
-                             precision=choice.precision, cache_dir=args.cache_dir)
+                             precision=choice.precision, cache_dir=args.cache_dir, fast=choice.to_dict())
 
 
 def methods_from_args(args: argparse.Namespace) -> list[Method]:

@@ -228,7 +228,7 @@ def test_evaluate_from_python_matches_the_cli(dataset, tmp_path, capsys):
     assert result.report.aggregation == "per-image" and result.other.aggregation == "dataset-bins"
     out = tmp_path / "r.json"
     assert main(["--data", str(data), "--pred", str(good), "--pred", str(noisy), "--aggregation", "per-image", "--json", str(out)]) == 0
-    assert json.loads(out.read_text()) == json.loads(json.dumps(report_dict(result.report, result.other)))
+    assert json.loads(out.read_text()) == json.loads(json.dumps(report_dict(result.report, result.other, result.runs)))
     assert format_table(result.report) in capsys.readouterr().out
     assert render_plot(result.report)[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(UsageError, match="nothing to evaluate"):

@@ -64,6 +64,21 @@ def test_clis_accept_fast_and_say_the_choice(setup, tmp_path, capsys, prog):
     assert any((tmp_path / "cache").iterdir())  # --cache-dir reached the chosen backend
 
 
+def test_eval_json_records_what_fast_chose(setup, tmp_path, capsys):
+    model, contract, data = setup
+    main, argv = _argv("dtd-eval", model, contract, data, tmp_path)
+    out = tmp_path / "eval.json"
+    assert main(argv + ["--json", str(out)]) == 0
+    choice = fast.resolve_fast(model, contract=contract)
+    runs = {m["method"]: m["run"] for m in json.loads(out.read_text())["methods"]}
+    assert runs["m"]["fast"] == json.loads(json.dumps(choice.to_dict()))
+    assert runs["m"]["model"] == choice.model and runs["m"]["precision"] == choice.precision
+    from dtd_runtime.evaluation import Method
+
+    assert Method.sgm().describe() == {"model": None, "backend": "sgm", "precision": None, "threads": 2, "providers": None}
+    assert "fast" not in Method.from_model(model).describe()
+
+
 @pytest.mark.parametrize("prog", ["dtd-infer", "dtd-bench", "dtd-eval"])
 @pytest.mark.parametrize("content,match", [
     ("{", "not valid JSON"), ('{"format": "x", "version": 1}', "format 'x' version 1"),
