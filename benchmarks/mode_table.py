@@ -55,8 +55,8 @@ def plan_rows(model: Path, *, untrained: Path | None = None, threads: int = 2, c
         if not has_ov:
             rows.append({"row": row, "not_run": "OpenVINO not installed (extra [openvino])"})
         elif precision != "fp32" and not caps.native_bf16:
-            rows.append({"row": row, "not_run": f"no native bf16 on this CPU ({caps.describe()}): OpenVINO compiles "
-                                                f"the bf16 hint to f32 here, the row would repeat fp32"})
+            rows.append({"row": row, "not_run": f"no native bf16 on this CPU ({caps.cpu_class}): OpenVINO would "
+                                                f"compile the bf16 hint to f32 and repeat the fp32 row"})
         else:
             rows.append({"row": row, "method": Method.from_model(model, threads=threads, name=f"openvino-{precision}",
                                                                  backend="openvino", precision=precision)})

@@ -15,32 +15,50 @@ from export.train import TrainConfig, build_model
 REPO = Path(__file__).resolve().parents[2]
 STANDIN = REPO / "models" / "standin" / "dtd_standin_head_fp16.pt"
 EVAL_SEED = 1001  # benchmarks/train_standin.py: the held-back set
-STANDIN_EPE_BOUND_PX = 6.0  # measured on this pair: stand-in 4.13 px, untrained head 14.63 px (models/README.md)
+STANDIN_EPE_BOUND_PX = 5.0  # measured on this pair: stand-in 3.43 px, untrained head 14.63 px (models/README.md)
 
 
-def _epe(model, item: dict, features) -> float:
-    with torch.no_grad():
-        out = model(item["left"][None], item["right"][None], features=features)
-    valid = item["valid"][0]
-    return float((out["disparity"][0, 0] - item["disp"][0])[valid].abs().mean())
+def _held_back_pair() -> dict:
+    return SyntheticStereo(1, 96, 160, seed=EVAL_SEED, lighting="mixed", quantize=True, max_disp=20.0,
+                           min_disp=1.0)[0]  # held-back pair 0 (day)
+
+
+def _models(dino):
+    standin, _ = build_model(None, TrainConfig(units="pixels"), dino, init_checkpoint=STANDIN)
+    # the paper's network at 96x160 with the frozen encoder: only the head was trained
+    cfg = DTDConfig(disparity_units="pixels", input_height=96, input_width=160)
+    assert standin.config == cfg and standin.head_state_dict().keys() == DTDNet(cfg).head_state_dict().keys()
+    untrained, _ = build_model(cfg, TrainConfig(units="pixels"), dino)  # fresh head, seed 0
+    return standin.eval(), untrained.eval()
 
 
 def test_standin_checkpoint_beats_the_untrained_head(reference_dir):
-    dino = reference_dir / "dino_vits8_random_fp16.pth"
-    standin, _ = build_model(None, TrainConfig(units="pixels"), dino, init_checkpoint=STANDIN)
-    # the paper's network at 96x160, the encoder's last 6 blocks (the coarse branch) trained with the head
-    cfg = DTDConfig(disparity_units="pixels", input_height=96, input_width=160, trainable_encoder_blocks=6)
-    assert standin.config == cfg and standin.head_state_dict().keys() == DTDNet(cfg).head_state_dict().keys()
-    untrained, _ = build_model(cfg, TrainConfig(units="pixels"), dino)  # fresh head, seed 0
-    standin.eval()
-    untrained.eval()
-    item = SyntheticStereo(1, 96, 160, seed=EVAL_SEED, lighting="mixed", quantize=True, max_disp=20.0,
-                           min_disp=1.0)[0]  # held-back pair 0 (day)
+    standin, untrained = _models(reference_dir / "dino_vits8_random_fp16.pth")
+    item = _held_back_pair()
+    valid = item["valid"][0]
+    epe = {}
     with torch.no_grad():
-        # the same frozen part (patch embedding, blocks 1-6) for both; each runs its own blocks 7-12
-        features = standin.encode_frozen(item["left"][None], item["right"][None])
-    epe_standin, epe_untrained = _epe(standin, item, features), _epe(untrained, item, features)
-    assert epe_standin <= STANDIN_EPE_BOUND_PX < epe_untrained, (epe_standin, epe_untrained)
+        features = standin.encode_frozen(item["left"][None], item["right"][None])  # the same frozen encoder
+        for name, model in (("standin", standin), ("untrained", untrained)):
+            out = model(item["left"][None], item["right"][None], features=features)
+            epe[name] = float((out["disparity"][0, 0] - item["disp"][0])[valid].abs().mean())
+    assert epe["standin"] <= STANDIN_EPE_BOUND_PX < epe["untrained"], epe
+
+
+def test_standin_global_matching_is_not_masked_out(reference_dir):
+    """The 1/8 mask multiplies the global matching's disparity. Trained with the authors' loss alone,
+    the previous stand-in (2026-12-17) had every coarse distance below zeta: mask 0 on every pixel,
+    the 1/8 branch dead. This one was trained with the coarse distance regulariser
+    (--distance-coarse) and its mask is open (measured on this pair: 1.0; the untrained head 0.22)."""
+    from export.checkpoints import Checkpoint
+
+    assert Checkpoint.read(STANDIN).extra["train"]["beta_coarse"] > 0
+    standin, untrained = _models(reference_dir / "dino_vits8_random_fp16.pth")
+    item = _held_back_pair()
+    with torch.no_grad():
+        open_share = {name: float(m.stages(item["left"][None], item["right"][None])["mask_coarse"].mean())
+                      for name, m in (("standin", standin), ("untrained", untrained))}
+    assert open_share["standin"] >= 0.9 > open_share["untrained"], open_share
 
 
 def test_standin_checkpoint_says_it_is_a_standin():
@@ -51,15 +69,11 @@ def test_standin_checkpoint_says_it_is_a_standin():
     assert ckpt.weights == "standin" and ckpt.describe()["weights"] == "standin"
 
 
-def test_standin_checkpoint_carries_its_trained_encoder_blocks(reference_dir):
-    """Blocks 7-12 of the encoder were trained with the head: the checkpoint holds them (and says
-    so), they differ from the fixture's, and everything else of the encoder is the fixture."""
+def test_standin_checkpoint_holds_only_the_head():
+    """The encoder stayed frozen: no encoder weights in the checkpoint, none said to be trained."""
     from export.checkpoints import Checkpoint
 
     ckpt = Checkpoint.read(STANDIN)
-    assert ckpt.extra["encoder_trained_blocks"] == [7, 8, 9, 10, 11, 12]
-    fixture = torch.load(reference_dir / "dino_vits8_random_fp16.pth", weights_only=True)
-    blocks = {k[len("encoder."):]: v for k, v in ckpt.head_state.items() if k.startswith("encoder.")}
-    assert sorted({int(k.split(".")[1]) for k in blocks}) == list(range(6, 12))  # 0-based 6..11
-    assert blocks.keys() == {k for k in fixture if k.startswith("blocks.") and int(k.split(".")[1]) >= 6}
-    assert all(not torch.equal(blocks[k].float(), fixture[k].float()) for k in blocks if k.endswith(".weight"))
+    assert ckpt.extra["encoder_trained_blocks"] == []
+    assert not any(k.startswith("encoder.") for k in ckpt.head_state)
+    assert all(v.dtype == torch.float16 for v in ckpt.head_state.values() if v.is_floating_point())
