@@ -4,7 +4,8 @@
         [--untrained untrained96.onnx] [--threads 2] [--out benchmarks/results/mode_table_<machine>_<date>.json]
 
 Rows: the model in fp32 on onnxruntime, its int8 file beside it (``<stem>.int8.onnx``, what
-``dtd-export --quantize int8`` writes), OpenVINO fp32, OpenVINO ``bf16-encoder`` and ``bf16``
+``dtd-export --quantize int8`` writes), the NNCF int8 file on OpenVINO (``<stem>.nncf_int8.onnx``,
+``benchmarks.nncf_int8``), OpenVINO fp32, OpenVINO ``bf16-encoder`` and ``bf16``
 (only on a CPU with native bf16: elsewhere OpenVINO compiles the bf16 hint to f32, so the row
 would repeat fp32 and is listed as not run, with the reason), what ``precision="fast"`` resolves
 to here, OpenCV SGM (the classical baseline), and optionally an untrained network of the same
@@ -50,6 +51,13 @@ def plan_rows(model: Path, *, untrained: Path | None = None, threads: int = 2, c
     q = int8_path(model)
     rows.append({"row": "onnxruntime int8", "method": Method.from_model(q, threads=threads, name="onnx-int8")} if q.is_file()
                 else {"row": "onnxruntime int8", "not_run": f"no {q.name} beside the model (dtd-export --quantize int8)"})
+    nncf = int8_path(model, "nncf-int8")
+    if not has_ov or not nncf.is_file():
+        rows.append({"row": "OpenVINO int8 (NNCF)", "not_run": "OpenVINO not installed (extra [openvino])" if not has_ov
+                     else f"no {nncf.name} beside the model (python -m benchmarks.nncf_int8)"})
+    else:
+        rows.append({"row": "OpenVINO int8 (NNCF)", "method": Method.from_model(nncf, threads=threads, name="openvino-nncf-int8",
+                                                                               backend="openvino")})
     for precision in ("fp32", "bf16-encoder", "bf16"):
         row = f"OpenVINO {precision}"
         if not has_ov:

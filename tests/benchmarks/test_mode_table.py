@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from dtd_runtime.backends import available_backends
 from dtd_runtime.backends.capabilities import CpuCapabilities
 from tests.export.onnx_tiny import export_tiny_model
 
@@ -51,6 +52,11 @@ def test_int8_row_says_why_when_the_file_is_missing(tmp_path, tiny):
     lone.write_bytes(tiny[0].read_bytes())
     rows = {r["row"]: r for r in plan_rows(lone, capabilities=AVX2)}
     assert "lone.int8.onnx" in rows["onnxruntime int8"]["not_run"]
+    if "openvino" in available_backends():
+        assert "lone.nncf_int8.onnx" in rows["OpenVINO int8 (NNCF)"]["not_run"]
+        (tmp_path / "lone.nncf_int8.onnx").write_bytes(tiny[0].with_name("dtd_tiny.int8.onnx").read_bytes())
+        rows = {r["row"]: r for r in plan_rows(lone, capabilities=AVX2)}
+        assert rows["OpenVINO int8 (NNCF)"]["method"].backend == "openvino"
 
 
 def test_every_row_on_the_same_pixels(tmp_path, tiny):
