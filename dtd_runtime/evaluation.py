@@ -23,10 +23,9 @@ warning and listed in the report; a :class:`UsageError` or :class:`ModelError` s
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -66,7 +65,7 @@ class Method:
     cache_dir: str | os.PathLike | None = None
     #: what ``precision="fast"`` resolved to when this method is its result
     #: (:meth:`dtd_runtime.fast.FastChoice.to_dict`); recorded in the report, not used to run
-    fast: Mapping | None = dataclasses.field(default=None, compare=False)
+    fast: Mapping | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
         runs = self.model is not None or self.backend is not None
@@ -111,7 +110,7 @@ class EvaluationResult:
     aggregation: str
     reports: Mapping[str, EvaluationReport]
     #: method name -> :meth:`Method.describe` (what ran), for the JSON report
-    runs: Mapping[str, Mapping] = dataclasses.field(default_factory=dict)
+    runs: Mapping[str, Mapping] = field(default_factory=dict)
 
     @property
     def report(self) -> EvaluationReport:
