@@ -10,8 +10,9 @@ Terms (all on [0, 1] RGB images, never ImageNet-normalised ones):
 - ``total = sum(photo) + beta1 * distance + beta2 * sum(w_i * smooth_i)``;
 - optionally (not the authors'; ``beta_coarse`` > 0) the same regulariser on the coarse (1/8)
   left distances, ``+ beta_coarse * distance_coarse``: the coarse mask multiplies the global
-  matching's disparity, and where every coarse distance stays below zeta (a random encoder) that
-  branch gets no gradient at all (models/README.md, the stand-in).
+  matching's disparity, and where every coarse distance falls below zeta that branch gets no
+  gradient at all. Training the random-encoder stand-in with the authors' loss alone did that
+  (its coarse mask ended 0 on every pixel; the untrained head's is partly open; models/README.md).
 
 Disparity units. Two named conventions (``units``):
 

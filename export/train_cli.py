@@ -64,8 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--warmup-steps", type=int, default=TrainConfig.warmup_steps, help="linear lr warm-up steps")
     run.add_argument("--distance-coarse", type=float, default=TrainConfig.beta_coarse, metavar="W",
                      help="weight of the distance regulariser on the coarse (1/8) features too (default 0: "
-                          "the authors' loss, fine only); > 0 lets the global matching learn when every coarse "
-                          "feature starts below the mask threshold (a random encoder)")
+                          "the authors' loss, fine only); > 0 keeps the 1/8 mask open, which training the "
+                          "random-encoder stand-in with the authors' loss closed (every coarse distance below zeta)")
     run.add_argument("--units", choices=("pixels", "reference"), default=TrainConfig.units,
                      help="pixels: output is disparity in pixels (exact warp); reference: the authors' units")
     run.add_argument("--out", metavar="DIR", default=TrainConfig.out_dir, help="checkpoints and log (default %(default)s)")
