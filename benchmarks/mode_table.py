@@ -69,7 +69,7 @@ def plan_rows(model: Path, *, untrained: Path | None = None, threads: int = 2, c
             rows.append({"row": row, "method": Method.from_model(model, threads=threads, name=f"openvino-{precision}",
                                                                  backend="openvino", precision=precision)})
     choice = resolve_fast(model, contract=contract)
-    rows.append({"row": f"fast = {choice.label}", "fast": choice.to_dict(),
+    rows.append({"row": f"fast = {choice.label}",
                  "method": Method.from_model(choice.model, threads=threads, name="fast", backend=choice.backend,
                                              precision=choice.precision, fast=choice.to_dict())})
     rows.append({"row": "OpenCV SGM", "method": Method.sgm(threads=threads)})
@@ -146,10 +146,9 @@ def main(argv: list[str] | None = None) -> int:
               "platform": platform.platform(), "cpu_count": os.cpu_count(), "cpu": cpu_capabilities().to_dict(),
               "onnxruntime": onnxruntime.__version__, "threads": args.threads,
               "command": "python -m benchmarks.mode_table " + " ".join(argv if argv is not None else sys.argv[1:]),
-              "model": str(args.model), "rows": [{k: v for k, v in r.items() if k != "method"} | (
-                  {"name": r["method"].name, "backend": r["method"].backend, "precision": r["method"].precision,
-                   "file": None if r["method"].model is None else str(r["method"].model)} if "method" in r else {})
-                  for r in rows],
+              "model": str(args.model),
+              "rows": [{"row": r["row"], "not_run": r["not_run"]} if "not_run" in r
+                       else {"row": r["row"], "name": r["method"].name, "run": r["method"].describe()} for r in rows],
               "task_sets": {}}
     for data in args.data:
         log.info("scoring %d rows on %s", sum("method" in r for r in rows), data)

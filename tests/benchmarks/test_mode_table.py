@@ -72,6 +72,10 @@ def test_every_row_on_the_same_pixels(tmp_path, tiny):
     ran = [row["row"] for row in r["rows"] if "not_run" not in row]
     assert set(figures) == set(ran) and "OpenCV SGM" in ran and "untrained head (same architecture)" in ran
     assert {(f["images"], f["disparity_images"]) for f in figures.values()} == {(2, 2)}
+    runs = {row["row"]: row["run"] for row in r["rows"] if "run" in row}
+    fast_row = next(name for name in runs if name.startswith("fast = "))
+    assert runs[fast_row]["fast"]["model"] == runs[fast_row]["model"]  # what fast chose, recorded with the row
+    assert runs["OpenCV SGM"]["backend"] == "sgm" and runs["onnxruntime fp32"]["model"] == str(model)
     fp32 = figures["onnxruntime fp32"]
     # the same file through the same runtime: identical; int8 and SGM are other predictions
     assert figures["untrained head (same architecture)"] == fp32
