@@ -303,24 +303,31 @@ def compute_losses(preds: Sequence[torch.Tensor], left: torch.Tensor, right: tor
 class DTDLoss(torch.nn.Module):
     """Module form of :func:`compute_losses` with its weights and units fixed at construction.
 
-    ``forward(preds, left, right, nn_distance_fine, K=None, pose=None)`` takes the shapes of
-    :func:`compute_losses` and returns its dict.
+    ``forward(preds, left, right, nn_distance_fine, K=None, pose=None, nn_distance_coarse=None)``
+    takes the shapes of :func:`compute_losses` and returns its dict; ``nn_distance_coarse`` is
+    needed when ``beta_coarse`` > 0 (the coarse distance regulariser, 0 = the authors' loss).
     """
 
     def __init__(self, units: str = "reference", beta1: float = 1.0, beta2: float = 0.1,
-                 smooth_weights: Sequence[float] = DEFAULT_SMOOTH_WEIGHTS) -> None:
+                 smooth_weights: Sequence[float] = DEFAULT_SMOOTH_WEIGHTS, beta_coarse: float = 0.0) -> None:
         super().__init__()
         _check_units(units)
+        if not (beta_coarse >= 0 and math.isfinite(beta_coarse)):
+            raise UsageError(f"beta_coarse must be a finite number >= 0, got {beta_coarse}")
         self.units = units
         self.beta1 = float(beta1)
         self.beta2 = float(beta2)
         self.smooth_weights = tuple(float(x) for x in smooth_weights)
+        self.beta_coarse = float(beta_coarse)
 
     def forward(self, preds: Sequence[torch.Tensor], left: torch.Tensor, right: torch.Tensor,
                 nn_distance_fine: torch.Tensor | None, K: torch.Tensor | None = None,
-                pose: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                pose: torch.Tensor | None = None,
+                nn_distance_coarse: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         return compute_losses(preds, left, right, nn_distance_fine, units=self.units, K=K, pose=pose,
-                              beta1=self.beta1, beta2=self.beta2, smooth_weights=self.smooth_weights)
+                              beta1=self.beta1, beta2=self.beta2, smooth_weights=self.smooth_weights,
+                              nn_distance_coarse=nn_distance_coarse, beta_coarse=self.beta_coarse)
 
     def extra_repr(self) -> str:
-        return f"units={self.units!r}, beta1={self.beta1}, beta2={self.beta2}, smooth_weights={self.smooth_weights}"
+        return (f"units={self.units!r}, beta1={self.beta1}, beta2={self.beta2}, smooth_weights={self.smooth_weights}, "
+                f"beta_coarse={self.beta_coarse}")

@@ -218,6 +218,8 @@ def test_coarse_distance_term_adds_the_regulariser_of_the_coarse_distances(beta_
     assert math.isclose(float(out["total"]), float(base["total"]) + beta_coarse * expected, rel_tol=1e-6)
     for key in ("photo_sum", "smooth_sum", "distance"):
         assert torch.equal(out[key], base[key])
+    module = DTDLoss(units="pixels", beta_coarse=beta_coarse)(preds, left, right, fine, nn_distance_coarse=coarse)
+    assert torch.equal(module["total"], out["total"]) and f"beta_coarse={beta_coarse}" in repr(DTDLoss(beta_coarse=beta_coarse))
 
 
 def test_coarse_distance_term_is_off_by_default_and_checked():
@@ -232,3 +234,7 @@ def test_coarse_distance_term_is_off_by_default_and_checked():
     for bad in (-0.1, float("nan"), float("inf")):
         with pytest.raises(UsageError, match="beta_coarse"):
             compute_losses(preds, img, img, None, units="pixels", nn_distance_coarse=coarse, beta_coarse=bad)
+        with pytest.raises(UsageError, match="beta_coarse"):
+            DTDLoss(units="pixels", beta_coarse=bad)
+    with pytest.raises(UsageError, match="nn_distance_coarse"):
+        DTDLoss(units="pixels", beta_coarse=1.0)(preds, img, img, None)
