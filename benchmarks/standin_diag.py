@@ -1,0 +1,160 @@
+"""Where a trained DTD head loses accuracy: error per stage, per GT disparity range, and the 1/8 matching.
+
+    python -m benchmarks.standin_diag --checkpoint models/standin/dtd_standin_head_fp16.pt \\
+        --dino-weights ../shared/reference/dino_vits8_random_fp16.pth [--seed 2002] [--pairs 12] [--out F.json]
+
+Runs the torch model (:meth:`export.model.DTDNet.stages`) on synthetic pairs of
+``benchmarks.train_standin.held_back_set`` (seed 2002 by default: the validation set for choices,
+not the held-back seed 1001) and reports, pooled over every valid GT pixel of all pairs:
+
+- each disparity stage (global matching, coarse propagation, the 1/8 result upsampled to 1/4,
+  local refinement, fine propagation, the convex-upsampled output), bilinearly upsampled to the
+  input as the trainer's predictions are: EPE and mean signed error (prediction - GT; negative
+  = underestimate), px of the input, positive left-referenced disparity;
+- the output's EPE and signed error per GT disparity range, with the share of pixels in it;
+- the 1/8 global matching: the EPE of its winner-take-all (argmax) candidate against the GT
+  averaged over each 8x8 cell, its mean peak probability, and the mean L2 norm of the projected
+  coarse features against that of the sine position encoding added to them before the
+  transformer (a small ratio means the matching sees mostly position, not content);
+- the share of open 1/8 and 1/4 feature-distance masks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger("benchmarks.standin_diag")
+
+#: (stage key of DTDNet.stages, its grid's downsampling factor)
+STAGES = (("global_match_disp", 8), ("disp_coarse_propagated", 8), ("disp_coarse_up2", 4),
+          ("disp_fine_refined", 4), ("disp_fine_propagated", 4), ("disp_final", 1))
+#: GT disparity ranges [lo, hi) in px of the input
+BINS = ((0.0, 5.0), (5.0, 10.0), (10.0, 15.0), (15.0, math.inf))
+
+
+def binned_errors(pred: np.ndarray, gt: np.ndarray, bins=BINS) -> list[dict]:
+    """Per GT range of ``bins``: share of the pixels, EPE and mean signed error (pred - gt).
+
+    ``pred`` and ``gt`` are 1-D arrays of the valid pixels (px). Empty ranges give share 0 and
+    NaN errors."""
+    if pred.shape != gt.shape or pred.ndim != 1:
+        raise ValueError(f"pred {pred.shape} and gt {gt.shape} must be equal 1-D arrays of valid pixels")
+    out = []
+    for lo, hi in bins:
+        m = (gt >= lo) & (gt < hi)
+        e = pred[m] - gt[m]
+        out.append({"gt_px": [lo, None if math.isinf(hi) else hi], "share": float(m.mean()) if gt.size else 0.0,
+                    "epe": float(np.abs(e).mean()) if e.size else math.nan,
+                    "signed": float(e.mean()) if e.size else math.nan})
+    return out
+
+
+def diagnose(model, dataset) -> dict:
+    """The figures of the module docstring for ``model`` (a DTDNet in eval mode) over ``dataset``
+    (items with ``left``/``right`` (3, H, W) in [0, 1], ``disp`` (1, H, W) px and ``valid``)."""
+    import torch
+    import torch.nn.functional as F
+
+    from export.refinement import upsample_disparity
+
+    ppu = None
+    preds = {k: [] for k, _ in STAGES}
+    gts, wta_err, pmax, norms, masks = [], [], [], [], {"coarse": [], "fine": []}
+    for i in range(len(dataset)):
+        item = dataset[i]
+        left, right = item["left"][None], item["right"][None]  # [1, 3, H, W]
+        gt, valid = item["disp"][0], item["valid"][0].bool()  # [H, W] px, [H, W]
+        ppu = model.config.px_per_unit(left.shape[3])
+        with torch.no_grad():
+            s = model.stages(left, right)
+        for key, f in STAGES:
+            d = s[key] if f == 1 else upsample_disparity(s[key], f)  # [1, 1, H, W] raw units of the input grid
+            preds[key].append((d[0, 0] * ppu)[valid].numpy())
+        gts.append(gt[valid].numpy())
+        prob = s["global_match_prob"][0]  # [h8, w8, w8]
+        w8 = prob.shape[-1]
+        wta = (torch.arange(w8).view(1, w8) - prob.argmax(-1)).float() * 8 * ppu  # [h8, w8] px of the input
+        gt8 = F.avg_pool2d((gt * valid)[None, None], 8)[0, 0]  # [h8, w8]
+        share8 = F.avg_pool2d(valid.float()[None, None], 8)[0, 0]  # [h8, w8]
+        cells = share8 > 0.5
+        wta_err.append((wta[cells] - gt8[cells] / share8[cells]).abs().numpy())
+        pmax.append(prob.max(-1).values.flatten().numpy())
+        p0 = s["proj_coarse"][0]  # [1, C, h8, w8]
+        norms.append((float(p0.norm(dim=1).mean()), float(model.pos_coarse.norm(dim=1).mean())))
+        masks["coarse"].append(float(s["mask_coarse"].mean()))
+        masks["fine"].append(float(s["mask_fine"].mean()))
+    gt_all = np.concatenate(gts)
+    stages = {}
+    for key, _ in STAGES:
+        e = np.concatenate(preds[key]) - gt_all
+        stages[key] = {"epe": float(np.abs(e).mean()), "signed": float(e.mean())}
+    proj, pos = np.mean(norms, axis=0)
+    return {"pairs": len(dataset), "valid_pixels": int(gt_all.size), "gt_mean_px": float(gt_all.mean()),
+            "stages": stages, "final_by_gt": binned_errors(np.concatenate(preds["disp_final"]), gt_all),
+            "coarse_matching": {"wta_epe_px": float(np.concatenate(wta_err).mean()),
+                                "peak_prob": float(np.concatenate(pmax).mean()),
+                                "proj_norm": float(proj), "pos_norm": float(pos), "proj_to_pos": float(proj / pos)},
+            "mask_open": {k: float(np.mean(v)) for k, v in masks.items()}}
+
+
+def render(rec: dict) -> str:
+    lines = [f"{rec['pairs']} pairs, {rec['valid_pixels']} valid px, GT mean {rec['gt_mean_px']:.2f} px",
+             "stage                        EPE px  signed px"]
+    lines += [f"{k:28s} {v['epe']:7.3f}  {v['signed']:+8.3f}" for k, v in rec["stages"].items()]
+    lines.append("output by GT disparity: range px   share   EPE px  signed px")
+    for b in rec["final_by_gt"]:
+        hi = "inf" if b["gt_px"][1] is None else f"{b['gt_px'][1]:g}"
+        lines.append(f"  [{b['gt_px'][0]:g}, {hi})".ljust(34) + f"{b['share']:6.3f} {b['epe']:8.3f} {b['signed']:+9.3f}")
+    c = rec["coarse_matching"]
+    lines.append(f"1/8 matching: WTA EPE {c['wta_epe_px']:.2f} px, peak prob {c['peak_prob']:.2f}, "
+                 f"|proj| {c['proj_norm']:.3f} vs |pos| {c['pos_norm']:.2f} ({c['proj_to_pos']:.3f})")
+    lines.append(f"mask open: 1/8 {rec['mask_open']['coarse']:.3f}, 1/4 {rec['mask_open']['fine']:.3f}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--checkpoint", type=Path, required=True, help="package checkpoint (dtd-train, train_standin)")
+    p.add_argument("--dino-weights", type=Path, required=True, help="the DINO file it was trained with")
+    p.add_argument("--seed", type=int, default=2002, help="synthetic set seed (default %(default)s, the validation set)")
+    p.add_argument("--pairs", type=int, default=12)
+    p.add_argument("--max-disp", type=float, default=20.0)
+    p.add_argument("--min-disp", type=float, default=1.0)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--fresh-head", action="store_true",
+                   help="diagnose an untrained network instead: the checkpoint's architecture with a fresh "
+                        "(seed 0) head and the DINO file's encoder, as the stand-in started")
+    p.add_argument("--out", type=Path, help="write the figures as JSON here")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    import torch
+
+    from benchmarks.train_standin import held_back_set
+    from export.train import TrainConfig, build_model
+
+    torch.set_num_threads(args.threads)
+    model, _ = build_model(None, TrainConfig(units="pixels"), args.dino_weights, init_checkpoint=args.checkpoint)
+    if args.fresh_head:  # the same architecture, nothing trained (train_standin's "untrained" network)
+        model, _ = build_model(model.config.replace(trainable_encoder_blocks=0), TrainConfig(units="pixels"),
+                               args.dino_weights)
+    model.eval()
+    cfg = model.config
+    data = held_back_set(args.pairs, (cfg.input_height, cfg.input_width), args.max_disp, args.min_disp, args.seed)
+    rec = diagnose(model, data)
+    rec.update(checkpoint=str(args.checkpoint), fresh_head=args.fresh_head, seed=args.seed,
+               command="python -m benchmarks.standin_diag " + " ".join(argv if argv is not None else sys.argv[1:]))
+    print(render(rec))
+    if args.out:
+        args.out.write_text(json.dumps(rec, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
