@@ -16,7 +16,13 @@ not the held-back seed 1001) and reports, pooled over every valid GT pixel of al
   averaged over each 8x8 cell, its mean peak probability, and the mean L2 norm of the projected
   coarse features against that of the sine position encoding added to them before the
   transformer (a small ratio means the matching sees mostly position, not content);
-- the share of open 1/8 and 1/4 feature-distance masks.
+- the share of open 1/8 and 1/4 feature-distance masks;
+- the reach: the mean over pairs of the largest output and GT disparity and of the largest 1/8
+  global-matching disparity; and, at the 1/8 cells whose GT (cell mean) is at least
+  ``LARGE_PX``, the share whose winner-take-all candidate is within half a cell (4 px) of the
+  GT, for the network's global matching and for the raw encoder features entering the
+  projection head (L2-normalised, correlated along the row as the matching does). A share the
+  encoder reaches and the matching does not is information the head loses.
 """
 
 from __future__ import annotations
@@ -37,6 +43,21 @@ STAGES = (("global_match_disp", 8), ("disp_coarse_propagated", 8), ("disp_coarse
           ("disp_fine_refined", 4), ("disp_fine_propagated", 4), ("disp_final", 1))
 #: GT disparity ranges [lo, hi) in px of the input
 BINS = ((0.0, 5.0), (5.0, 10.0), (10.0, 15.0), (15.0, math.inf))
+#: "large" GT disparity for the reach figures, px of the input (1.5 cells of the 1/8 grid)
+LARGE_PX = 12.0
+
+
+def row_wta(left, right):
+    """Winner-take-all disparity along the row, in cells: features of shape (C, h, w) each ->
+    (h, w), ``x - argmax_{x' <= x} <left[:, y, x], right[:, y, x']>`` (positive, left-referenced;
+    candidates right of ``x`` are excluded, as a positive disparity needs)."""
+    import torch
+
+    c, h, w = left.shape
+    corr = torch.einsum("chx,chy->hxy", left, right)  # [h, w, w]: left column x against right column x'
+    x = torch.arange(w)
+    corr = corr.masked_fill(~(x.view(w, 1) >= x.view(1, w)), -torch.inf)  # [h, w, w]
+    return (x.view(1, w) - corr.argmax(-1)).float()  # [h, w]
 
 
 def binned_errors(pred: np.ndarray, gt: np.ndarray, bins=BINS) -> list[dict]:
@@ -67,6 +88,8 @@ def diagnose(model, dataset) -> dict:
     ppu = None
     preds = {k: [] for k, _ in STAGES}
     gts, wta_err, pmax, norms, masks = [], [], [], [], {"coarse": [], "fine": []}
+    reach = {"output_max_px": [], "gt_max_px": [], "global_match_max_px": [], "large_cells": 0,
+             "matching_hits": 0, "encoder_hits": 0}
     for i in range(len(dataset)):
         item = dataset[i]
         left, right = item["left"][None], item["right"][None]  # [1, 3, H, W]
@@ -80,12 +103,22 @@ def diagnose(model, dataset) -> dict:
         gts.append(gt[valid].numpy())
         prob = s["global_match_prob"][0]  # [h8, w8, w8]
         w8 = prob.shape[-1]
-        wta = (torch.arange(w8).view(1, w8) - prob.argmax(-1)).float() * 8 * ppu  # [h8, w8] px of the input
+        wta = (torch.arange(w8).view(1, w8) - prob.argmax(-1)).float() * 8  # [h8, w8] px of the input (cells x 8)
         gt8 = F.avg_pool2d((gt * valid)[None, None], 8)[0, 0]  # [h8, w8]
         share8 = F.avg_pool2d(valid.float()[None, None], 8)[0, 0]  # [h8, w8]
         cells = share8 > 0.5
         wta_err.append((wta[cells] - gt8[cells] / share8[cells]).abs().numpy())
         pmax.append(prob.max(-1).values.flatten().numpy())
+        gt_cell = gt8 / share8.clamp(min=1e-6)  # [h8, w8] px, mean over the cell's valid pixels
+        large = cells & (gt_cell >= LARGE_PX)
+        enc = F.normalize(s["dino_coarse"].float(), dim=1)  # [2, C_enc, h8, w8]: left, right (B = 1)
+        enc_wta = row_wta(enc[0], enc[1]) * 8  # [h8, w8] px of the input
+        reach["large_cells"] += int(large.sum())
+        reach["matching_hits"] += int(((wta - gt_cell).abs() <= 4)[large].sum())
+        reach["encoder_hits"] += int(((enc_wta - gt_cell).abs() <= 4)[large].sum())
+        reach["output_max_px"].append(float(s["disp_final"].max()) * ppu)
+        reach["gt_max_px"].append(float(gt[valid].max()))
+        reach["global_match_max_px"].append(float(s["global_match_disp"].max()) * 8 * ppu)
         p0 = s["proj_coarse"][0]  # [1, C, h8, w8]
         norms.append((float(p0.norm(dim=1).mean()), float(model.pos_coarse.norm(dim=1).mean())))
         masks["coarse"].append(float(s["mask_coarse"].mean()))
@@ -101,7 +134,17 @@ def diagnose(model, dataset) -> dict:
             "coarse_matching": {"wta_epe_px": float(np.concatenate(wta_err).mean()),
                                 "peak_prob": float(np.concatenate(pmax).mean()),
                                 "proj_norm": float(proj), "pos_norm": float(pos), "proj_to_pos": float(proj / pos)},
-            "mask_open": {k: float(np.mean(v)) for k, v in masks.items()}}
+            "mask_open": {k: float(np.mean(v)) for k, v in masks.items()},
+            "reach": {"output_max_px": float(np.mean(reach["output_max_px"])),
+                      "gt_max_px": float(np.mean(reach["gt_max_px"])),
+                      "global_match_max_px": float(np.mean(reach["global_match_max_px"])),
+                      "large_px": LARGE_PX, "large_cells": reach["large_cells"],
+                      "matching_within_half_cell": _share(reach["matching_hits"], reach["large_cells"]),
+                      "encoder_within_half_cell": _share(reach["encoder_hits"], reach["large_cells"])}}
+
+
+def _share(hits: int, n: int) -> float:
+    return hits / n if n else math.nan
 
 
 def render(rec: dict) -> str:
@@ -116,6 +159,12 @@ def render(rec: dict) -> str:
     lines.append(f"1/8 matching: WTA EPE {c['wta_epe_px']:.2f} px, peak prob {c['peak_prob']:.2f}, "
                  f"|proj| {c['proj_norm']:.3f} vs |pos| {c['pos_norm']:.2f} ({c['proj_to_pos']:.3f})")
     lines.append(f"mask open: 1/8 {rec['mask_open']['coarse']:.3f}, 1/4 {rec['mask_open']['fine']:.3f}")
+    r = rec["reach"]
+    lines.append(f"reach (mean over pairs): output max {r['output_max_px']:.2f} px, GT max {r['gt_max_px']:.2f} px, "
+                 f"1/8 matching max {r['global_match_max_px']:.2f} px")
+    lines.append(f"1/8 cells with GT >= {r['large_px']:g} px ({r['large_cells']}): WTA within 4 px, "
+                 f"global matching {r['matching_within_half_cell']:.3f}, raw encoder features "
+                 f"{r['encoder_within_half_cell']:.3f}")
     return "\n".join(lines)
 
 

@@ -12,7 +12,9 @@ distance regulariser, pixel units, exact warp), and the feature cache
 costs only the head. ``--trainable-encoder-blocks N`` trains the encoder's last N blocks (the
 coarse branch, blocks 7-12 for N = 6) with the head: the cache then holds the tokens entering
 the first trained block and those blocks run every step (``DTDConfig.trainable_encoder_blocks``).
-``--lr-schedule cosine`` decays the lr to 0 over ``--steps``; without ``--steps`` the length is
+``--proj-init-scale K`` starts from a fresh head whose projection output layer is
+multiplied by K (:func:`scaled_projection_init`: with the random encoder the plain init leaves
+the coarse transformer input dominated by the position encoding). ``--lr-schedule cosine`` decays the lr to 0 over ``--steps``; without ``--steps`` the length is
 planned from the measured cached step rate and re-planned after each segment from the rate
 measured over it (load and pauses included), so the schedule ends near the wall budget. Training data: synthetic pairs (``SyntheticStereo`` seed 1, day and night
 renderings alternating) plus the real pairs without ground truth of ``--real-pairs`` (unlabelled;
@@ -36,6 +38,7 @@ import argparse
 import datetime as dt
 import json
 import logging
+import math
 import os
 import platform
 import shlex
@@ -48,7 +51,7 @@ import torch
 from torch.utils.data import ConcatDataset
 
 from dtd_runtime.io import atomic_output, write_bytes_atomic
-from export.checkpoints import PACKAGE_FORMAT, read_package_checkpoint
+from export.checkpoints import PACKAGE_FORMAT, read_package_checkpoint, save_checkpoint
 from export.config import DTDConfig
 from export.data import CaseFolders
 from export.feature_cache import CachedFeatures, FeatureCache
@@ -71,23 +74,54 @@ def held_back_set(n: int, size: tuple[int, int] = (192, 320), max_disp: float = 
                            max_disp=max_disp, min_disp=min_disp)
 
 
-def _init_for(cfg: DTDConfig, path: Path | None, run_dir: Path) -> Path | None:
+def _init_for(cfg: DTDConfig, path: Path | None, run_dir: Path, dino: Path | None = None) -> Path | None:
     """``path``'s head under ``cfg`` when the two differ only in the input size (the head's weights
-    do not depend on it): a copy in ``run_dir`` with ``cfg`` as its config."""
+    do not depend on it) or in training more encoder blocks than ``path`` did: a copy in
+    ``run_dir`` with ``cfg`` as its config. Blocks that start training here start from the
+    encoder file ``dino`` (``None``: the seeded random encoder), the weights ``path`` ran with."""
     if path is None:
         return None
     payload = read_package_checkpoint(path)
     old = DTDConfig.from_dict(payload["config"])
     if old == cfg:
         return path
-    if old.replace(input_height=cfg.input_height, input_width=cfg.input_width) != cfg:
-        raise SystemExit(f"{path}: architecture differs from the stand-in's beyond the input size")
+    if old.replace(input_height=cfg.input_height, input_width=cfg.input_width,
+                   trainable_encoder_blocks=cfg.trainable_encoder_blocks) != cfg:
+        raise SystemExit(f"{path}: architecture differs from the stand-in's beyond the input size "
+                         "and the trained encoder blocks")
+    if old.trainable_encoder_blocks > cfg.trainable_encoder_blocks:
+        raise SystemExit(f"{path} trained {old.trainable_encoder_blocks} encoder blocks; "
+                         f"--trainable-encoder-blocks {cfg.trainable_encoder_blocks} would drop some")
+    state = dict(payload["model"])
+    if old.trainable_encoder_blocks < cfg.trainable_encoder_blocks:  # the newly trained blocks, as frozen
+        fresh, _ = build_model(cfg, TrainConfig(units=cfg.disparity_units), dino)
+        state.update({k: v for k, v in fresh.head_state_dict().items() if k not in state})
     out = run_dir / "init_resized.pth"
     run_dir.mkdir(parents=True, exist_ok=True)
     with atomic_output(out) as tmp:
-        torch.save({"format": PACKAGE_FORMAT, "config": cfg.to_dict(), "model": payload["model"],
+        torch.save({"format": PACKAGE_FORMAT, "config": cfg.to_dict(), "model": state,
                     "step": payload["step"]}, tmp)
     return out
+
+
+def scaled_projection_init(cfg: DTDConfig, dino: Path | None, scale: float, path: Path) -> Path:
+    """A fresh head (seed 0, as ``train`` builds it) with the projection head's output layer
+    (``projector.2``, weight and bias) multiplied by ``scale``, written to ``path`` as a step-0
+    package checkpoint; returns ``path``.
+
+    Why: the projected coarse features are added to the sine position encoding (mean norm 8 at
+    128 channels) before the transformer. With the random encoder the plain init's projection is
+    about 0.2 of that norm and training shrinks it further, so the 1/8 global matching sees
+    mostly position and never proposes more than about one cell (8 px; models/README.md,
+    stand-in). Scaled up, content dominates from the first step."""
+    if not (scale > 0 and math.isfinite(scale)):
+        raise SystemExit(f"--proj-init-scale must be a finite number > 0, got {scale}")
+    model, _ = build_model(cfg, TrainConfig(units=cfg.disparity_units), dino)
+    with torch.no_grad():
+        model.projector[2].weight.mul_(scale)
+        model.projector[2].bias.mul_(scale)
+    save_checkpoint(path, model, cfg, extra={"weights": "standin", "proj_init_scale": scale})
+    return path
 
 
 def write_head_fp16(path: Path, model, cfg: DTDConfig, step: int, extra: dict) -> None:
@@ -141,6 +175,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--segment-minutes", type=float, default=10.0, help="exact-resume segment length")
     p.add_argument("--init-checkpoint", type=Path,
                    help="start from this head (a dtd-train last.pth of an earlier phase) instead of a fresh one")
+    p.add_argument("--proj-init-scale", type=float, default=1.0, metavar="K",
+                   help="start from a fresh head whose projection output layer (projector.2, weight and bias) "
+                        "is multiplied by K (default 1: the plain init); not with --init-checkpoint")
     p.add_argument("--previous-log", type=Path,
                    help="train_log.jsonl of that earlier phase: its validation curve leads the recorded curve")
     p.add_argument("--previous-phase", default="", help="a description of the earlier phase, for the record")
@@ -230,6 +267,11 @@ def main(argv: list[str] | None = None) -> int:
         parts.append(real)
     train_set = ConcatDataset(parts)
     run_dir = args.run_dir or Path(tempfile.mkdtemp(prefix="standin-run-"))
+    init_path = args.init_checkpoint
+    if args.proj_init_scale != 1.0:
+        if init_path is not None:
+            raise SystemExit("--proj-init-scale starts a fresh head: give it without --init-checkpoint")
+        init_path = scaled_projection_init(cfg, dino, args.proj_init_scale, run_dir / "init_scaled.pth")
     tcfg = TrainConfig(lr=args.lr, lr_schedule=args.lr_schedule, warmup_steps=args.warmup_steps,
                        beta_coarse=args.distance_coarse, max_steps=args.steps, batch_size=args.batch_size, epochs=10_000, units="pixels", seed=0,
                        val_every=args.val_every, log_every=10, progress=False, cache_features=str(args.cache),
@@ -259,9 +301,9 @@ def main(argv: list[str] | None = None) -> int:
     t_train = time.time()
     result, segments = _train_in_segments(cfg, tcfg, train_set, held_back, dino, left_s - 90,
                                           args.segment_minutes * 60, args.threads,
-                                          _init_for(cfg, args.init_checkpoint, run_dir), replan=args.steps is None)
+                                          _init_for(cfg, init_path, run_dir, dino), replan=args.steps is None)
     curve = []
-    step0 = int(read_package_checkpoint(args.init_checkpoint)["step"]) if args.init_checkpoint else 0
+    step0 = int(read_package_checkpoint(init_path)["step"]) if init_path else 0
     if args.previous_log is not None:  # an earlier phase: its curve first, minutes from its start
         first = next(json.loads(x) for x in args.previous_log.read_text().splitlines() if '"val"' in x)
         t_train = first["time"]
@@ -278,6 +320,7 @@ def main(argv: list[str] | None = None) -> int:
              "train": {"seed": tcfg.seed, "steps": step0 + result.step, "lr": tcfg.lr, "batch_size": tcfg.batch_size,
                        "lr_schedule": tcfg.lr_schedule, "warmup_steps": tcfg.warmup_steps,
                        "beta_coarse": tcfg.beta_coarse, "size": list(size),
+                       "proj_init_scale": args.proj_init_scale,
                        "data": f"SyntheticStereo(seed {TRAIN_SEED}, {args.train_pairs}, day+night) + unlabelled real"},
              "note": "measurement stand-in (benchmarks/train_standin.py), not a model for users"}
     write_head_fp16(args.checkpoint_out, result.model, result.config, step0 + result.step, extra)
@@ -299,6 +342,7 @@ def main(argv: list[str] | None = None) -> int:
         "cache": {"dtype": args.cache_dtype, "pairs_computed_in_run": computed, "seconds": round(cache_s, 1)},
         "steps_per_s": rates, "steps_planned": planned, "steps_planned_from": "given" if args.steps else "rate",
         "segments": segments, "init_checkpoint": str(args.init_checkpoint or ""),
+        "proj_init_scale": args.proj_init_scale,
         "previous_phase": args.previous_phase,
         "steps": step0 + result.step, "steps_this_phase": result.step, "wall_minutes_this_phase": round((time.perf_counter() - t_start) / 60, 2),
         "epe_untrained_px": epe_untrained, "epe_final_px": curve[-1]["epe_px"],

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from benchmarks.standin_diag import BINS, binned_errors, diagnose, main, render
+from benchmarks.standin_diag import BINS, LARGE_PX, binned_errors, diagnose, main, render, row_wta
 
 REPO = Path(__file__).resolve().parents[2]
 STANDIN = REPO / "models" / "standin" / "dtd_standin_head_fp16.pt"
@@ -32,6 +32,22 @@ def test_binned_errors_empty_range_and_bad_shapes():
         binned_errors(np.zeros((2, 2)), np.zeros((2, 2)))
 
 
+@pytest.mark.parametrize("shift", [0, 1, 3])
+def test_row_wta_finds_a_known_shift(shift):
+    """Right features = left shifted by ``shift`` columns (left x matches right x - shift): every
+    column x >= shift gets the shift; columns left of it have no true match and get <= x."""
+    torch.manual_seed(0)
+    c, h, w = 16, 3, 10
+    left = torch.nn.functional.normalize(torch.randn(c, h, w), dim=0)
+    right = torch.zeros(c, h, w)
+    right[:, :, : w - shift] = left[:, :, shift:]
+    right[:, :, w - shift:] = torch.nn.functional.normalize(torch.randn(c, h, shift), dim=0)
+    d = row_wta(left, right)
+    assert d.shape == (h, w)
+    assert torch.all(d[:, shift:] == shift)
+    assert torch.all(d >= 0) and torch.all(d <= torch.arange(w).float())
+
+
 @pytest.fixture(scope="module")
 def standin_record(reference_dir):
     from benchmarks.train_standin import held_back_set
@@ -46,17 +62,17 @@ def standin_record(reference_dir):
         out = model(item["left"][None], item["right"][None])["disparity"][0, 0]  # [H, W] px
     valid = item["valid"][0].bool()
     err = (out - item["disp"][0])[valid]
-    return diagnose(model, data), float(err.abs().mean()), float(err.mean())
+    return diagnose(model, data), float(err.abs().mean()), float(err.mean()), float(out.max())
 
 
 def test_diagnose_output_stage_is_the_models_output(standin_record):
-    rec, epe, signed = standin_record
+    rec, epe, signed, _ = standin_record
     assert rec["stages"]["disp_final"]["epe"] == pytest.approx(epe, rel=1e-6)
     assert rec["stages"]["disp_final"]["signed"] == pytest.approx(signed, rel=1e-5, abs=1e-6)
 
 
 def test_diagnose_bins_partition_the_output_error(standin_record):
-    rec, epe, _ = standin_record
+    rec, epe, _, _ = standin_record
     rows = rec["final_by_gt"]
     assert len(rows) == len(BINS) and sum(r["share"] for r in rows) == pytest.approx(1.0)
     pooled = sum(r["share"] * r["epe"] for r in rows if r["share"] > 0)
@@ -66,6 +82,18 @@ def test_diagnose_bins_partition_the_output_error(standin_record):
     c = rec["coarse_matching"]
     assert 0 < c["peak_prob"] <= 1 and c["proj_to_pos"] == pytest.approx(c["proj_norm"] / c["pos_norm"])
     assert 0 <= rec["mask_open"]["coarse"] <= 1 and "open" in render(rec)
+
+
+def test_diagnose_reach(standin_record):
+    """The reach figures: the output's max is the model's; shares are shares of the large cells."""
+    rec, _, _, out_max = standin_record
+    r = rec["reach"]
+    assert r["output_max_px"] == pytest.approx(out_max, rel=1e-6)
+    assert r["large_px"] == LARGE_PX and r["large_cells"] > 0  # pair 0 of seed 2002 has GT above 12 px
+    assert r["gt_max_px"] >= LARGE_PX
+    for key in ("matching_within_half_cell", "encoder_within_half_cell"):
+        assert 0.0 <= r[key] <= 1.0
+    assert r["global_match_max_px"] >= 0 and "raw encoder" in render(rec)
 
 
 @pytest.mark.parametrize("fresh", [False, True])
