@@ -47,3 +47,27 @@ def require_fixture(path: Path, what: str = "fixture") -> Path:
 #: recorded and our torch model reproduced it bit for bit (Intel Xeon, AVX-512); kernels of other
 #: ISAs sum fp32 in another order
 RECORDED_CPU_CAPABILITY = "AVX512"
+#: the recording CPU's vendor (``vendor_id`` of /proc/cpuinfo): the ISA alone does not fix the
+#: order; an AMD EPYC with AVX-512 (family 26, 2026-12-20) runs torch's AVX512 kernels and its
+#: projector outputs differ by 7e-7, as on an AVX2-only AMD EPYC
+RECORDED_CPU_VENDOR = "GenuineIntel"
+
+
+def cpu_vendor() -> str | None:
+    """``vendor_id`` of /proc/cpuinfo (e.g. "GenuineIntel", "AuthenticAMD"), None where unreadable."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return None
+    for line in text.splitlines():
+        if line.startswith("vendor_id"):
+            return line.split(":", 1)[1].strip()
+    return None
+
+
+def on_recorded_cpu() -> bool:
+    """True where torch should reproduce the shared reference bit for bit: the recording's kernel
+    ISA on the recording's CPU vendor."""
+    import torch
+
+    return torch.backends.cpu.get_cpu_capability() == RECORDED_CPU_CAPABILITY and cpu_vendor() == RECORDED_CPU_VENDOR

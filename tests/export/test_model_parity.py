@@ -17,7 +17,7 @@ from export.config import DTDConfig
 from export.parity import DISPARITIES, FEATURES, PAIRS, RAW_ONLY, VARIANTS, max_abs_diff
 from export.parity import recorded as _ref
 from export.parity import view as _view
-from tests.fixtures import RECORDED_CPU_CAPABILITY
+from tests.fixtures import on_recorded_cpu
 
 
 @pytest.fixture(scope="module")
@@ -149,10 +149,10 @@ def test_bit_identical_at_the_recorded_thread_count(reference, reference_dir, re
     """At 2 threads (as recorded) the forward is the authors' op for op: training-gradient parity
     depends on it (see tests/export/test_train.py), so any reordering of the maths fails here.
 
-    Bit-identity holds on the recording's kernel ISA (:data:`RECORDED_CPU_CAPABILITY`). On another
-    one (an AVX2-only AMD EPYC: projector outputs 7e-7 apart) the same tensors are held to the
-    reference README's noise floor for a different operation order instead."""
-    exact = torch.backends.cpu.get_cpu_capability() == RECORDED_CPU_CAPABILITY
+    Bit-identity holds on the recording's kernel ISA and CPU vendor (:func:`tests.fixtures.on_recorded_cpu`:
+    AVX512, Intel). Elsewhere (AMD EPYCs, AVX2-only or AVX-512: projector outputs 7e-7 apart) the
+    same tensors are held to the reference README's noise floor for a different operation order."""
+    exact = on_recorded_cpu()
     model = export.load_model(reference_dir / "dino_vits8_random_fp16.pth",
                               reference_dir / "dtd_head_random.pth").model
     with torch.no_grad():

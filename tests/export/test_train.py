@@ -20,13 +20,13 @@ from export.config import DTDConfig
 from export.synthetic import SyntheticStereo
 from export.train import LAST, TrainConfig, step_losses, train, training_intrinsics
 from export.train_cli import main as train_main
-from tests.fixtures import RECORDED_CPU_CAPABILITY
+from tests.fixtures import on_recorded_cpu
 
 LOSS_RTOL = 1e-4  # issue 3: each term and the total
 # issue 3: every per-parameter gradient L2 norm, 1e-3 on the recording's kernel ISA (AVX-512,
 # where the reference was recorded). Kernels of other ISAs sum fp32 in another order: worst 4.2e-3
 # (cross-attention q/k projections) on an AVX2-only AMD EPYC Zen 3, so 1e-2 there.
-GRAD_RTOL = 1e-3 if torch.backends.cpu.get_cpu_capability() == RECORDED_CPU_CAPABILITY else 1e-2
+GRAD_RTOL = 1e-3 if on_recorded_cpu() else 1e-2
 GRAD_ATOL = 1e-9
 
 

@@ -27,8 +27,16 @@ H, W = 48, 96
 def write_fp32(path: Path, *, encoder_outputs: bool = False, scale: float = 10.0) -> Path:
     """The tiny absdiff model; ``encoder_outputs``: nodes named like dtd-export's encoder features."""
     model = build_model(H, W, scale=scale)
-    if encoder_outputs:  # Identity nodes producing encoder_coarse / encoder_fine, as the head would read them
-        model.graph.node.extend(onnx.helper.make_node("Identity", ["diff"], [name]) for name in ENCODER_OUTPUTS)
+    if encoder_outputs:  # live Identity nodes producing encoder_coarse / encoder_fine, read by the rest
+        # (dangling ones would be dropped as dead code by OpenVINO's reader, and bf16-encoder's
+        # split finds no such tensor: seen on the first CPU with native bf16 that ran this)
+        coarse, fine = ENCODER_OUTPUTS
+        for node in model.graph.node:
+            if node.op_type == "Abs" and list(node.input) == ["diff"]:
+                node.input[0] = fine
+        model.graph.node.insert(1, onnx.helper.make_node("Identity", [coarse], [fine]))  # after Sub: topological
+        model.graph.node.insert(1, onnx.helper.make_node("Identity", ["diff"], [coarse]))
+        onnx.checker.check_model(model)
     onnx.save(model, str(path))
     return path
 
