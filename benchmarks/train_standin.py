@@ -113,7 +113,8 @@ def scaled_projection_init(cfg: DTDConfig, dino: Path | None, scale: float, path
     128 channels) before the transformer. With the random encoder the plain init's projection is
     about 0.2 of that norm and training shrinks it further, so the 1/8 global matching sees
     mostly position and never proposes more than about one cell (8 px; models/README.md,
-    stand-in). Scaled up, content dominates from the first step."""
+    stand-in). Scaled up, content dominates at the start; over a full run the trainer shrank it
+    again (8 x 0.225 -> 0.229 of the position encoding's norm, 2026-12-20, models/README.md)."""
     if not (scale > 0 and math.isfinite(scale)):
         raise SystemExit(f"--proj-init-scale must be a finite number > 0, got {scale}")
     model, _ = build_model(cfg, TrainConfig(units=cfg.disparity_units), dino)
