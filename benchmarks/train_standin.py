@@ -121,6 +121,7 @@ def scaled_projection_init(cfg: DTDConfig, dino: Path | None, scale: float, path
     with torch.no_grad():
         model.projector[2].weight.mul_(scale)
         model.projector[2].bias.mul_(scale)
+    path.parent.mkdir(parents=True, exist_ok=True)  # the run folder, before the trainer makes it
     save_checkpoint(path, model, cfg, extra={"weights": "standin", "proj_init_scale": scale})
     return path
 
@@ -162,6 +163,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--distance-coarse", type=float, default=0.0, metavar="W",
                    help="weight of the distance regulariser on the coarse (1/8) features (dtd-train "
                         "--distance-coarse; default 0, the authors' loss)")
+    p.add_argument("--photo-pyramid", type=int, nargs="+", default=[], metavar="S",
+                   help="photometric terms on images area-downsampled by each factor (dtd-train --photo-pyramid; "
+                        "default none, the authors' loss)")
+    p.add_argument("--photo-pyramid-weight", type=float, default=1.0, metavar="W",
+                   help="weight of those terms (dtd-train --photo-pyramid-weight)")
     p.add_argument("--steps", type=int, help="optimizer steps of this phase (the cosine schedule's length); "
                                              "the wall budget still stops the run. Default: as many as the "
                                              "cached step rate measured at the start fits into the budget")
@@ -274,7 +280,8 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit("--proj-init-scale starts a fresh head: give it without --init-checkpoint")
         init_path = scaled_projection_init(cfg, dino, args.proj_init_scale, run_dir / "init_scaled.pth")
     tcfg = TrainConfig(lr=args.lr, lr_schedule=args.lr_schedule, warmup_steps=args.warmup_steps,
-                       beta_coarse=args.distance_coarse, max_steps=args.steps, batch_size=args.batch_size, epochs=10_000, units="pixels", seed=0,
+                       beta_coarse=args.distance_coarse, photo_pyramid=tuple(args.photo_pyramid),
+                       beta_pyramid=args.photo_pyramid_weight, max_steps=args.steps, batch_size=args.batch_size, epochs=10_000, units="pixels", seed=0,
                        val_every=args.val_every, log_every=10, progress=False, cache_features=str(args.cache),
                        cache_dtype=args.cache_dtype, out_dir=str(run_dir))
 
@@ -321,6 +328,7 @@ def main(argv: list[str] | None = None) -> int:
              "train": {"seed": tcfg.seed, "steps": step0 + result.step, "lr": tcfg.lr, "batch_size": tcfg.batch_size,
                        "lr_schedule": tcfg.lr_schedule, "warmup_steps": tcfg.warmup_steps,
                        "beta_coarse": tcfg.beta_coarse, "size": list(size),
+                       "photo_pyramid": list(tcfg.photo_pyramid), "beta_pyramid": tcfg.beta_pyramid,
                        "proj_init_scale": args.proj_init_scale,
                        "data": f"SyntheticStereo(seed {TRAIN_SEED}, {args.train_pairs}, day+night) + unlabelled real"},
              "note": "measurement stand-in (benchmarks/train_standin.py), not a model for users"}

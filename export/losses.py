@@ -13,6 +13,12 @@ Terms (all on [0, 1] RGB images, never ImageNet-normalised ones):
   matching's disparity, and where every coarse distance falls below zeta that branch gets no
   gradient at all. Training the random-encoder stand-in with the authors' loss alone did that
   (its coarse mask ended 0 on every pixel; the untrained head's is partly open; models/README.md).
+- optionally (not the authors'; ``pyramid`` factors, pixel units only) the photometric loss again on
+  images area-downsampled by each factor ``s``, each prediction area-downsampled and divided by ``s``
+  (disparity in pixels of the smaller image): ``+ beta_pyramid * sum_s sum_i photo_i^(s)``. At full
+  resolution the photometric gradient sees only a few pixels around the current estimate; at 1/s it
+  sees ``s`` times as far, so a disparity far below the truth is still pulled up (the stand-in's large
+  disparities, models/README.md).
 
 Disparity units. Two named conventions (``units``):
 
@@ -124,6 +130,45 @@ def photometric_loss(target: torch.Tensor, warped: torch.Tensor) -> torch.Tensor
     return photometric_map(target, warped).mean(2, True).mean(3, True).mean()
 
 
+def pyramid_photometric_loss(left: torch.Tensor, right: torch.Tensor, disp_px: torch.Tensor,
+                             factor: int) -> torch.Tensor:
+    """Photometric loss at 1/``factor`` resolution, for a disparity in pixels of the full image.
+
+    ``left``, ``right`` of shape (B, 3, H, W) in [0, 1] and ``disp_px`` of shape (B, 1, H, W) or
+    (B, H, W) (pixels, positive, left-referenced) are area-downsampled by ``factor`` (``avg_pool2d``,
+    H and W must be multiples of it); the disparity is then divided by ``factor`` (pixels of the
+    small image) and :func:`photometric_loss` of the left against the exactly warped right is
+    returned (a scalar). ``factor`` 1 is :func:`photometric_loss` of :func:`warp_pixels`.
+    """
+    disp_px = _as_b1hw(disp_px)
+    h, w = left.shape[-2:]
+    if not (isinstance(factor, int) and factor >= 1):
+        raise UsageError(f"pyramid factor must be an integer >= 1, got {factor!r}")
+    if h % factor or w % factor:
+        raise InputError(f"image {h}x{w} is not a multiple of the pyramid factor {factor}")
+    if factor == 1:
+        return photometric_loss(left, warp_pixels(right, disp_px))
+    small_l = F.avg_pool2d(left, factor)  # [B, 3, H/s, W/s]
+    small_r = F.avg_pool2d(right, factor)  # [B, 3, H/s, W/s]
+    small_d = F.avg_pool2d(disp_px, factor) / factor  # [B, 1, H/s, W/s] pixels of the small image
+    return photometric_loss(small_l, warp_pixels(small_r, small_d))
+
+
+def check_pyramid(pyramid: Sequence[int], beta_pyramid: float, units: str) -> tuple[int, ...]:
+    """Validated pyramid factors (a tuple of ints >= 2) for ``units``; raises ``UsageError``."""
+    factors = tuple(pyramid)
+    for s in factors:
+        if isinstance(s, bool) or not isinstance(s, int) or s < 2:
+            raise UsageError(f"pyramid factors must be integers >= 2, got {factors}")
+    if len(set(factors)) != len(factors):
+        raise UsageError(f"pyramid factors must differ, got {factors}")
+    if not (beta_pyramid >= 0 and math.isfinite(beta_pyramid)):
+        raise UsageError(f"beta_pyramid must be a finite number >= 0, got {beta_pyramid}")
+    if factors and units != "pixels":
+        raise UsageError(f"the pyramid photometric term needs units='pixels', got {units!r}")
+    return factors
+
+
 def warp_authors(right: torch.Tensor, disp: torch.Tensor, K: torch.Tensor,
                  pose: torch.Tensor) -> torch.Tensor:
     """Warp ``right`` to the left view exactly as the authors' ``ImageWarping`` does.
@@ -228,7 +273,8 @@ def compute_losses(preds: Sequence[torch.Tensor], left: torch.Tensor, right: tor
                    beta1: float = 1.0, beta2: float = 0.1,
                    smooth_weights: Sequence[float] = DEFAULT_SMOOTH_WEIGHTS,
                    nn_distance_coarse: torch.Tensor | None = None,
-                   beta_coarse: float = 0.0) -> dict[str, torch.Tensor]:
+                   beta_coarse: float = 0.0, pyramid: Sequence[int] = (),
+                   beta_pyramid: float = 1.0) -> dict[str, torch.Tensor]:
     """All DTD training terms for one batch.
 
     Args:
@@ -250,14 +296,21 @@ def compute_losses(preds: Sequence[torch.Tensor], left: torch.Tensor, right: tor
             only when ``beta_coarse`` > 0 (then required).
         beta_coarse: weight of the regulariser on the coarse distances; 0 (default) is the
             authors' loss, which regularises only the fine distances.
+        pyramid: downsampling factors (integers >= 2, pixel units only) of the extra photometric
+            terms (:func:`pyramid_photometric_loss`, every prediction at every factor); empty
+            (default) is the authors' loss.
+        beta_pyramid: weight of their sum.
 
     Returns:
         dict of tensors: ``photo`` (N,) per prediction, ``smooth`` (N,) per prediction (before
         any weight), ``distance`` (), ``photo_sum`` (), ``smooth_sum`` () = sum(w_i * smooth_i),
         and ``total`` () = photo_sum + beta1 * distance + beta2 * smooth_sum
-        (+ beta_coarse * ``distance_coarse`` (), a key present only when beta_coarse > 0).
+        (+ beta_coarse * ``distance_coarse`` (), a key present only when beta_coarse > 0;
+        + beta_pyramid * ``photo_pyramid_sum`` () with ``photo_pyramid`` (N, S) per prediction and
+        factor, keys present only when ``pyramid`` is not empty).
     """
     _check_units(units)
+    factors = check_pyramid(pyramid, beta_pyramid, units)
     if not (beta_coarse >= 0 and math.isfinite(beta_coarse)):
         raise UsageError(f"beta_coarse must be a finite number >= 0, got {beta_coarse}")
     if beta_coarse > 0 and nn_distance_coarse is None:
@@ -296,7 +349,12 @@ def compute_losses(preds: Sequence[torch.Tensor], left: torch.Tensor, right: tor
            "smooth_sum": smooth_sum, "total": total}
     if beta_coarse > 0:
         out["distance_coarse"] = distance_regulariser(nn_distance_coarse)
-        out["total"] = total + beta_coarse * out["distance_coarse"]
+        out["total"] = out["total"] + beta_coarse * out["distance_coarse"]
+    if factors:
+        rows = [torch.stack([pyramid_photometric_loss(left, right, disp, s) for s in factors]) for disp in preds]
+        out["photo_pyramid"] = torch.stack(rows)  # [N, S]
+        out["photo_pyramid_sum"] = out["photo_pyramid"].sum()
+        out["total"] = out["total"] + beta_pyramid * out["photo_pyramid_sum"]
     return out
 
 
@@ -306,12 +364,16 @@ class DTDLoss(torch.nn.Module):
     ``forward(preds, left, right, nn_distance_fine, K=None, pose=None, nn_distance_coarse=None)``
     takes the shapes of :func:`compute_losses` and returns its dict; ``nn_distance_coarse`` is
     needed when ``beta_coarse`` > 0 (the coarse distance regulariser, 0 = the authors' loss).
+    ``pyramid`` / ``beta_pyramid``: the extra downsampled photometric terms (empty = the authors').
     """
 
     def __init__(self, units: str = "reference", beta1: float = 1.0, beta2: float = 0.1,
-                 smooth_weights: Sequence[float] = DEFAULT_SMOOTH_WEIGHTS, beta_coarse: float = 0.0) -> None:
+                 smooth_weights: Sequence[float] = DEFAULT_SMOOTH_WEIGHTS, beta_coarse: float = 0.0,
+                 pyramid: Sequence[int] = (), beta_pyramid: float = 1.0) -> None:
         super().__init__()
         _check_units(units)
+        self.pyramid = check_pyramid(pyramid, beta_pyramid, units)
+        self.beta_pyramid = float(beta_pyramid)
         if not (beta_coarse >= 0 and math.isfinite(beta_coarse)):
             raise UsageError(f"beta_coarse must be a finite number >= 0, got {beta_coarse}")
         self.units = units
@@ -326,8 +388,9 @@ class DTDLoss(torch.nn.Module):
                 nn_distance_coarse: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         return compute_losses(preds, left, right, nn_distance_fine, units=self.units, K=K, pose=pose,
                               beta1=self.beta1, beta2=self.beta2, smooth_weights=self.smooth_weights,
-                              nn_distance_coarse=nn_distance_coarse, beta_coarse=self.beta_coarse)
+                              nn_distance_coarse=nn_distance_coarse, beta_coarse=self.beta_coarse,
+                              pyramid=self.pyramid, beta_pyramid=self.beta_pyramid)
 
     def extra_repr(self) -> str:
         return (f"units={self.units!r}, beta1={self.beta1}, beta2={self.beta2}, smooth_weights={self.smooth_weights}, "
-                f"beta_coarse={self.beta_coarse}")
+                f"beta_coarse={self.beta_coarse}, pyramid={self.pyramid}, beta_pyramid={self.beta_pyramid}")

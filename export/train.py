@@ -46,7 +46,7 @@ from export.checkpoints import (Checkpoint, load_encoder_for_checkpoint, load_he
                                 save_checkpoint)
 from export.config import DTDConfig
 from export.feature_cache import CachedFeatures, FeatureCache, batch_features
-from export.losses import DEFAULT_SMOOTH_WEIGHTS, UNITS, compute_losses, reference_intrinsics
+from export.losses import DEFAULT_SMOOTH_WEIGHTS, UNITS, check_pyramid, compute_losses, reference_intrinsics
 from export.model import DTDNet
 
 log = logging.getLogger(__name__)
@@ -74,6 +74,8 @@ class TrainConfig:
     beta1: float = 1.0  # weight of the distance regulariser (authors)
     beta2: float = 0.1  # weight of the smoothness sum (authors)
     beta_coarse: float = 0.0  # weight of the distance regulariser on the coarse (1/8) distances; 0: authors (fine only)
+    photo_pyramid: tuple[int, ...] = ()  # extra photometric terms on images area-downsampled by these factors; (): authors
+    beta_pyramid: float = 1.0  # weight of the sum of those terms (export.losses.pyramid_photometric_loss)
     smooth_weights: tuple[float, ...] = DEFAULT_SMOOTH_WEIGHTS  # per prediction (authors)
     out_dir: str = "runs/dtd-train"  # last.pth, best.pth and the JSON-lines log go here
     val_fraction: float = 0.05  # held out of the training set when no val_dataset is given
@@ -106,6 +108,7 @@ class TrainConfig:
             raise UsageError(f"max_steps must be >= 1 or None, got {self.max_steps}")
         if not (math.isfinite(self.beta_coarse) and self.beta_coarse >= 0):
             raise UsageError(f"beta_coarse must be a finite number >= 0, got {self.beta_coarse}")
+        object.__setattr__(self, "photo_pyramid", check_pyramid(self.photo_pyramid, self.beta_pyramid, self.units))
         if not 0.0 <= self.val_fraction < 1.0:
             raise UsageError(f"val_fraction must lie in [0, 1), got {self.val_fraction}")
         if len(self.smooth_weights) != 4:
@@ -117,6 +120,7 @@ class TrainConfig:
     def to_dict(self) -> dict[str, Any]:
         out = dataclasses.asdict(self)
         out["smooth_weights"] = list(self.smooth_weights)
+        out["photo_pyramid"] = list(self.photo_pyramid)
         return out
 
     def lr_at(self, step: int, total_steps: int) -> float:
@@ -174,7 +178,8 @@ def step_losses(model: torch.nn.Module, cfg: DTDConfig, left: torch.Tensor, righ
                 smooth_weights: Sequence[float] = DEFAULT_SMOOTH_WEIGHTS, K: torch.Tensor | None = None,
                 pose: torch.Tensor | None = None,
                 features: tuple[torch.Tensor, torch.Tensor] | None = None,
-                beta_coarse: float = 0.0) -> tuple[dict[str, torch.Tensor], dict]:
+                beta_coarse: float = 0.0, photo_pyramid: Sequence[int] = (),
+                beta_pyramid: float = 1.0) -> tuple[dict[str, torch.Tensor], dict]:
     """Training forward and every loss term for one batch.
 
     Args:
@@ -186,6 +191,7 @@ def step_losses(model: torch.nn.Module, cfg: DTDConfig, left: torch.Tensor, righ
         features: the batch's cached encoder features (:func:`export.feature_cache.batch_features`),
             None to run the encoder.
         beta_coarse: weight of the regulariser on the coarse distances (0: the authors' loss).
+        photo_pyramid, beta_pyramid: the downsampled photometric terms (empty: the authors' loss).
 
     Returns (losses of :func:`export.losses.compute_losses`, the model's output dict).
     """
@@ -195,19 +201,24 @@ def step_losses(model: torch.nn.Module, cfg: DTDConfig, left: torch.Tensor, righ
         K = training_intrinsics(cfg, h, w, b, dtype=left.dtype, device=left.device)
     losses = compute_losses(out["preds"], left, right, out["nn_distance_fine"], units=units, K=K, pose=pose,
                             beta1=beta1, beta2=beta2, smooth_weights=smooth_weights,
-                            nn_distance_coarse=out["nn_distance_coarse"], beta_coarse=beta_coarse)
+                            nn_distance_coarse=out["nn_distance_coarse"], beta_coarse=beta_coarse,
+                            pyramid=photo_pyramid, beta_pyramid=beta_pyramid)
     return losses, out
 
 
 def loss_record(losses: Mapping[str, torch.Tensor], prefix: str = "") -> dict[str, float]:
-    """Flat floats for a log line: photo_0..3, smooth_0..3, distance, photo_sum, smooth_sum, total."""
+    """Flat floats for a log line: photo_0..3, smooth_0..3, distance, photo_sum, smooth_sum, total
+    (and photo_pyramid_<prediction>_<factor index> when the pyramid terms are on)."""
     rec: dict[str, float] = {}
     for key, value in losses.items():
         v = value.detach().double().cpu()
         if v.dim() == 0:
             rec[prefix + key] = float(v)
-        else:
+        elif v.dim() == 1:
             rec.update({f"{prefix}{key}_{i}": float(x) for i, x in enumerate(v.tolist())})
+        else:
+            rec.update({f"{prefix}{key}_{i}_{j}": float(x) for i, row in enumerate(v.tolist())
+                        for j, x in enumerate(row)})
     return rec
 
 
@@ -378,7 +389,8 @@ def evaluate(model: DTDNet, dataset: Dataset, train_cfg: TrainConfig, device: to
         left, right = batch["left"].to(device), batch["right"].to(device)
         losses, out = step_losses(model, model.config, left, right, units=train_cfg.units, beta1=train_cfg.beta1,
                                   beta2=train_cfg.beta2, smooth_weights=train_cfg.smooth_weights,
-                                  features=batch_features(batch, device), beta_coarse=train_cfg.beta_coarse)
+                                  features=batch_features(batch, device), beta_coarse=train_cfg.beta_coarse,
+                                  photo_pyramid=train_cfg.photo_pyramid, beta_pyramid=train_cfg.beta_pyramid)
         b = left.shape[0]
         for k, v in loss_record(losses, "val_").items():
             sums[k] = sums.get(k, 0.0) + v * b
@@ -630,7 +642,8 @@ class _Run:
             group["lr"] = self.lr
         losses, _ = step_losses(self.net, self.cfg, left, right, units=tc.units, beta1=tc.beta1, beta2=tc.beta2,
                                 smooth_weights=tc.smooth_weights, features=batch_features(batch, dev),
-                                beta_coarse=tc.beta_coarse)
+                                beta_coarse=tc.beta_coarse, photo_pyramid=tc.photo_pyramid,
+                                beta_pyramid=tc.beta_pyramid)
         losses["total"].backward()
         self.optimizer.step()
         self.state.step += 1

@@ -66,6 +66,11 @@ def build_parser() -> argparse.ArgumentParser:
                      help="weight of the distance regulariser on the coarse (1/8) features too (default 0: "
                           "the authors' loss, fine only); > 0 keeps the 1/8 mask open, which training the "
                           "random-encoder stand-in with the authors' loss closed (every coarse distance below zeta)")
+    run.add_argument("--photo-pyramid", type=int, nargs="+", default=list(TrainConfig.photo_pyramid), metavar="S",
+                     help="add the photometric loss on images area-downsampled by each factor S (e.g. 2 4; "
+                          "pixel units only; default none: the authors' loss): a wider basin for large disparities")
+    run.add_argument("--photo-pyramid-weight", type=float, default=TrainConfig.beta_pyramid, metavar="W",
+                     help="weight of the --photo-pyramid terms (default %(default)s)")
     run.add_argument("--units", choices=("pixels", "reference"), default=TrainConfig.units,
                      help="pixels: output is disparity in pixels (exact warp); reference: the authors' units")
     run.add_argument("--out", metavar="DIR", default=TrainConfig.out_dir, help="checkpoints and log (default %(default)s)")
@@ -142,7 +147,8 @@ def run(args: argparse.Namespace) -> int:
     if not args.resume and not args.dino_weights and not args.random_encoder:
         raise UsageError("give --dino-weights PATH (the official DINO file) or --random-encoder")
     train_cfg = TrainConfig(lr=args.lr, lr_schedule=args.lr_schedule, warmup_steps=args.warmup_steps, batch_size=args.batch_size, epochs=args.epochs, max_steps=args.max_steps,
-                            beta_coarse=args.distance_coarse, seed=args.seed, num_workers=args.workers, units=args.units, out_dir=args.out,
+                            beta_coarse=args.distance_coarse, photo_pyramid=tuple(args.photo_pyramid),
+                            beta_pyramid=args.photo_pyramid_weight, seed=args.seed, num_workers=args.workers, units=args.units, out_dir=args.out,
                             val_fraction=args.val_fraction, val_every=args.val_every, save_every=args.save_every,
                             progress=False if args.no_progress else None, cache_features=args.cache_features,
                             cache_dtype=args.cache_dtype)

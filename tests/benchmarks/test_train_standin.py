@@ -65,7 +65,7 @@ def test_scaled_projection_init_scales_only_the_projection_output_layer(head_onl
     """The fresh head train() would build (seed 0), with projector.2 (weight and bias) times
     ``scale``; everything else, and what the projection sees, unchanged: its output scales by it."""
     cfg, dino, _, _ = head_only
-    path = scaled_projection_init(cfg, dino, scale, tmp_path / "init.pth")
+    path = scaled_projection_init(cfg, dino, scale, tmp_path / "run" / "init.pth")  # a run folder not yet made
     fresh, _ = build_model(cfg, TrainConfig(units="pixels"), dino)
     scaled, _ = build_model(None, TrainConfig(units="pixels"), dino, init_checkpoint=path)
     want, got = fresh.state_dict(), scaled.state_dict()

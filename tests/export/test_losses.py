@@ -14,6 +14,7 @@ from export.losses import (
     compute_losses,
     distance_regulariser,
     photometric_loss,
+    pyramid_photometric_loss,
     reference_intrinsics,
     smoothness_loss,
     ssim_loss,
@@ -238,3 +239,73 @@ def test_coarse_distance_term_is_off_by_default_and_checked():
             DTDLoss(units="pixels", beta_coarse=bad)
     with pytest.raises(UsageError, match="nn_distance_coarse"):
         DTDLoss(units="pixels", beta_coarse=1.0)(preds, img, img, None)
+
+
+def _two_scale_texture(seed: int, h: int, w: int) -> torch.Tensor:
+    """Half fine noise, half noise of 8-px cells (bilinear, smoothed): (1, 3, h, w) in [0, 1]."""
+    g = torch.Generator().manual_seed(seed)
+    fine = torch.rand(1, 3, h, w, generator=g)
+    cells = torch.rand(1, 3, h // 8, w // 8, generator=g)
+    coarse = torch.nn.functional.avg_pool2d(torch.nn.functional.interpolate(cells, scale_factor=8, mode="bilinear"),
+                                            5, 1, 2)
+    return 0.5 * fine + 0.5 * coarse
+
+
+@pytest.mark.parametrize("factor", [2, 4])
+def test_pyramid_term_is_the_photometric_loss_of_block_means(factor):
+    g = torch.Generator().manual_seed(factor)
+    left, right = torch.rand(2, 3, 16, 24, generator=g), torch.rand(2, 3, 16, 24, generator=g)
+    disp = torch.rand(2, 1, 16, 24, generator=g) * 6  # pixels of the full image
+    # by hand: block means with numpy, disparity in pixels of the small image
+    def blocks(t):
+        a = t.numpy()
+        b, c, h, w = a.shape
+        return torch.from_numpy(a.reshape(b, c, h // factor, factor, w // factor, factor).mean((3, 5)))
+    expected = photometric_loss(blocks(left), warp_pixels(blocks(right), blocks(disp) / factor))
+    assert math.isclose(float(pyramid_photometric_loss(left, right, disp, factor)), float(expected), rel_tol=1e-5)
+    assert torch.equal(pyramid_photometric_loss(left, right, disp, 1), photometric_loss(left, warp_pixels(right, disp)))
+
+
+def test_pyramid_term_has_the_wider_basin():
+    """Truth 12 px: at full resolution the loss is not monotone on the way up from 2 px (the
+    fine texture decorrelates within a pixel or two), at 1/4 it falls all the way to the truth."""
+    h, w = 32, 96
+    tex = _two_scale_texture(3, h, w + 40)
+    right = tex[..., 20:20 + w].contiguous()
+    left = warp_pixels(right, torch.full((1, h, w), 12.0))
+
+    def curve(factor):
+        return [float(pyramid_photometric_loss(left, right, torch.full((1, 1, h, w), float(d)), factor))
+                for d in range(2, 13, 2)]
+
+    full, quarter = curve(1), curve(4)
+    assert any(b > a for a, b in zip(full[:-1], full[1:]))  # full resolution: a local minimum on the way
+    assert all(b < a for a, b in zip(quarter[:-1], quarter[1:]))  # 1/4: downhill to the truth
+    assert quarter[-1] < 0.05 and full[-1] < 1e-6
+
+
+def test_pyramid_terms_add_to_the_total_and_are_checked():
+    right = _image(7, h=16, w=32)
+    left = warp_pixels(right, torch.full((1, 16, 32), 4.0))
+    preds = [torch.full((1, 1, 16, 32), v) for v in (1.0, 2.0, 3.0, 4.0)]
+    fine = torch.rand(1, 32, generator=torch.Generator().manual_seed(1))
+    base = compute_losses(preds, left, right, fine, units="pixels")
+    assert "photo_pyramid" not in base  # the authors' loss by default
+    out = compute_losses(preds, left, right, fine, units="pixels", pyramid=(2, 4), beta_pyramid=0.5)
+    table = torch.tensor([[float(pyramid_photometric_loss(left, right, p, s)) for s in (2, 4)] for p in preds])
+    assert out["photo_pyramid"].shape == (4, 2)
+    assert torch.allclose(out["photo_pyramid"], table, rtol=1e-6)
+    assert math.isclose(float(out["total"]), float(base["total"]) + 0.5 * float(table.sum()), rel_tol=1e-6)
+    for key in ("photo_sum", "smooth_sum", "distance"):
+        assert torch.equal(out[key], base[key])
+    module = DTDLoss(units="pixels", pyramid=(2, 4), beta_pyramid=0.5)(preds, left, right, fine)
+    assert torch.equal(module["total"], out["total"])
+    for bad, match in (((1,), "integers >= 2"), ((2, 2), "differ"), ((2.0,), "integers >= 2")):
+        with pytest.raises(UsageError, match=match):
+            compute_losses(preds, left, right, fine, units="pixels", pyramid=bad)
+    with pytest.raises(UsageError, match="beta_pyramid"):
+        DTDLoss(units="pixels", pyramid=(2,), beta_pyramid=float("nan"))
+    with pytest.raises(UsageError, match="units='pixels'"):
+        DTDLoss(units="reference", pyramid=(2,))
+    with pytest.raises(InputError, match="multiple of the pyramid factor 3"):
+        compute_losses(preds, left, right, fine, units="pixels", pyramid=(3,))

@@ -4,6 +4,7 @@ DDP on CPU (gloo, two processes) and the dtd-train CLI."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import socket
 from pathlib import Path
@@ -124,6 +125,18 @@ def test_coarse_distance_regulariser_raises_the_coarse_distances(tmp_path):
         logged[beta] = ("distance_coarse" in losses, all("distance_coarse" in r for r in lines if r["kind"] == "train"))
     assert logged == {0.0: (False, False), 1.0: (True, True)}
     assert rise[1.0] > rise[0.0] + 0.05, rise
+
+
+def test_pyramid_photometric_terms_are_trained_and_logged(tmp_path):
+    tc = tcfg(tmp_path, batch_size=2, max_steps=2, photo_pyramid=[2, 4], beta_pyramid=0.5)
+    assert tc.photo_pyramid == (2, 4) and TrainConfig(**tc.to_dict()) == tc  # a list from JSON reads back
+    train(tiny_cfg(), tc, tiny_pairs(2))
+    recs = [json.loads(s) for s in (tmp_path / "train_log.jsonl").read_text().splitlines()]
+    rec = next(r for r in recs if r["kind"] == "train")
+    terms = [rec[f"photo_pyramid_{i}_{j}"] for i in range(4) for j in range(2)]
+    assert math.isclose(rec["photo_pyramid_sum"], sum(terms), rel_tol=1e-6)
+    rest = rec["photo_sum"] + rec["distance"] + 0.1 * rec["smooth_sum"]  # beta1 = 1, beta2 = 0.1
+    assert math.isclose(rec["total"], rest + 0.5 * rec["photo_pyramid_sum"], rel_tol=1e-5)
 
 
 def test_train_config_refuses_a_bad_beta_coarse():
@@ -283,6 +296,8 @@ def test_ddp_gloo_two_processes_stay_identical(tmp_path):
     (["--synthetic", "2", "--random-encoder", "--batch-size", "0"], "usage"),
     (["--synthetic", "2", "--random-encoder", "--arch", "huge"], "usage"),
     (["--synthetic", "2", "--random-encoder", "--distance-coarse", "-1"], "usage"),
+    (["--synthetic", "2", "--random-encoder", "--photo-pyramid", "1"], "usage"),
+    (["--synthetic", "2", "--random-encoder", "--photo-pyramid", "2", "--units", "reference"], "usage"),
     (["--robotcar", "r", "--random-encoder"], "usage"),  # no --split
     (["--data", "/nonexistent/pairs", "--random-encoder", "--arch", "tiny"], "input"),
     (["--resume", "/nonexistent/last.pth", "--synthetic", "2"], "model"),
