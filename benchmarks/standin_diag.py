@@ -15,7 +15,11 @@ not the held-back seed 1001) and reports, pooled over every valid GT pixel of al
 - the 1/8 global matching: the EPE of its winner-take-all (argmax) candidate against the GT
   averaged over each 8x8 cell, its mean peak probability, and the mean L2 norm of the projected
   coarse features against that of the sine position encoding added to them before the
-  transformer (a small ratio means the matching sees mostly position, not content);
+  transformer (a small ratio means the matching sees mostly position, not content); and the
+  share of all 1/8 cells whose winner-take-all candidate is the zero-disparity one (the same
+  column in the right view) with the mean probability on that candidate: a matching whose
+  argmax is always there matches position to itself and gets its disparity only from the
+  softmax's spread onto the neighbouring columns;
 - the share of open 1/8 and 1/4 feature-distance masks;
 - the reach: the mean over pairs of the largest output and GT disparity and of the largest 1/8
   global-matching disparity; and, at the 1/8 cells whose GT (cell mean) is at least
@@ -88,6 +92,7 @@ def diagnose(model, dataset) -> dict:
     ppu = None
     preds = {k: [] for k, _ in STAGES}
     gts, wta_err, pmax, norms, masks = [], [], [], [], {"coarse": [], "fine": []}
+    zero_hits, zero_prob, n_cells = 0, [], 0
     reach = {"output_max_px": [], "gt_max_px": [], "global_match_max_px": [], "large_cells": 0,
              "matching_hits": 0, "encoder_hits": 0}
     for i in range(len(dataset)):
@@ -109,6 +114,9 @@ def diagnose(model, dataset) -> dict:
         cells = share8 > 0.5
         wta_err.append((wta[cells] - gt8[cells] / share8[cells]).abs().numpy())
         pmax.append(prob.max(-1).values.flatten().numpy())
+        zero_hits += int((wta == 0).sum())
+        n_cells += wta.numel()
+        zero_prob.append(torch.diagonal(prob, dim1=-2, dim2=-1).flatten().numpy())  # [h8 * w8]: p(x' = x)
         gt_cell = gt8 / share8.clamp(min=1e-6)  # [h8, w8] px, mean over the cell's valid pixels
         large = cells & (gt_cell >= LARGE_PX)
         enc = F.normalize(s["dino_coarse"].float(), dim=1)  # [2, C_enc, h8, w8]: left, right (B = 1)
@@ -133,7 +141,9 @@ def diagnose(model, dataset) -> dict:
             "stages": stages, "final_by_gt": binned_errors(np.concatenate(preds["disp_final"]), gt_all),
             "coarse_matching": {"wta_epe_px": float(np.concatenate(wta_err).mean()),
                                 "peak_prob": float(np.concatenate(pmax).mean()),
-                                "proj_norm": float(proj), "pos_norm": float(pos), "proj_to_pos": float(proj / pos)},
+                                "proj_norm": float(proj), "pos_norm": float(pos), "proj_to_pos": float(proj / pos),
+                                "wta_zero_share": _share(zero_hits, n_cells),
+                                "zero_disparity_prob": float(np.concatenate(zero_prob).mean())},
             "mask_open": {k: float(np.mean(v)) for k, v in masks.items()},
             "reach": {"output_max_px": float(np.mean(reach["output_max_px"])),
                       "gt_max_px": float(np.mean(reach["gt_max_px"])),
@@ -158,6 +168,8 @@ def render(rec: dict) -> str:
     c = rec["coarse_matching"]
     lines.append(f"1/8 matching: WTA EPE {c['wta_epe_px']:.2f} px, peak prob {c['peak_prob']:.2f}, "
                  f"|proj| {c['proj_norm']:.3f} vs |pos| {c['pos_norm']:.2f} ({c['proj_to_pos']:.3f})")
+    lines.append(f"1/8 matching at zero disparity: argmax there at {c['wta_zero_share']:.3f} of the cells, "
+                 f"mean probability {c['zero_disparity_prob']:.3f}")
     lines.append(f"mask open: 1/8 {rec['mask_open']['coarse']:.3f}, 1/4 {rec['mask_open']['fine']:.3f}")
     r = rec["reach"]
     lines.append(f"reach (mean over pairs): output max {r['output_max_px']:.2f} px, GT max {r['gt_max_px']:.2f} px, "
