@@ -263,10 +263,24 @@ def _or_missing(render: Callable[[], str]) -> Callable[[], str]:
     return wrapped
 
 
+def split_timing() -> str:
+    """Encoder and head of the export timed alone per OpenVINO precision (benchmarks/split_timing.py)."""
+    from benchmarks.split_timing import render
+
+    files = newest("split_timing_*.json")
+    if not files:
+        raise FileNotFoundError(f"no {RESULTS / 'split_timing_*.json'}")
+    r = json.loads(files[-1].read_text())
+    note = f" {r['cpu_note']}" if r.get("cpu_note") else ""
+    return (f"{render(r)}\n\n{r['machine']['cpu']}, {r['threads']} threads, p50 of {r['runs']} interleaved rounds, "
+            f"{r['machine']['date'][:10]} (`{files[-1].name}`).{note} Command: `{r['command']}`")
+
+
 TABLES: dict[Path, dict[str, Callable[[], str]]] = {
     HERE / "README.md": {"latency-amd": latency_amd, "coldstart-amd": _or_missing(coldstart_amd),
                          "levers-amd": _or_missing(levers_amd), "ceiling-amd": ceiling_amd,
                          "stages-amd": _or_missing(stages_amd), "prepost-amd": _or_missing(prepost_amd),
+                         "split-timing": _or_missing(split_timing),
                          "latency": latency, "stages": stages, "stages-openvino": stages_openvino,
                          "ceiling": ceiling, "eval-sgm": eval_sgm, "sgm-accuracy": sgm_accuracy},
     HERE.parent / "models" / "README.md": {"parity": parity},
