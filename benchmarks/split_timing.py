@@ -9,8 +9,9 @@ propagation, refinement, upsampling). Each part and the whole graph are compiled
 inference precision hint (``f32``; ``bf16`` only where OpenVINO reports native bf16) and timed
 interleaved: per round, every configuration once, ``--runs`` rounds after one warm-up round;
 the p50 per configuration. Unlike OpenVINO's per-node counters (``benchmarks/stages.py``), which
-on the AMD EPYC VMs sum to 3-4x the whole graph's wall time, these are wall-clock seconds of
-one ``infer`` call, so they add up: encoder + head against the whole graph is in the output.
+summed to 2.9x the whole graph's wall time on the AVX2 AMD EPYC (benchmarks/README.md), these are
+wall-clock seconds of one ``infer`` call, so they add up: encoder + head against the whole graph
+is in the output.
 Inputs: uniform random images in [0, 1] (seed 0); the head gets the f32 encoder's features.
 """
 
@@ -68,14 +69,14 @@ def time_parts(path: str | Path, *, threads: int = 2, runs: int = 5,
         hints.append(hint)
     whole_model = core.read_model(str(path))
     feeds = _inputs(whole_model)
+    encoder, head = split_at_encoder(ov, core, Path(path))
     requests = {}
     for hint in hints:
-        encoder, head = split_at_encoder(ov, core, Path(path))
         cfg = compile_config(hint, threads)
         for part, model in (("encoder", encoder), ("head", head), ("whole", whole_model)):
             requests[(hint, part)] = core.compile_model(model, "CPU", cfg).create_infer_request()
-    enc = core.compile_model(split_at_encoder(ov, core, Path(path))[0], "CPU", compile_config("f32", threads))
-    req = enc.create_infer_request()
+    req = requests.get(("f32", "encoder")) or core.compile_model(
+        encoder, "CPU", compile_config("f32", threads)).create_infer_request()  # the head's input features
     req.infer(feeds)
     features = {name: np.array(req.get_tensor(name).data, copy=True) for name in ENCODER_OUTPUTS}
     part_feeds = {"encoder": feeds, "head": {**feeds, **features}, "whole": feeds}
