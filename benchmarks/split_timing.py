@@ -75,8 +75,9 @@ def time_parts(path: str | Path, *, threads: int = 2, runs: int = 5,
         cfg = compile_config(hint, threads)
         for part, model in (("encoder", encoder), ("head", head), ("whole", whole_model)):
             requests[(hint, part)] = core.compile_model(model, "CPU", cfg).create_infer_request()
-    req = requests.get(("f32", "encoder")) or core.compile_model(
-        encoder, "CPU", compile_config("f32", threads)).create_infer_request()  # the head's input features
+    req = requests.get(("f32", "encoder"))  # the head's input features come from the f32 encoder
+    if req is None:
+        req = core.compile_model(encoder, "CPU", compile_config("f32", threads)).create_infer_request()
     req.infer(feeds)
     features = {name: np.array(req.get_tensor(name).data, copy=True) for name in ENCODER_OUTPUTS}
     part_feeds = {"encoder": feeds, "head": {**feeds, **features}, "whole": feeds}

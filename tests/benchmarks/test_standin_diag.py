@@ -82,9 +82,11 @@ def test_diagnose_bins_partition_the_output_error(standin_record):
     c = rec["coarse_matching"]
     assert 0 < c["peak_prob"] <= 1 and c["proj_to_pos"] == pytest.approx(c["proj_norm"] / c["pos_norm"])
     assert 0 <= c["wta_zero_share"] <= 1 and 0 < c["zero_disparity_prob"] <= c["peak_prob"] + 1e-6
-    if c["wta_zero_share"] == 1.0:  # the argmax is the zero candidate everywhere: its probability is the peak
-        assert c["zero_disparity_prob"] == pytest.approx(c["peak_prob"], rel=1e-6)
-        assert c["wta_epe_px"] == pytest.approx(rec["gt_mean_px"], rel=0.05)  # WTA 0: the error is the GT
+    # the committed stand-in's position lock (models/README.md): the argmax is the zero candidate at
+    # every cell, so its probability is the peak and the WTA error is the GT itself
+    assert c["wta_zero_share"] == 1.0
+    assert c["zero_disparity_prob"] == pytest.approx(c["peak_prob"], rel=1e-6)
+    assert c["wta_epe_px"] == pytest.approx(rec["gt_mean_px"], rel=0.05)
     assert "argmax there" in render(rec)
     assert 0 <= rec["mask_open"]["coarse"] <= 1 and "open" in render(rec)
 
