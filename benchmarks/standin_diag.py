@@ -24,9 +24,11 @@ not the held-back seed 1001) and reports, pooled over every valid GT pixel of al
 - the reach: the mean over pairs of the largest output and GT disparity and of the largest 1/8
   global-matching disparity; and, at the 1/8 cells whose GT (cell mean) is at least
   ``LARGE_PX``, the share whose winner-take-all candidate is within half a cell (4 px) of the
-  GT, for the network's global matching and for the raw encoder features entering the
-  projection head (L2-normalised, correlated along the row as the matching does). A share the
-  encoder reaches and the matching does not is information the head loses.
+  GT, for the network's global matching, for the raw encoder features entering the
+  projection head (L2-normalised, correlated along the row as the matching does) and for the
+  images' own 8x8 blocks (the L1 block matcher of :func:`export.losses.block_match_cost`, the
+  cost's argmin). A share the encoder reaches and the matching does not is information the head
+  loses.
 """
 
 from __future__ import annotations
@@ -64,6 +66,21 @@ def row_wta(left, right):
     return (x.view(1, w) - corr.argmax(-1)).float()  # [h, w]
 
 
+def block_wta(left, right, factor: int = 8):
+    """Winner-take-all disparity of the L1 block matcher, in px of the input: images of shape
+    (3, H, W) each -> (H/f, W/f), ``f * (x - argmin_{x' <= x} cost[y, x, x'])`` with the cost of
+    :func:`export.losses.block_match_cost` (the cells of the 1/8 matching for f = 8)."""
+    import torch
+
+    from export.losses import block_match_cost
+
+    cost = block_match_cost(left[None], right[None], factor)[0]  # [h, w, w]: left cell x against right cell x'
+    w = cost.shape[-1]
+    x = torch.arange(w)
+    cost = cost.masked_fill(~(x.view(w, 1) >= x.view(1, w)), torch.inf)  # [h, w, w]
+    return (x.view(1, w) - cost.argmin(-1)).float() * factor  # [h, w]
+
+
 def binned_errors(pred: np.ndarray, gt: np.ndarray, bins=BINS) -> list[dict]:
     """Per GT range of ``bins``: share of the pixels, EPE and mean signed error (pred - gt).
 
@@ -94,7 +111,7 @@ def diagnose(model, dataset) -> dict:
     gts, wta_err, pmax, norms, masks = [], [], [], [], {"coarse": [], "fine": []}
     zero_hits, zero_prob, n_cells = 0, [], 0
     reach = {"output_max_px": [], "gt_max_px": [], "global_match_max_px": [], "large_cells": 0,
-             "matching_hits": 0, "encoder_hits": 0}
+             "matching_hits": 0, "encoder_hits": 0, "block_hits": 0}
     for i in range(len(dataset)):
         item = dataset[i]
         left, right = item["left"][None], item["right"][None]  # [1, 3, H, W]
@@ -124,6 +141,7 @@ def diagnose(model, dataset) -> dict:
         reach["large_cells"] += int(large.sum())
         reach["matching_hits"] += int(((wta - gt_cell).abs() <= 4)[large].sum())
         reach["encoder_hits"] += int(((enc_wta - gt_cell).abs() <= 4)[large].sum())
+        reach["block_hits"] += int(((block_wta(left[0], right[0]) - gt_cell).abs() <= 4)[large].sum())
         reach["output_max_px"].append(float(s["disp_final"].max()) * ppu)
         reach["gt_max_px"].append(float(gt[valid].max()))
         reach["global_match_max_px"].append(float(s["global_match_disp"].max()) * 8 * ppu)
@@ -150,7 +168,8 @@ def diagnose(model, dataset) -> dict:
                       "global_match_max_px": float(np.mean(reach["global_match_max_px"])),
                       "large_px": LARGE_PX, "large_cells": reach["large_cells"],
                       "matching_within_half_cell": _share(reach["matching_hits"], reach["large_cells"]),
-                      "encoder_within_half_cell": _share(reach["encoder_hits"], reach["large_cells"])}}
+                      "encoder_within_half_cell": _share(reach["encoder_hits"], reach["large_cells"]),
+                      "block_within_half_cell": _share(reach["block_hits"], reach["large_cells"])}}
 
 
 def _share(hits: int, n: int) -> float:
@@ -176,7 +195,7 @@ def render(rec: dict) -> str:
                  f"1/8 matching max {r['global_match_max_px']:.2f} px")
     lines.append(f"1/8 cells with GT >= {r['large_px']:g} px ({r['large_cells']}): WTA within 4 px, "
                  f"global matching {r['matching_within_half_cell']:.3f}, raw encoder features "
-                 f"{r['encoder_within_half_cell']:.3f}")
+                 f"{r['encoder_within_half_cell']:.3f}, 8x8 image blocks {r['block_within_half_cell']:.3f}")
     return "\n".join(lines)
 
 

@@ -14,7 +14,12 @@ coarse branch, blocks 7-12 for N = 6) with the head: the cache then holds the to
 the first trained block and those blocks run every step (``DTDConfig.trainable_encoder_blocks``).
 ``--proj-init-scale K`` starts from a fresh head whose projection output layer is
 multiplied by K (:func:`scaled_projection_init`: with the random encoder the plain init leaves
-the coarse transformer input dominated by the position encoding). ``--lr-schedule cosine`` decays the lr to 0 over ``--steps``; without ``--steps`` the length is
+the coarse transformer input dominated by the position encoding). ``--disp-offsets K [K ...]``
+trains on one synthetic set per offset K, its disparities shifted to [min + K, max + K]
+(:func:`training_parts`: a matching that answers zero disparity is wrong everywhere in a
+shifted pair). ``--match-photo-weight W`` / ``--match-temperature T`` add dtd-train's term on
+the 1/8 matching itself (:func:`export.losses.match_teacher_loss`: every candidate column scored
+by its 8x8 block difference). ``--lr-schedule cosine`` decays the lr to 0 over ``--steps``; without ``--steps`` the length is
 planned from the measured cached step rate and re-planned after each segment from the rate
 measured over it (load and pauses included), so the schedule ends near the wall budget. Training data: synthetic pairs (``SyntheticStereo`` seed 1, day and night
 renderings alternating) plus the real pairs without ground truth of ``--real-pairs`` (unlabelled;
@@ -126,6 +131,31 @@ def scaled_projection_init(cfg: DTDConfig, dino: Path | None, scale: float, path
     return path
 
 
+def offset_seed(offset: int) -> int:
+    """Seed of the synthetic training pairs shifted by ``offset`` px (``--disp-offsets``): TRAIN_SEED
+    for 0 (the plain set), else 100 + TRAIN_SEED + offset, never a held-back or validation seed."""
+    return TRAIN_SEED if offset == 0 else 100 + TRAIN_SEED + offset
+
+
+def training_parts(n: int, size: tuple[int, int], min_disp: float, max_disp: float,
+                   offsets=(0,)) -> list[SyntheticStereo]:
+    """The synthetic training sets: ``n`` pairs (day and night) per disparity offset K of
+    ``offsets``, with disparities in [min_disp + K, max_disp + K] px (seed :func:`offset_seed`).
+
+    Why offsets: the committed stand-in's 1/8 matching puts its argmax on the zero-disparity
+    candidate at every cell (models/README.md, stand-in); in a pair shifted by K px no pixel has a
+    disparity below K + min_disp, so a matching that matches position to itself is wrong everywhere
+    in it. Offset 0 alone is the plain set."""
+    offsets = list(offsets)
+    if not offsets or len(set(offsets)) != len(offsets) or any(int(k) != k or k < 0 for k in offsets):
+        raise SystemExit(f"--disp-offsets needs distinct whole numbers >= 0, got {offsets}")
+    if max_disp + max(offsets) >= size[1] / 2:
+        raise SystemExit(f"--disp-offsets {max(offsets)}: max_disp + offset = {max_disp + max(offsets):g} px "
+                         f"must stay below half the width ({size[1] / 2:g})")
+    return [SyntheticStereo(n, *size, seed=offset_seed(int(k)), lighting="mixed", quantize=True, cache=True,
+                            max_disp=max_disp + k, min_disp=min_disp + k) for k in offsets]
+
+
 def write_head_fp16(path: Path, model, cfg: DTDConfig, step: int, extra: dict) -> None:
     """The trained head as an fp16 package checkpoint (no optimizer state), written atomically."""
     head = {k: v.detach().cpu().half() for k, v in model.head_state_dict().items()}
@@ -155,6 +185,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="disparity range of the held-back set, px (default %(default)s)")
     p.add_argument("--max-disp", type=float, default=20.0, help="largest synthetic training disparity, px")
     p.add_argument("--min-disp", type=float, default=1.0, help="smallest synthetic training disparity, px")
+    p.add_argument("--disp-offsets", type=int, nargs="+", default=[0], metavar="K",
+                   help="one synthetic training set of --train-pairs pairs per offset K, disparities "
+                        "[min-disp + K, max-disp + K] px (default: 0, the plain set)")
     p.add_argument("--eval-pairs", type=int, default=16, help="held-back pairs (day and night)")
     p.add_argument("--batch-size", type=int, default=1)
     p.add_argument("--lr", type=float, default=2e-4, help="peak learning rate")
@@ -168,6 +201,10 @@ def _parser() -> argparse.ArgumentParser:
                         "default none, the authors' loss)")
     p.add_argument("--photo-pyramid-weight", type=float, default=1.0, metavar="W",
                    help="weight of those terms (dtd-train --photo-pyramid-weight)")
+    p.add_argument("--match-photo-weight", type=float, default=0.0, metavar="W",
+                   help="weight of the 1/8 matching's expected block cost (dtd-train --match-photo-weight)")
+    p.add_argument("--match-temperature", type=float, default=0.0, metavar="T",
+                   help="> 0: that term as the cross-entropy to the block costs' softmin (dtd-train --match-temperature)")
     p.add_argument("--steps", type=int, help="optimizer steps of this phase (the cosine schedule's length); "
                                              "the wall budget still stops the run. Default: as many as the "
                                              "cached step rate measured at the start fits into the budget")
@@ -267,8 +304,7 @@ def main(argv: list[str] | None = None) -> int:
             {"set": "standin held-back" if args.eval_seed == EVAL_SEED else "standin validation",
              "seed": args.eval_seed, "cases": names}, indent=1) + "\n").encode())
     size = tuple(args.train_size)
-    parts = [SyntheticStereo(args.train_pairs, *size, seed=TRAIN_SEED, lighting="mixed", quantize=True, cache=True,
-                             max_disp=args.max_disp, min_disp=args.min_disp)]
+    parts = training_parts(args.train_pairs, size, args.min_disp, args.max_disp, args.disp_offsets)
     real = CaseFolders(args.real_pairs, size=size) if args.real_pairs else None
     if real is not None:
         parts.append(real)
@@ -281,7 +317,8 @@ def main(argv: list[str] | None = None) -> int:
         init_path = scaled_projection_init(cfg, dino, args.proj_init_scale, run_dir / "init_scaled.pth")
     tcfg = TrainConfig(lr=args.lr, lr_schedule=args.lr_schedule, warmup_steps=args.warmup_steps,
                        beta_coarse=args.distance_coarse, photo_pyramid=tuple(args.photo_pyramid),
-                       beta_pyramid=args.photo_pyramid_weight, max_steps=args.steps, batch_size=args.batch_size, epochs=10_000, units="pixels", seed=0,
+                       beta_pyramid=args.photo_pyramid_weight, beta_match=args.match_photo_weight,
+                       match_temperature=args.match_temperature, max_steps=args.steps, batch_size=args.batch_size, epochs=10_000, units="pixels", seed=0,
                        val_every=args.val_every, log_every=10, progress=False, cache_features=str(args.cache),
                        cache_dtype=args.cache_dtype, out_dir=str(run_dir))
 
@@ -329,8 +366,10 @@ def main(argv: list[str] | None = None) -> int:
                        "lr_schedule": tcfg.lr_schedule, "warmup_steps": tcfg.warmup_steps,
                        "beta_coarse": tcfg.beta_coarse, "size": list(size),
                        "photo_pyramid": list(tcfg.photo_pyramid), "beta_pyramid": tcfg.beta_pyramid,
+                       "beta_match": tcfg.beta_match, "match_temperature": tcfg.match_temperature,
                        "proj_init_scale": args.proj_init_scale,
-                       "data": f"SyntheticStereo(seed {TRAIN_SEED}, {args.train_pairs}, day+night) + unlabelled real"},
+                       "data": f"SyntheticStereo(seed {TRAIN_SEED}, {args.train_pairs}, day+night) + unlabelled real"
+                               + (f", disparity offsets {args.disp_offsets} px" if args.disp_offsets != [0] else "")},
              "note": "measurement stand-in (benchmarks/train_standin.py), not a model for users"}
     write_head_fp16(args.checkpoint_out, result.model, result.config, step0 + result.step, extra)
     check, _ = build_model(None, TrainConfig(units="pixels"), dino, init_checkpoint=args.checkpoint_out)
@@ -344,7 +383,9 @@ def main(argv: list[str] | None = None) -> int:
         "model_config": result.config.to_dict(), "train_config": tcfg.to_dict(),
         "encoder": str(dino) if dino else "random (seeded)", "encoder_sha256": digest, "encoder_note": encoder_note,
         "data": {"train_synthetic": {"seed": TRAIN_SEED, "pairs": args.train_pairs, "lighting": "mixed",
-                                     "size": list(size), "disp_range_px": [args.min_disp, args.max_disp]},
+                                     "size": list(size), "disp_range_px": [args.min_disp, args.max_disp],
+                                     "disp_offsets_px": list(args.disp_offsets),
+                                     "seeds": [offset_seed(k) for k in args.disp_offsets]},
                  "train_real_unlabelled": [p[0] for p in real.pairs] if real is not None else [],
                  "held_back": {"seed": args.eval_seed, "pairs": args.eval_pairs, "lighting": "mixed", "dir": str(args.eval_dir),
                                "size": list(args.model_size), "disp_range_px": list(args.eval_disp)}},

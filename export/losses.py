@@ -19,6 +19,14 @@ Terms (all on [0, 1] RGB images, never ImageNet-normalised ones):
   resolution the photometric gradient sees only a few pixels around the current estimate; at 1/s it
   sees ``s`` times as far, so a disparity far below the truth is still pulled up (the stand-in's large
   disparities, models/README.md).
+- optionally (not the authors'; ``beta_match`` > 0) a term on the 1/8 global matching's softmax
+  ``prob`` over each row's candidate columns, scored by the L1 difference of the cells' 8 x 8
+  image blocks (:func:`block_match_cost`): the expected cost ``sum_j prob_j * cost_j``
+  (``match_temperature`` 0) or the cross-entropy to ``softmax(-cost / T)`` (``T`` > 0), meaned
+  over cells, ``+ beta_match * match_photo``. The photometric loss of the expected disparity only
+  says "a little more" or "a little less"; this term scores every candidate in the row. The
+  random-encoder stand-in's matching otherwise keeps its argmax on the zero-disparity candidate
+  (models/README.md).
 
 Disparity units. Two named conventions (``units``):
 
@@ -154,6 +162,80 @@ def pyramid_photometric_loss(left: torch.Tensor, right: torch.Tensor, disp_px: t
     return photometric_loss(small_l, warp_pixels(small_r, small_d))
 
 
+def block_match_cost(left: torch.Tensor, right: torch.Tensor, factor: int = 8) -> torch.Tensor:
+    """L1 cost of every left block against every right block of its row.
+
+    ``left``, ``right`` of shape (B, 3, H, W) (H, W multiples of ``factor``) -> cost of shape
+    (B, H/f, W/f, W/f): ``cost[b, y, i, j]`` is the mean absolute difference over the 3 x f x f
+    values of the left block of pixels [f*y, f*y + f) x [f*i, f*i + f) and the right block at
+    column j of the same block row. These blocks are the cells of the 1/8 global matching
+    (f = 8); candidate j of cell i stands for the disparity f * (i - j) px. No gradient flows to
+    the images.
+    """
+    if left.dim() != 4 or left.shape != right.shape:
+        raise InputError(f"left {tuple(left.shape)} and right {tuple(right.shape)} must both be (B, 3, H, W)")
+    b, _, h, w = left.shape
+    if h % factor or w % factor:
+        raise InputError(f"image {h}x{w} is not a multiple of the block size {factor}")
+    hb, wb = h // factor, w // factor
+    with torch.no_grad():
+        lb = F.unfold(left, factor, stride=factor)  # [B, 3*f*f, hb*wb], blocks row-major
+        rb = F.unfold(right, factor, stride=factor)  # [B, 3*f*f, hb*wb]
+        k = lb.shape[1]
+        lb = lb.view(b, k, hb, wb).permute(0, 2, 3, 1).reshape(b * hb, wb, k)  # [B*hb, wb, K]
+        rb = rb.view(b, k, hb, wb).permute(0, 2, 3, 1).reshape(b * hb, wb, k)  # [B*hb, wb, K]
+        cost = torch.cdist(lb, rb, p=1) / k  # [B*hb, wb, wb]: left block i against right block j
+    return cost.view(b, hb, wb, wb)  # [B, hb, wb, wb]
+
+
+def match_photometric_loss(prob: torch.Tensor, left: torch.Tensor, right: torch.Tensor,
+                           factor: int = 8) -> torch.Tensor:
+    """Expected block cost under the global matching's distribution (a scalar).
+
+    ``prob`` of shape (B, H/f, W/f, W/f) (the 1/8 global matching's softmax over the candidates
+    of each row, ``global_match_prob``, whose cells are f = 2 x patch stride pixels wide;
+    excluded candidates carry probability 0), ``left``,
+    ``right`` of shape (B, 3, H, W) in [0, 1]. Returns the mean over cells of
+    ``sum_j prob[..., j] * cost[..., j]`` with ``cost`` of :func:`block_match_cost`.
+
+    Not the authors' loss (``dtd-train --match-photo-weight``): the photometric loss of the
+    expected disparity only says whether a cell's disparity should grow or shrink a little; this
+    term scores every candidate column, so it moves probability to the best-matching block
+    anywhere in the row, however far from the current estimate.
+    """
+    if prob.dim() != 4 or left.dim() != 4:
+        raise InputError(f"prob {tuple(prob.shape)} must be (B, h, w, w) and left {tuple(left.shape)} (B, 3, H, W)")
+    cost = block_match_cost(left, right, factor)  # [B, h, w, w]
+    if prob.shape != cost.shape:
+        raise InputError(f"matching probabilities {tuple(prob.shape)} do not fit images {tuple(left.shape)} "
+                         f"at block size {factor}: expected {tuple(cost.shape)}")
+    return (prob * cost.to(prob.dtype)).sum(-1).mean()
+
+
+def match_teacher_loss(prob: torch.Tensor, left: torch.Tensor, right: torch.Tensor, factor: int = 8,
+                       temperature: float = 0.01) -> torch.Tensor:
+    """Cross-entropy of the global matching against the block costs' softmin (a scalar).
+
+    Shapes as :func:`match_photometric_loss`. The target of cell i is ``softmax(-cost[..., j] /
+    temperature)`` over its candidates j <= i (the classical block matcher's belief, from the
+    images alone); returns the mean over cells of ``-sum_j target_j * log prob_j``. Its gradient on
+    the matching's logits is ``prob - target``: unlike the expected cost, whose gradient on a
+    candidate is scaled by that candidate's (small) probability, it pulls a far, improbable
+    candidate up as hard as a near one. Not the authors' loss.
+    """
+    if not (temperature > 0 and math.isfinite(temperature)):
+        raise UsageError(f"match temperature must be a finite number > 0, got {temperature}")
+    cost = block_match_cost(left, right, factor)  # [B, h, w, w]
+    if prob.shape != cost.shape:
+        raise InputError(f"matching probabilities {tuple(prob.shape)} do not fit images {tuple(left.shape)} "
+                         f"at block size {factor}: expected {tuple(cost.shape)}")
+    w = cost.shape[-1]
+    right_of_query = torch.ones(w, w, dtype=torch.bool, device=cost.device).triu(diagonal=1)  # [w, w]
+    target = (-cost / temperature).masked_fill(right_of_query, -math.inf).softmax(-1)  # [B, h, w, w]
+    log_p = prob.clamp_min(1e-12).log()  # [B, h, w, w]; excluded candidates have target 0
+    return -(target.to(prob.dtype) * log_p).sum(-1).mean()
+
+
 def check_pyramid(pyramid: Sequence[int], beta_pyramid: float, units: str) -> tuple[int, ...]:
     """Validated pyramid factors (a tuple of ints >= 2) for ``units``; raises ``UsageError``."""
     factors = tuple(pyramid)
@@ -274,7 +356,9 @@ def compute_losses(preds: Sequence[torch.Tensor], left: torch.Tensor, right: tor
                    smooth_weights: Sequence[float] = DEFAULT_SMOOTH_WEIGHTS,
                    nn_distance_coarse: torch.Tensor | None = None,
                    beta_coarse: float = 0.0, pyramid: Sequence[int] = (),
-                   beta_pyramid: float = 1.0) -> dict[str, torch.Tensor]:
+                   beta_pyramid: float = 1.0, match_prob: torch.Tensor | None = None,
+                   beta_match: float = 0.0, match_block: int = 8,
+                   match_temperature: float = 0.0) -> dict[str, torch.Tensor]:
     """All DTD training terms for one batch.
 
     Args:
@@ -300,6 +384,13 @@ def compute_losses(preds: Sequence[torch.Tensor], left: torch.Tensor, right: tor
             terms (:func:`pyramid_photometric_loss`, every prediction at every factor); empty
             (default) is the authors' loss.
         beta_pyramid: weight of their sum.
+        match_prob: the 1/8 global matching's probabilities of shape (B, H/8, W/8, W/8)
+            (``global_match_prob``); used only when ``beta_match`` > 0 (then required).
+        beta_match: weight of the block-cost term on ``match_prob``; 0 (default) is the authors' loss.
+        match_block: the 1/8 matching's cell size in pixels of the input (2 x the patch stride:
+            8 for ViT-S/8, 14 for DINOv2 ViT-S/14).
+        match_temperature: 0 (default): the term is :func:`match_photometric_loss` (expected
+            cost); > 0: :func:`match_teacher_loss` at this temperature.
 
     Returns:
         dict of tensors: ``photo`` (N,) per prediction, ``smooth`` (N,) per prediction (before
@@ -307,7 +398,8 @@ def compute_losses(preds: Sequence[torch.Tensor], left: torch.Tensor, right: tor
         and ``total`` () = photo_sum + beta1 * distance + beta2 * smooth_sum
         (+ beta_coarse * ``distance_coarse`` (), a key present only when beta_coarse > 0;
         + beta_pyramid * ``photo_pyramid_sum`` () with ``photo_pyramid`` (N, S) per prediction and
-        factor, keys present only when ``pyramid`` is not empty).
+        factor, keys present only when ``pyramid`` is not empty;
+        + beta_match * ``match_photo`` (), a key present only when beta_match > 0).
     """
     _check_units(units)
     factors = check_pyramid(pyramid, beta_pyramid, units)
@@ -315,6 +407,9 @@ def compute_losses(preds: Sequence[torch.Tensor], left: torch.Tensor, right: tor
         raise UsageError(f"beta_coarse must be a finite number >= 0, got {beta_coarse}")
     if beta_coarse > 0 and nn_distance_coarse is None:
         raise UsageError("beta_coarse > 0 needs nn_distance_coarse (the model's training output)")
+    check_beta_match(beta_match)
+    if beta_match > 0 and match_prob is None:
+        raise UsageError("beta_match > 0 needs match_prob (the model's training output global_match_prob)")
     if len(preds) != len(smooth_weights):
         raise InputError(f"got {len(preds)} predictions but {len(smooth_weights)} smoothness weights")
     if left.dim() != 4 or left.shape != right.shape:
@@ -355,7 +450,18 @@ def compute_losses(preds: Sequence[torch.Tensor], left: torch.Tensor, right: tor
         out["photo_pyramid"] = torch.stack(rows)  # [N, S]
         out["photo_pyramid_sum"] = out["photo_pyramid"].sum()
         out["total"] = out["total"] + beta_pyramid * out["photo_pyramid_sum"]
+    if beta_match > 0:
+        out["match_photo"] = (match_teacher_loss(match_prob, left, right, match_block, match_temperature)
+                              if match_temperature > 0 else match_photometric_loss(match_prob, left, right, match_block))
+        out["total"] = out["total"] + beta_match * out["match_photo"]
     return out
+
+
+def check_beta_match(beta_match: float) -> float:
+    """``beta_match`` if it is a finite number >= 0; raises ``UsageError``."""
+    if isinstance(beta_match, bool) or not (beta_match >= 0 and math.isfinite(beta_match)):
+        raise UsageError(f"beta_match must be a finite number >= 0, got {beta_match}")
+    return float(beta_match)
 
 
 class DTDLoss(torch.nn.Module):

@@ -78,7 +78,8 @@ class DTDNet(nn.Module):
         (B, 1, H, W) in native units and ``mask`` (B, 1, H, W) (1 = distinctive feature),
         and in training mode also ``preds`` (the four supervised predictions, raw units,
         each (B, 1, H, W)), ``nn_distance_fine`` (B, H/4*W/4), ``nn_distance_coarse``,
-        ``mask_fine`` and ``mask_coarse``.
+        ``mask_fine``, ``mask_coarse`` and ``global_match_prob`` (B, H/8, W/8, W/8), the 1/8
+        matching's softmax over the candidate columns of each row.
         """
         s = self.stages(left, right, with_train_preds=self.training, features=features)
         out: dict[str, torch.Tensor | list[torch.Tensor]] = {
@@ -88,7 +89,7 @@ class DTDNet(nn.Module):
         }
         if self.training:
             out["preds"] = s["train_preds"]
-            for key in ("nn_distance_fine", "nn_distance_coarse", "mask_fine", "mask_coarse"):
+            for key in ("nn_distance_fine", "nn_distance_coarse", "mask_fine", "mask_coarse", "global_match_prob"):
                 out[key] = s[key]
         return out
 

@@ -46,7 +46,8 @@ from export.checkpoints import (Checkpoint, load_encoder_for_checkpoint, load_he
                                 save_checkpoint)
 from export.config import DTDConfig
 from export.feature_cache import CachedFeatures, FeatureCache, batch_features
-from export.losses import DEFAULT_SMOOTH_WEIGHTS, UNITS, check_pyramid, compute_losses, reference_intrinsics
+from export.losses import (DEFAULT_SMOOTH_WEIGHTS, UNITS, check_beta_match, check_pyramid, compute_losses,
+                           reference_intrinsics)
 from export.model import DTDNet
 
 log = logging.getLogger(__name__)
@@ -76,6 +77,8 @@ class TrainConfig:
     beta_coarse: float = 0.0  # weight of the distance regulariser on the coarse (1/8) distances; 0: authors (fine only)
     photo_pyramid: tuple[int, ...] = ()  # extra photometric terms on images area-downsampled by these factors; (): authors
     beta_pyramid: float = 1.0  # weight of the sum of those terms (export.losses.pyramid_photometric_loss)
+    beta_match: float = 0.0  # weight of the 1/8 matching's block-cost term (export.losses, form: match_temperature); 0: authors
+    match_temperature: float = 0.0  # 0: that term is the expected cost (match_photometric_loss); > 0: cross-entropy to softmin(cost / T) (match_teacher_loss)
     smooth_weights: tuple[float, ...] = DEFAULT_SMOOTH_WEIGHTS  # per prediction (authors)
     out_dir: str = "runs/dtd-train"  # last.pth, best.pth and the JSON-lines log go here
     val_fraction: float = 0.05  # held out of the training set when no val_dataset is given
@@ -109,6 +112,9 @@ class TrainConfig:
         if not (math.isfinite(self.beta_coarse) and self.beta_coarse >= 0):
             raise UsageError(f"beta_coarse must be a finite number >= 0, got {self.beta_coarse}")
         object.__setattr__(self, "photo_pyramid", check_pyramid(self.photo_pyramid, self.beta_pyramid, self.units))
+        object.__setattr__(self, "beta_match", check_beta_match(self.beta_match))
+        if not (math.isfinite(self.match_temperature) and self.match_temperature >= 0):
+            raise UsageError(f"match_temperature must be a finite number >= 0, got {self.match_temperature}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise UsageError(f"val_fraction must lie in [0, 1), got {self.val_fraction}")
         if len(self.smooth_weights) != 4:
@@ -179,7 +185,8 @@ def step_losses(model: torch.nn.Module, cfg: DTDConfig, left: torch.Tensor, righ
                 pose: torch.Tensor | None = None,
                 features: tuple[torch.Tensor, torch.Tensor] | None = None,
                 beta_coarse: float = 0.0, photo_pyramid: Sequence[int] = (),
-                beta_pyramid: float = 1.0) -> tuple[dict[str, torch.Tensor], dict]:
+                beta_pyramid: float = 1.0, beta_match: float = 0.0,
+                match_temperature: float = 0.0) -> tuple[dict[str, torch.Tensor], dict]:
     """Training forward and every loss term for one batch.
 
     Args:
@@ -192,6 +199,8 @@ def step_losses(model: torch.nn.Module, cfg: DTDConfig, left: torch.Tensor, righ
             None to run the encoder.
         beta_coarse: weight of the regulariser on the coarse distances (0: the authors' loss).
         photo_pyramid, beta_pyramid: the downsampled photometric terms (empty: the authors' loss).
+        beta_match, match_temperature: weight of the 1/8 matching's block-cost term (0: the
+            authors' loss) and its form (0: expected cost, > 0: teacher cross-entropy).
 
     Returns (losses of :func:`export.losses.compute_losses`, the model's output dict).
     """
@@ -202,7 +211,10 @@ def step_losses(model: torch.nn.Module, cfg: DTDConfig, left: torch.Tensor, righ
     losses = compute_losses(out["preds"], left, right, out["nn_distance_fine"], units=units, K=K, pose=pose,
                             beta1=beta1, beta2=beta2, smooth_weights=smooth_weights,
                             nn_distance_coarse=out["nn_distance_coarse"], beta_coarse=beta_coarse,
-                            pyramid=photo_pyramid, beta_pyramid=beta_pyramid)
+                            pyramid=photo_pyramid, beta_pyramid=beta_pyramid,
+                            match_prob=out["global_match_prob"] if beta_match > 0 else None, beta_match=beta_match,
+                            match_block=2 * cfg.patch_stride,  # a 1/8 cell: two strided patches
+                            match_temperature=match_temperature)
     return losses, out
 
 
@@ -390,7 +402,8 @@ def evaluate(model: DTDNet, dataset: Dataset, train_cfg: TrainConfig, device: to
         losses, out = step_losses(model, model.config, left, right, units=train_cfg.units, beta1=train_cfg.beta1,
                                   beta2=train_cfg.beta2, smooth_weights=train_cfg.smooth_weights,
                                   features=batch_features(batch, device), beta_coarse=train_cfg.beta_coarse,
-                                  photo_pyramid=train_cfg.photo_pyramid, beta_pyramid=train_cfg.beta_pyramid)
+                                  photo_pyramid=train_cfg.photo_pyramid, beta_pyramid=train_cfg.beta_pyramid,
+                                  beta_match=train_cfg.beta_match, match_temperature=train_cfg.match_temperature)
         b = left.shape[0]
         for k, v in loss_record(losses, "val_").items():
             sums[k] = sums.get(k, 0.0) + v * b
@@ -643,7 +656,8 @@ class _Run:
         losses, _ = step_losses(self.net, self.cfg, left, right, units=tc.units, beta1=tc.beta1, beta2=tc.beta2,
                                 smooth_weights=tc.smooth_weights, features=batch_features(batch, dev),
                                 beta_coarse=tc.beta_coarse, photo_pyramid=tc.photo_pyramid,
-                                beta_pyramid=tc.beta_pyramid)
+                                beta_pyramid=tc.beta_pyramid, beta_match=tc.beta_match,
+                                match_temperature=tc.match_temperature)
         losses["total"].backward()
         self.optimizer.step()
         self.state.step += 1

@@ -71,6 +71,12 @@ def build_parser() -> argparse.ArgumentParser:
                           "pixel units only; default none: the authors' loss): a wider basin for large disparities")
     run.add_argument("--photo-pyramid-weight", type=float, default=TrainConfig.beta_pyramid, metavar="W",
                      help="weight of the --photo-pyramid terms (default %(default)s)")
+    run.add_argument("--match-photo-weight", type=float, default=TrainConfig.beta_match, metavar="W",
+                     help="add the 1/8 global matching's expected block cost (every candidate column scored by "
+                          "the L1 difference of its 8x8 block; default 0: the authors' loss)")
+    run.add_argument("--match-temperature", type=float, default=TrainConfig.match_temperature, metavar="T",
+                     help="> 0: that term is the cross-entropy to the block costs' softmin at temperature T "
+                          "instead of the expected cost (default 0)")
     run.add_argument("--units", choices=("pixels", "reference"), default=TrainConfig.units,
                      help="pixels: output is disparity in pixels (exact warp); reference: the authors' units")
     run.add_argument("--out", metavar="DIR", default=TrainConfig.out_dir, help="checkpoints and log (default %(default)s)")
@@ -148,7 +154,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("give --dino-weights PATH (the official DINO file) or --random-encoder")
     train_cfg = TrainConfig(lr=args.lr, lr_schedule=args.lr_schedule, warmup_steps=args.warmup_steps, batch_size=args.batch_size, epochs=args.epochs, max_steps=args.max_steps,
                             beta_coarse=args.distance_coarse, photo_pyramid=tuple(args.photo_pyramid),
-                            beta_pyramid=args.photo_pyramid_weight, seed=args.seed, num_workers=args.workers, units=args.units, out_dir=args.out,
+                            beta_pyramid=args.photo_pyramid_weight, beta_match=args.match_photo_weight,
+                            match_temperature=args.match_temperature, seed=args.seed, num_workers=args.workers, units=args.units, out_dir=args.out,
                             val_fraction=args.val_fraction, val_every=args.val_every, save_every=args.save_every,
                             progress=False if args.no_progress else None, cache_features=args.cache_features,
                             cache_dtype=args.cache_dtype)

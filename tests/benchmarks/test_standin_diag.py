@@ -9,10 +9,22 @@ import numpy as np
 import pytest
 import torch
 
-from benchmarks.standin_diag import BINS, LARGE_PX, binned_errors, diagnose, main, render, row_wta
+from benchmarks.standin_diag import BINS, LARGE_PX, binned_errors, block_wta, diagnose, main, render, row_wta
 
 REPO = Path(__file__).resolve().parents[2]
 STANDIN = REPO / "models" / "standin" / "dtd_standin_head_fp16.pt"
+
+
+@pytest.mark.parametrize("shift", [0, 2, 5])
+def test_block_wta_finds_a_known_block_shift(shift):
+    """Left view of a fronto-parallel scene ``shift`` cells (8 px each) away: every cell that has
+    its match in the image gets exactly 8 * shift px."""
+    g = torch.Generator().manual_seed(shift)
+    wide = torch.rand(3, 16, 64 + 8 * shift, generator=g)
+    left, right = wide[:, :, :64], wide[:, :, 8 * shift:].contiguous()  # left x matches right x - 8 * shift
+    d = block_wta(left, right)
+    assert d.shape == (2, 8)
+    assert torch.all(d[:, shift:] == 8.0 * shift)
 
 
 def test_binned_errors_on_hand_computed_pixels():
@@ -82,11 +94,12 @@ def test_diagnose_bins_partition_the_output_error(standin_record):
     c = rec["coarse_matching"]
     assert 0 < c["peak_prob"] <= 1 and c["proj_to_pos"] == pytest.approx(c["proj_norm"] / c["pos_norm"])
     assert 0 <= c["wta_zero_share"] <= 1 and 0 < c["zero_disparity_prob"] <= c["peak_prob"] + 1e-6
-    # the committed stand-in's position lock (models/README.md): the argmax is the zero candidate at
-    # every cell, so its probability is the peak and the WTA error is the GT itself
-    assert c["wta_zero_share"] == 1.0
-    assert c["zero_disparity_prob"] == pytest.approx(c["peak_prob"], rel=1e-6)
-    assert c["wta_epe_px"] == pytest.approx(rec["gt_mean_px"], rel=0.05)
+    # the committed stand-in (2026-12-21) is not position-locked (models/README.md): on this pair its
+    # matching's argmax is the zero candidate at 0.43 of the cells (the 2026-12-18 one: at every cell,
+    # so there the WTA error was the GT itself) and its projected features are 0.47 of the position
+    # encoding's norm (0.028)
+    assert c["wta_zero_share"] < 0.6 and c["proj_to_pos"] > 0.2
+    assert c["wta_epe_px"] < 0.8 * rec["gt_mean_px"]
     assert "argmax there" in render(rec)
     assert 0 <= rec["mask_open"]["coarse"] <= 1 and "open" in render(rec)
 
@@ -98,9 +111,9 @@ def test_diagnose_reach(standin_record):
     assert r["output_max_px"] == pytest.approx(out_max, rel=1e-6)
     assert r["large_px"] == LARGE_PX and r["large_cells"] > 0  # pair 0 of seed 2002 has GT above 12 px
     assert r["gt_max_px"] >= LARGE_PX
-    for key in ("matching_within_half_cell", "encoder_within_half_cell"):
+    for key in ("matching_within_half_cell", "encoder_within_half_cell", "block_within_half_cell"):
         assert 0.0 <= r[key] <= 1.0
-    assert r["global_match_max_px"] >= 0 and "raw encoder" in render(rec)
+    assert r["global_match_max_px"] >= 0 and "raw encoder" in render(rec) and "image blocks" in render(rec)
 
 
 @pytest.mark.parametrize("fresh", [False, True])

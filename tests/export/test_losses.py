@@ -11,8 +11,11 @@ import torch
 from dtd_runtime.errors import InputError, UsageError
 from export.losses import (
     DTDLoss,
+    block_match_cost,
     compute_losses,
     distance_regulariser,
+    match_photometric_loss,
+    match_teacher_loss,
     photometric_loss,
     pyramid_photometric_loss,
     reference_intrinsics,
@@ -309,3 +312,113 @@ def test_pyramid_terms_add_to_the_total_and_are_checked():
         DTDLoss(units="reference", pyramid=(2,))
     with pytest.raises(InputError, match="multiple of the pyramid factor 3"):
         compute_losses(preds, left, right, fine, units="pixels", pyramid=(3,))
+
+
+@pytest.mark.parametrize("factor", [4, 8])
+def test_block_match_cost_is_the_mean_abs_difference_of_blocks(factor):
+    g = torch.Generator().manual_seed(factor)
+    left, right = torch.rand(2, 3, 2 * factor, 3 * factor, generator=g), torch.rand(2, 3, 2 * factor, 3 * factor, generator=g)
+    cost = block_match_cost(left, right, factor)
+    assert cost.shape == (2, 2, 3, 3)
+    a, b = left.numpy(), right.numpy()
+    for n in range(2):
+        for y in range(2):
+            for i in range(3):
+                for j in range(3):
+                    lb = a[n, :, y * factor:(y + 1) * factor, i * factor:(i + 1) * factor]
+                    rb = b[n, :, y * factor:(y + 1) * factor, j * factor:(j + 1) * factor]
+                    assert math.isclose(float(cost[n, y, i, j]), float(np.abs(lb - rb).mean()), rel_tol=1e-5)
+
+
+def _block_shifted_pair(shift_blocks: int, factor: int = 8, h: int = 16, w: int = 96):
+    """A right image of random blocks and the left view of a fronto-parallel scene at
+    ``shift_blocks`` cells of disparity: left[x] = right[x - f * shift]."""
+    g = torch.Generator().manual_seed(11)
+    right = torch.rand(1, 3, h, w + factor * shift_blocks, generator=g)
+    left = right[..., : w].clone()
+    right = right[..., factor * shift_blocks:].contiguous()  # left x matches right x - f * shift
+    return left, right
+
+
+def test_match_term_is_zero_at_the_true_candidate_and_pulls_towards_it_from_afar():
+    """Disparity 4 cells (32 px): a matching sure of the true candidate costs 0 at every cell that
+    has it; one sure of zero disparity costs more; and the gradient on the logits of a matching
+    centred on zero disparity raises the true candidate's logit most, four cells away, where the
+    photometric loss of the expected disparity sees only its neighbourhood."""
+    f, shift = 8, 4
+    left, right = _block_shifted_pair(shift)
+    hb, wb = 2, 12
+    i = torch.arange(wb)
+    true_j = (i - shift).clamp(min=0)
+    onehot = torch.zeros(1, hb, wb, wb)
+    onehot[..., i, true_j] = 1.0
+    zero = torch.zeros(1, hb, wb, wb)
+    zero[..., i, i] = 1.0
+    has = i >= shift  # cells whose true candidate is in the image
+    cost = block_match_cost(left, right, f)
+    at_true = cost[0][:, i, true_j]  # [hb, wb]: each cell against its true candidate
+    assert torch.all(at_true[:, has] < 1e-7) and torch.all(cost[0][:, i, i][:, has] > 0.1)
+    assert float(match_photometric_loss(onehot, left, right, f)) < 0.5 * float(match_photometric_loss(zero, left, right, f))
+    logits = torch.zeros(1, hb, wb, wb)
+    logits[..., i, i] = 3.0  # peaked at zero disparity, the position lock
+    logits = logits.masked_fill(torch.ones(wb, wb, dtype=torch.bool).triu(1), -1e9).requires_grad_(True)
+    match_photometric_loss(logits.softmax(-1), left, right, f).backward()
+    step = -logits.grad[0][:, has]  # [hb, cells, wb]: the descent direction
+    assert torch.all(step.argmax(-1) == true_j[has].view(1, -1))
+
+
+def test_match_term_adds_to_the_total_and_is_checked():
+    left, right = _block_shifted_pair(2, h=16, w=32)
+    preds = [torch.full((1, 1, 16, 32), v) for v in (1.0, 2.0, 3.0, 4.0)]
+    fine = torch.rand(1, 32, generator=torch.Generator().manual_seed(1))
+    prob = torch.rand(1, 2, 4, 4, generator=torch.Generator().manual_seed(2)).softmax(-1)
+    base = compute_losses(preds, left, right, fine, units="pixels", match_prob=prob)
+    assert "match_photo" not in base  # the authors' loss by default, even with the probabilities given
+    out = compute_losses(preds, left, right, fine, units="pixels", match_prob=prob, beta_match=2.0)
+    want = float((prob * block_match_cost(left, right, 8)).sum(-1).mean())
+    assert math.isclose(float(out["match_photo"]), want, rel_tol=1e-6)
+    assert math.isclose(float(out["total"]), float(base["total"]) + 2.0 * want, rel_tol=1e-6)
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(UsageError, match="beta_match"):
+            compute_losses(preds, left, right, fine, units="pixels", match_prob=prob, beta_match=bad)
+    with pytest.raises(UsageError, match="needs match_prob"):
+        compute_losses(preds, left, right, fine, units="pixels", beta_match=1.0)
+    with pytest.raises(InputError, match="do not fit"):
+        match_photometric_loss(prob[:, :, :3, :3], left, right)
+    with pytest.raises(InputError, match="multiple of the block size 8"):
+        block_match_cost(left[..., :30], right[..., :30])
+
+
+def test_match_teacher_is_the_cross_entropy_to_the_block_costs_softmin():
+    """By hand: target = softmax(-cost / T) over the candidates j <= i; the loss is the mean over
+    cells of -sum target * log prob, so its gradient on the logits is (prob - target) / cells."""
+    left, right = _block_shifted_pair(3, h=16, w=64)
+    hb, wb, t = 2, 8, 0.02
+    cost = block_match_cost(left, right, 8)[0].numpy()  # [hb, wb, wb]
+    g = torch.Generator().manual_seed(5)
+    logits = torch.randn(1, hb, wb, wb, generator=g).masked_fill(torch.ones(wb, wb, dtype=torch.bool).triu(1), -1e9)
+    logits.requires_grad_(True)
+    prob = logits.softmax(-1)
+    loss = match_teacher_loss(prob, left, right, 8, t)
+    want, target = 0.0, np.zeros((hb, wb, wb))
+    for y in range(hb):
+        for i in range(wb):
+            z = -cost[y, i, : i + 1] / t
+            q = np.exp(z - z.max())
+            q /= q.sum()
+            target[y, i, : i + 1] = q
+            want -= float((q * np.log(prob[0, y, i, : i + 1].detach().numpy())).sum())
+    assert math.isclose(float(loss.detach()), want / (hb * wb), rel_tol=1e-5)
+    loss.backward()
+    grad = (prob.detach()[0].numpy() - target) / (hb * wb)
+    assert np.allclose(logits.grad[0].numpy(), grad, atol=1e-6)
+    # the lock: a matching peaked at zero disparity is pulled to the true candidate, 3 cells away
+    i = torch.arange(wb)
+    assert float(match_teacher_loss(torch.eye(wb).expand(1, hb, wb, wb).clamp_min(1e-9), left, right, 8, t)) > 5.0
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(UsageError, match="temperature"):
+            match_teacher_loss(prob, left, right, 8, bad)
+    out = compute_losses([torch.zeros(1, 1, 16, 64)] * 4, left, right, None, units="pixels", match_prob=prob,
+                         beta_match=1.0, match_temperature=t)
+    assert math.isclose(float(out["match_photo"].detach()), float(loss.detach()), rel_tol=1e-6)
+    assert torch.all(torch.as_tensor(target).argmax(-1)[:, 3:] == (i[3:] - 3))  # the teacher knows the truth here

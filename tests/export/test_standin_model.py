@@ -15,7 +15,8 @@ from export.train import TrainConfig, build_model
 REPO = Path(__file__).resolve().parents[2]
 STANDIN = REPO / "models" / "standin" / "dtd_standin_head_fp16.pt"
 EVAL_SEED = 1001  # benchmarks/train_standin.py: the held-back set
-STANDIN_EPE_BOUND_PX = 5.0  # measured on this pair: stand-in 3.43 px, untrained head 14.63 px (models/README.md)
+STANDIN_EPE_BOUND_PX = 3.0  # measured on this pair: stand-in 1.41 px, untrained head 14.63 px; the previous
+#                             stand-in (2026-12-18), position-locked, had 3.43 px (models/README.md)
 
 
 def _held_back_pair() -> dict:

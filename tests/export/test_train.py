@@ -139,6 +139,27 @@ def test_pyramid_photometric_terms_are_trained_and_logged(tmp_path):
     assert math.isclose(rec["total"], rest + 0.5 * rec["photo_pyramid_sum"], rel_tol=1e-5)
 
 
+def test_match_photo_term_is_trained_and_logged(tmp_path):
+    """``beta_match`` > 0: the training forward's 1/8 matching probabilities (a distribution over
+    each row's candidates) feed the expected block cost, which is logged and in the total."""
+    tc = tcfg(tmp_path, batch_size=2, max_steps=2, beta_match=0.5)
+    assert TrainConfig(**tc.to_dict()) == tc
+    res = train(tiny_cfg(), tc, tiny_pairs(2))
+    recs = [json.loads(s) for s in (tmp_path / "train_log.jsonl").read_text().splitlines()]
+    rec = next(r for r in recs if r["kind"] == "train")
+    rest = rec["photo_sum"] + rec["distance"] + 0.1 * rec["smooth_sum"]  # beta1 = 1, beta2 = 0.1
+    assert rec["match_photo"] > 0
+    assert math.isclose(rec["total"], rest + 0.5 * rec["match_photo"], rel_tol=1e-5)
+    item = tiny_pairs(1)[0]
+    cfg = res.config
+    _, out = step_losses(res.model.train(), cfg, item["left"][None], item["right"][None], units="pixels")
+    prob = out["global_match_prob"]
+    h8, w8 = cfg.input_height // 8, cfg.input_width // 8
+    assert prob.shape == (1, h8, w8, w8)
+    torch.testing.assert_close(prob.detach().sum(-1), torch.ones(1, h8, w8))
+    assert float(prob.detach().triu(1).abs().max()) == 0.0  # no candidate right of the query
+
+
 def test_train_config_refuses_a_bad_beta_coarse():
     for bad in (-1.0, float("nan")):
         with pytest.raises(UsageError, match="beta_coarse"):
@@ -297,6 +318,7 @@ def test_ddp_gloo_two_processes_stay_identical(tmp_path):
     (["--synthetic", "2", "--random-encoder", "--arch", "huge"], "usage"),
     (["--synthetic", "2", "--random-encoder", "--distance-coarse", "-1"], "usage"),
     (["--synthetic", "2", "--random-encoder", "--photo-pyramid", "1"], "usage"),
+    (["--synthetic", "2", "--random-encoder", "--match-photo-weight", "-1"], "usage"),
     (["--synthetic", "2", "--random-encoder", "--photo-pyramid", "2", "--units", "reference"], "usage"),
     (["--robotcar", "r", "--random-encoder"], "usage"),  # no --split
     (["--data", "/nonexistent/pairs", "--random-encoder", "--arch", "tiny"], "input"),
