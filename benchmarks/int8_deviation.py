@@ -17,7 +17,9 @@ Run from the repository root:
 
 With ``--task-data`` (folders of cases with GT) each mode also gets its task error (EPE, bad-1,
 bad-3 against GT, :func:`task_errors`) and its change against fp32, beside the deviation: with a
-trained model (the stand-in) that is the accuracy that matters, not the deviation.
+trained model (the stand-in) that is the accuracy that matters, not the deviation. Each case is fed
+to the network as ``StereoDepth.predict`` feeds it and scored as ``dtd-eval`` scores it, so the
+figures are what the runtime gives (a test holds them equal to :func:`dtd_runtime.evaluation.evaluate`).
 
 Results: benchmarks/results/int8_deviation_<machine>_<date>.json.
 
@@ -95,31 +97,47 @@ class NoisySession:
         return self.session.run(output_names, noisy)
 
 
-def load_gt_cases(folder: Path, height: int, width: int) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
-    """The cases of ``folder`` that have a disparity GT: (name, left, right (1, 3, height, width)
-    as :func:`export.quantize.load_image` loads them, GT disparity px at the GT resolution)."""
+def load_gt_cases(folder: Path, height: int, width: int) -> list[tuple]:
+    """The cases of ``folder`` that have a disparity GT, fed to the network as
+    :meth:`dtd_runtime.stereo.StereoDepth.predict` feeds it inside :func:`dtd_runtime.evaluation.evaluate`
+    (the case's crop, float RGB, the runtime's resize): (name, left, right (1, 3, height, width),
+    GT disparity px at the GT resolution, (w, h) of the image). So the contract's task figures are
+    what ``dtd-eval`` and the mode table measure for the same mode."""
+    from dtd_runtime.backends.base import network_feeds
     from dtd_runtime.datasets import discover, load_gt_maps
-    from export.quantize import load_image
+    from dtd_runtime.evaluation import read_pair
+    from dtd_runtime.image import to_float_rgb, uint16_bits
+    from dtd_runtime.stereo import network_input
 
     out = []
     for case in discover(folder).cases:
         _, disparity = load_gt_maps(case)
-        if disparity is not None:
-            out.append((f"{folder.name}/{case.name}", load_image(case.left, height, width),
-                        load_image(case.right, height, width), disparity))
+        if disparity is None:
+            continue
+        left, right = read_pair(case)  # [h, w, 3] RGB as stored
+        bits = uint16_bits(left, right) if left.dtype == np.uint16 else None
+        feeds = network_feeds(network_input(to_float_rgb(left, bits=bits), (width, height)),
+                              network_input(to_float_rgb(right, bits=bits), (width, height)))
+        out.append((f"{folder.name}/{case.name}", feeds["left"], feeds["right"], disparity,
+                    (left.shape[1], left.shape[0])))
     return out
 
 
 def task_errors(session, cases) -> dict:
-    """EPE (px), bad-1 and bad-3 (%) of ``session`` against the GT of ``cases``, at the GT resolution
-    (prediction resized bilinearly and scaled to its width), over each case's GT pixels with
-    disparity > 0, the same pixels for every session; ``mean`` averages the cases alike."""
+    """EPE (px), bad-1 and bad-3 (%) of ``session`` against the GT of ``cases`` (:func:`load_gt_cases`),
+    its disparity taken to the image as StereoDepth.predict does and then to the GT resolution as
+    :func:`dtd_runtime.evaluation.evaluate` does, over each case's GT pixels with disparity > 0, the
+    same pixels for every session; ``mean`` averages the cases alike."""
+    from dtd_runtime.backends.base import network_outputs
     from dtd_runtime.metrics import disparity_at, score_disparity
+    from dtd_runtime.stereo import image_disparity
     from export.onnx_export import run_session
 
     per_case = {}
-    for name, left, right, gt in cases:
-        disparity = run_session(session, left, right)["disparity"][0, 0]  # [h, w] px at the network width
+    for name, left, right, gt, size in cases:
+        out = run_session(session, left, right)
+        disp_n, valid_n, _ = network_outputs(Path(name), out["disparity"], out["mask"], *left.shape[2:])  # [h, w] px
+        disparity, _ = image_disparity(disp_n, valid_n, size)  # [H, W] px of the image width
         scores = score_disparity(gt, disparity_at(disparity, gt.shape), name=name)
         if scores is not None:
             per_case[name] = {"epe_px": float(scores[0]), "bad1_pct": float(scores[1]), "bad3_pct": float(scores[2])}

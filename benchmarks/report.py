@@ -276,6 +276,13 @@ def split_timing() -> str:
             f"{r['machine']['date'][:10]} (`{files[-1].name}`).{note} Command: `{r['command']}`")
 
 
+def fast_contract() -> str:
+    """The shipped fast-mode contract (dtd_runtime/fast_contract.json) as int8_deviation prints it."""
+    from benchmarks.int8_deviation import contract_markdown
+
+    return contract_markdown(json.loads((HERE.parent / "dtd_runtime" / "fast_contract.json").read_text()))
+
+
 TABLES: dict[Path, dict[str, Callable[[], str]]] = {
     HERE / "README.md": {"latency-amd": latency_amd, "coldstart-amd": _or_missing(coldstart_amd),
                          "levers-amd": _or_missing(levers_amd), "ceiling-amd": ceiling_amd,
@@ -284,7 +291,8 @@ TABLES: dict[Path, dict[str, Callable[[], str]]] = {
                          "latency": latency, "stages": stages, "stages-openvino": stages_openvino,
                          "ceiling": ceiling, "eval-sgm": eval_sgm, "sgm-accuracy": sgm_accuracy},
     HERE.parent / "models" / "README.md": {"parity": parity},
-    HERE.parent / "README.md": {"latency-summary": latency_summary, "mode-table": _or_missing(mode_table)},
+    HERE.parent / "README.md": {"latency-summary": latency_summary, "mode-table": _or_missing(mode_table),
+                                "fast_contract": fast_contract},
 }
 
 

@@ -60,10 +60,11 @@ def row_wta(left, right):
     import torch
 
     c, h, w = left.shape
+    from export.matching import right_of_query
+
     corr = torch.einsum("chx,chy->hxy", left, right)  # [h, w, w]: left column x against right column x'
-    x = torch.arange(w)
-    corr = corr.masked_fill(~(x.view(w, 1) >= x.view(1, w)), -torch.inf)  # [h, w, w]
-    return (x.view(1, w) - corr.argmax(-1)).float()  # [h, w]
+    corr = corr.masked_fill(right_of_query(w), -torch.inf)  # [h, w, w]
+    return (torch.arange(w).view(1, w) - corr.argmax(-1)).float()  # [h, w]
 
 
 def block_wta(left, right, factor: int = 8):
@@ -73,12 +74,12 @@ def block_wta(left, right, factor: int = 8):
     import torch
 
     from export.losses import block_match_cost
+    from export.matching import right_of_query
 
     cost = block_match_cost(left[None], right[None], factor)[0]  # [h, w, w]: left cell x against right cell x'
     w = cost.shape[-1]
-    x = torch.arange(w)
-    cost = cost.masked_fill(~(x.view(w, 1) >= x.view(1, w)), torch.inf)  # [h, w, w]
-    return (x.view(1, w) - cost.argmin(-1)).float() * factor  # [h, w]
+    cost = cost.masked_fill(right_of_query(w), torch.inf)  # [h, w, w]
+    return (torch.arange(w).view(1, w) - cost.argmin(-1)).float() * factor  # [h, w]
 
 
 def binned_errors(pred: np.ndarray, gt: np.ndarray, bins=BINS) -> list[dict]:

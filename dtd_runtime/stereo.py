@@ -80,6 +80,26 @@ class StereoResult:
     provider: str = ""
 
 
+def network_input(image: np.ndarray, input_size: tuple[int, int]) -> np.ndarray:
+    """Float RGB image of shape (h, w, 3) -> the network input of shape (H, W, 3) for
+    ``input_size`` = (W, H), resized as :meth:`StereoDepth.predict` does (area when both sides
+    shrink, else bilinear)."""
+    net_w, net_h = input_size
+    h, w = image.shape[:2]
+    interp = cv2.INTER_AREA if (net_w < w and net_h < h) else cv2.INTER_LINEAR
+    return cv2.resize(image, (net_w, net_h), interpolation=interp)  # [H, W, 3]
+
+
+def image_disparity(disp_n: np.ndarray, valid_n: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The network's disparity (px of its input width, positive, left-referenced) and valid mask,
+    each of shape (H, W) -> (disparity, mask) at ``size`` = (w, h) of the image, as
+    :meth:`StereoDepth.predict` returns them: values rescaled by w / W, valid only above
+    :data:`DISPARITY_EPS`, 0 where invalid."""
+    disp, mask = resize_disparity(disp_n, valid_n, size)  # [h, w] px of the image width
+    mask = mask & (disp > DISPARITY_EPS)
+    return np.where(mask, disp, 0).astype(np.float32), mask
+
+
 def _readonly(a: np.ndarray | None) -> np.ndarray | None:
     if a is not None:
         a.setflags(write=False)
@@ -209,15 +229,14 @@ class StereoDepth:
             if keep * MAX_UPSAMPLING < net_h or w * MAX_UPSAMPLING < net_w:
                 raise InputError(f"image region of {w}x{keep} is too small for the model's {net_w}x{net_h} input "
                                  f"(at most {MAX_UPSAMPLING:g}x upsampling)")
-            interp = cv2.INTER_AREA if (net_w < w and net_h < keep) else cv2.INTER_LINEAR
-            left_n = cv2.resize(left_f, (net_w, net_h), interpolation=interp)  # [h, w, 3]
-            right_n = cv2.resize(right_f, (net_w, net_h), interpolation=interp)  # [h, w, 3]
+            left_n = network_input(left_f, (net_w, net_h))  # [h, w, 3]
+            right_n = network_input(right_f, (net_w, net_h))  # [h, w, 3]
             t2 = time.perf_counter()
             timings["preprocess"] = t2 - t1
             disp_n, mask_n, feat_n = self.network.run(left_n, right_n)
             t3 = time.perf_counter()
             timings["inference"] = t3 - t2
-            disp_c, mask_c = resize_disparity(disp_n, mask_n, (w, keep))  # scales values by w / net_w
+            disp_c, mask_c = image_disparity(disp_n, mask_n, (w, keep))  # scales values by w / net_w
             feature_mask = np.zeros((h, w), bool)
             feature_mask[:keep] = cv2.resize(feat_n.astype(np.uint8), (w, keep), interpolation=cv2.INTER_NEAREST) > 0
         else:

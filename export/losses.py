@@ -49,6 +49,7 @@ import torch.nn.functional as F
 
 from dtd_runtime import robotcar
 from dtd_runtime.errors import InputError, UsageError
+from export.matching import right_of_query
 
 #: the two disparity-unit conventions a loss (and a checkpoint) can be trained in
 UNITS = ("reference", "pixels")
@@ -203,13 +204,19 @@ def match_photometric_loss(prob: torch.Tensor, left: torch.Tensor, right: torch.
     term scores every candidate column, so it moves probability to the best-matching block
     anywhere in the row, however far from the current estimate.
     """
+    cost = _matching_block_cost(prob, left, right, factor)  # [B, h, w, w]
+    return (prob * cost.to(prob.dtype)).sum(-1).mean()
+
+
+def _matching_block_cost(prob: torch.Tensor, left: torch.Tensor, right: torch.Tensor, factor: int) -> torch.Tensor:
+    """:func:`block_match_cost` of the images, checked against the matching ``prob`` it scores."""
     if prob.dim() != 4 or left.dim() != 4:
         raise InputError(f"prob {tuple(prob.shape)} must be (B, h, w, w) and left {tuple(left.shape)} (B, 3, H, W)")
     cost = block_match_cost(left, right, factor)  # [B, h, w, w]
     if prob.shape != cost.shape:
         raise InputError(f"matching probabilities {tuple(prob.shape)} do not fit images {tuple(left.shape)} "
                          f"at block size {factor}: expected {tuple(cost.shape)}")
-    return (prob * cost.to(prob.dtype)).sum(-1).mean()
+    return cost
 
 
 def match_teacher_loss(prob: torch.Tensor, left: torch.Tensor, right: torch.Tensor, factor: int = 8,
@@ -225,13 +232,9 @@ def match_teacher_loss(prob: torch.Tensor, left: torch.Tensor, right: torch.Tens
     """
     if not (temperature > 0 and math.isfinite(temperature)):
         raise UsageError(f"match temperature must be a finite number > 0, got {temperature}")
-    cost = block_match_cost(left, right, factor)  # [B, h, w, w]
-    if prob.shape != cost.shape:
-        raise InputError(f"matching probabilities {tuple(prob.shape)} do not fit images {tuple(left.shape)} "
-                         f"at block size {factor}: expected {tuple(cost.shape)}")
-    w = cost.shape[-1]
-    right_of_query = torch.ones(w, w, dtype=torch.bool, device=cost.device).triu(diagonal=1)  # [w, w]
-    target = (-cost / temperature).masked_fill(right_of_query, -math.inf).softmax(-1)  # [B, h, w, w]
+    cost = _matching_block_cost(prob, left, right, factor)  # [B, h, w, w]
+    excluded = right_of_query(cost.shape[-1], cost.device)  # [w, w]
+    target = (-cost / temperature).masked_fill(excluded, -math.inf).softmax(-1)  # [B, h, w, w]
     log_p = prob.clamp_min(1e-12).log()  # [B, h, w, w]; excluded candidates have target 0
     return -(target.to(prob.dtype) * log_p).sum(-1).mean()
 

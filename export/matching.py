@@ -13,6 +13,12 @@ from torch import nn
 NEG = -1e9  # logit of an excluded candidate, as the authors' code
 
 
+def right_of_query(w: int, device: torch.device | None = None) -> torch.Tensor:
+    """Candidates excluded from a row of W cells: (W, W) bool, True where candidate x' > query x
+    (a match right of the query would be a negative disparity)."""
+    return torch.ones(w, w, dtype=torch.bool, device=device).triu(diagonal=1)  # [W, W]
+
+
 def global_match(feature0: torch.Tensor, feature1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Left/right features of shape (B, C, H, W) -> (disparity (B, 1, H, W), prob (B, H, W, W)).
 
@@ -24,8 +30,7 @@ def global_match(feature0: torch.Tensor, feature1: torch.Tensor) -> tuple[torch.
     f0 = feature0.permute(0, 2, 3, 1)  # [B, H, W, C]
     f1 = feature1.permute(0, 2, 1, 3)  # [B, H, C, W]
     correlation = torch.matmul(f0, f1) / (c ** 0.5)  # [B, H, W, W]
-    right_of_query = torch.ones(w, w, dtype=torch.bool, device=feature0.device).triu(diagonal=1)  # [W, W]
-    correlation = correlation.masked_fill(right_of_query, NEG)
+    correlation = correlation.masked_fill(right_of_query(w, feature0.device), NEG)  # [B, H, W, W]
     prob = F.softmax(correlation, dim=-1)  # [B, H, W, W]
     correspondence = (x_grid.view(1, 1, 1, w) * prob).sum(-1)  # [B, H, W]
     disparity = x_grid.view(1, 1, w) - correspondence  # [B, H, W]

@@ -78,7 +78,9 @@ def test_shipped_contract_parses_and_never_passes_a_failing_mode():
         for f in ([] if mode.reference else mode.task.values()):
             within = f["epe_relative"] <= 0.02 and f["bad3_points"] <= 0.5
             assert within or not mode.passes, name
-    assert not t.modes["openvino-bf16"].passes  # +2.1 % EPE, +1.6 bad-3 points on the stand-in's held-back set
+    # the 2026-12-21 stand-in: onnxruntime int8 +6.7 % EPE on the held-back set, full bf16 +9.2 % on the real pairs
+    assert not t.modes["onnx-int8"].passes and not t.modes["openvino-bf16"].passes
+    assert t.modes["openvino-bf16-encoder"].passes and t.modes["openvino-fp32"].passes
     for cls in CPU_CLASSES:  # the reference is in every order: fast always finds a mode with onnxruntime
         assert "onnx-fp32" in t.order_for(cls)[1].modes
 
@@ -201,12 +203,20 @@ def test_a_failing_fastest_mode_is_never_chosen(tmp_path, caps, breakage, reason
     assert resolve_fast(model, contract=parse_contract_table(t), capabilities=caps).mode == "onnx-fp32"
 
 
-def test_the_shipped_table_never_chooses_full_bf16(tmp_path):
+@pytest.mark.parametrize("caps", [AMX, AVX2, VNNI], ids=["amx", "avx2", "vnni"])
+def test_the_shipped_table_never_chooses_a_failing_mode(tmp_path, caps):
+    """Every file beside the model: the shipped table's verdicts alone decide (int8 and full bf16 fail on the stand-in)."""
     model = write_fp32(tmp_path / "m.onnx", encoder_outputs=True)
-    for caps in (AMX, AVX2, VNNI):
-        choice = resolve_fast(model, capabilities=caps)
-        assert choice.mode != "openvino-bf16" and load_contract().modes[choice.mode].passes
-        assert ("bf16" in choice.precision) == (caps is AMX and HAS_OV)
+    write_int8(tmp_path / "m.int8.onnx")
+    choice = resolve_fast(model, capabilities=caps)
+    assert load_contract().modes[choice.mode].passes and choice.mode not in ("onnx-int8", "openvino-bf16")
+    want = {AMX: "openvino-bf16-encoder", AVX2: "openvino-fp32", VNNI: "openvino-fp32"}[caps] if HAS_OV else "onnx-fp32"
+    assert choice.mode == want
+    skipped = dict(choice.skipped)
+    if caps is AMX and HAS_OV:  # full bf16 comes first and fails; bf16-encoder passes before int8 is reached
+        assert skipped == {"openvino-bf16": "fails the contract: real EPE +9.18% > 2%"}
+    else:
+        assert skipped["onnx-int8"] == "fails the contract: held-back EPE +6.70% > 2%"
 
 
 @pytest.mark.parametrize("int8_kwargs,reason", [

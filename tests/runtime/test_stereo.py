@@ -254,3 +254,30 @@ def test_feature_mask_does_not_invalidate_the_dense_disparity(tmp_path):
     assert res.feature_mask is not None and not res.feature_mask[:, :48].any() and res.feature_mask[:, 48:].all()
     wide = np.tile(left, (1, 3, 1))
     assert StereoDepth(backend="sgm").predict(wide, wide).feature_mask is None
+
+
+@pytest.mark.parametrize("size,interp", [((40, 30), "area"), ((160, 120), "linear"), ((40, 120), "linear")])
+def test_network_input_resizes_as_predict(size, interp):
+    """An 80x60 image to (W, H): area interpolation only when both sides shrink, else bilinear."""
+    import cv2
+
+    from dtd_runtime.stereo import network_input
+
+    rng = np.random.default_rng(0)
+    image = rng.random((60, 80, 3)).astype(np.float32)
+    out = network_input(image, size)
+    assert out.shape == (size[1], size[0], 3)
+    flag = cv2.INTER_AREA if interp == "area" else cv2.INTER_LINEAR
+    np.testing.assert_array_equal(out, cv2.resize(image, size, interpolation=flag))
+
+
+def test_image_disparity_rescales_and_drops_tiny_values():
+    """Network disparity 2 px at width 8 -> 6 px at width 24; a value at or below DISPARITY_EPS is invalid."""
+    from dtd_runtime.stereo import DISPARITY_EPS, image_disparity
+
+    disp = np.full((4, 8), 2.0, np.float32)
+    disp[:, :4] = DISPARITY_EPS / 4  # 0.75 eps once scaled by 24 / 8: invalid
+    disp_i, mask_i = image_disparity(disp, np.ones((4, 8), bool), (24, 12))
+    assert disp_i.shape == mask_i.shape == (12, 24)
+    np.testing.assert_allclose(disp_i[:, 14:], 6.0, rtol=1e-6)
+    assert mask_i[:, 14:].all() and not mask_i[:, :10].any() and np.all(disp_i[:, :10] == 0)
