@@ -166,7 +166,8 @@ def _task_rows(result: dict, sessions: dict, task_sets: dict) -> None:
 
 #: benchmarks/latency.py backend -> fast mode (the default export is the fused one: "-mha")
 LATENCY_MODES = {"ov-bf16": "openvino-bf16", "ov-bf16-encoder": "openvino-bf16-encoder", "ort-int8-mha": "onnx-int8",
-                 "ov-fp32": "openvino-fp32", "ort-fp32-mha": "onnx-fp32", "ov-int8": "openvino-nncf-int8"}
+                 "ov-fp32": "openvino-fp32", "ort-fp32-mha": "onnx-fp32", "ov-int8": "openvino-nncf-int8",
+                 "ov-int8-bf16": "openvino-nncf-int8-bf16"}
 #: result key -> (mode, backend, precision, model_file, needs); int8 keys are handled by :func:`mode_of_key`
 RESULT_MODES = {
     "fp32": ("onnx-fp32", "onnx", "fp32", "fp32", []),
@@ -174,6 +175,7 @@ RESULT_MODES = {
     "openvino_bf16-encoder": ("openvino-bf16-encoder", "openvino", "bf16-encoder", "fp32", ["native_bf16", "encoder_outputs"]),
     "openvino_bf16": ("openvino-bf16", "openvino", "bf16", "fp32", ["native_bf16"]),
     "nncf_openvino": ("openvino-nncf-int8", "openvino", "fp32", "nncf-int8", []),
+    "nncf_openvino-bf16": ("openvino-nncf-int8-bf16", "openvino", "bf16", "nncf-int8", ["native_bf16"]),
     "nncf_onnx": ("onnx-nncf-int8", "onnx", "fp32", "nncf-int8", []),
 }
 
@@ -387,6 +389,8 @@ def contract_markdown(table: dict) -> str:
             cells += (["-", "-"] if m.get("reference") or "epe_relative" not in f else
                       [f"{100 * f['epe_relative']:+.2f}%", f"{f['bad3_points']:+.2f}"])
         runs = f"{m['backend']} {m['precision'] if m['model_file'] == 'fp32' else m['model_file']}"
+        if m["model_file"] != "fp32" and m["precision"] != "fp32":  # an int8 file with a bf16 hint for the rest
+            runs += f" + {m['precision']}"
         dev = "-" if m.get("deviation_px") is None else f"{m['deviation_px']:.4f}"
         verdict = "reference" if m.get("reference") else ("passes" if m["passes"] else f"**fails** ({m['verdict']})")
         lines.append(f"| {name} | {runs} | " + " | ".join(cells) +
@@ -424,7 +428,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--weights", default="reference fixtures (random, ../shared/reference)",
                         help="what --fp32 holds, for the record (e.g. 'standin')")
     parser.add_argument("--nncf", type=Path, metavar="INT8.onnx",
-                        help="int8 file of benchmarks/nncf_int8.py for the variants nncf:openvino / nncf:onnx")
+                        help="int8 file of benchmarks/nncf_int8.py for the variants nncf:openvino, nncf:openvino-bf16 (int8 + bf16 hint) / nncf:onnx")
     parser.add_argument("--write-contract", type=Path, metavar="OUT.json",
                         help="also write the fast mode's contract table (dtd_runtime/fast_contract.json's format)")
     parser.add_argument("--contract-from", type=Path, action="append", default=[], metavar="RESULTS.json",
@@ -480,11 +484,11 @@ def main(argv: list[str] | None = None) -> int:
     result["models"] = {"fp32": {"size_bytes": fp32.stat().st_size}}
     for mode, scope in variants:
         if mode == "nncf":  # a given int8 file (benchmarks/nncf_int8.py) on onnxruntime or OpenVINO
-            if args.nncf is None or scope not in ("openvino", "onnx"):
-                parser.error("variant nncf:openvino|onnx needs --nncf FILE")
+            if args.nncf is None or scope not in ("openvino", "openvino-bf16", "onnx"):
+                parser.error("variant nncf:openvino|openvino-bf16|onnx needs --nncf FILE")
             key = f"nncf_{scope}"
-            sessions[key] = (OpenVinoSession(args.nncf, args.threads, "fp32") if scope == "openvino"
-                             else ort_session(args.nncf, args.threads))
+            sessions[key] = (ort_session(args.nncf, args.threads) if scope == "onnx" else
+                             OpenVinoSession(args.nncf, args.threads, "bf16" if scope == "openvino-bf16" else "fp32"))
             dev = measure_deviation(sessions["fp32"], sessions[key], pairs, data=str(args.stereo))
             dev["held_out_mean_abs_px"] = float(np.mean([dev["per_case"][n]["mean_abs_px"] for n in held_out]))
             result["models"][key] = {"size_bytes": args.nncf.stat().st_size, "deviation": dev, "file": str(args.nncf),

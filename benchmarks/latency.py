@@ -10,7 +10,8 @@ on a shared machine hits every mode alike. Modes: the straightforward export
 with the default export's fusions (attention in com.microsoft.MultiHeadAttention, GELUs in
 BiasGelu; export/optimize.py) on onnxruntime and on OpenVINO fp32; OpenVINO bf16 and
 bf16-encoder where the CPU has native bf16 (else listed as not run, with why); int8 (dynamic,
-the dtd-export kind) plain and fused; a static int8 file on OpenVINO (``--ov-int8``); the same
+the dtd-export kind) plain and fused; a static int8 file on OpenVINO (``--ov-int8``; also with the
+bf16 hint for its other ops, ``ov-int8-bf16``, where the CPU has native bf16); the same
 weights in torch eager fp32 (and bf16 autocast with native bf16); OpenCV SGBM. The network
 modes run through the runtime's backends (dtd_runtime.backends). Cold start: constructing the
 backend to the first result, each process loading alone. Input: the recorded Oxford night pair
@@ -143,16 +144,18 @@ class Worker:
 
 
 #: latency.py backend -> OpenVinoBackend precision
-OV_PRECISION = {"ov-fp32": "fp32", "ov-int8": "fp32", "ov-bf16": "bf16", "ov-bf16-encoder": "bf16-encoder"}
-ORDER = ["ort-fp32", "ort-fp32-mha", "ov-fp32", "ort-int8", "ort-int8-mha", "ov-int8", "ov-bf16-encoder", "ov-bf16",
-         "torch-fp32", "torch-bf16", "sgbm"]
+OV_PRECISION = {"ov-fp32": "fp32", "ov-int8": "fp32", "ov-int8-bf16": "bf16", "ov-bf16": "bf16",
+                "ov-bf16-encoder": "bf16-encoder"}
+ORDER = ["ort-fp32", "ort-fp32-mha", "ov-fp32", "ort-int8", "ort-int8-mha", "ov-int8", "ov-int8-bf16", "ov-bf16-encoder",
+         "ov-bf16", "torch-fp32", "torch-bf16", "sgbm"]
 LABELS = {"ort-fp32": "onnxruntime fp32 (plain graph)", "ort-fp32-mha": "onnxruntime fp32, fused attention + GELU",
           "ort-int8": "onnxruntime int8 (dynamic, encoder MatMuls)", "ort-int8-mha": "onnxruntime int8, fused attention + GELU",
           "ov-fp32": "OpenVINO fp32, same fused file", "ov-bf16": "OpenVINO bf16 (AMX), same fused file",
           "ov-bf16-encoder": "OpenVINO bf16 ViT + fp32 head, same fused file",
           "ov-int8": "OpenVINO int8 (NNCF static QDQ of the fused file)",
+          "ov-int8-bf16": "OpenVINO int8 (NNCF) + bf16 for the rest",
           "torch-fp32": "torch eager fp32", "torch-bf16": "torch eager bf16 autocast", "sgbm": "OpenCV SGBM (8-path)"}
-BF16_MODES = ("ov-bf16", "ov-bf16-encoder", "torch-bf16")
+BF16_MODES = ("ov-bf16", "ov-bf16-encoder", "ov-int8-bf16", "torch-bf16")
 
 
 def _dev(r: dict) -> str:
@@ -235,9 +238,11 @@ def _models(args, tmp: Path) -> tuple[dict[str, str], dict[str, str], int]:
             caps = list(core.get_property("CPU", "OPTIMIZATION_CAPABILITIES"))
             why = (f"no native bf16 on this CPU (OpenVINO capabilities {caps}): the bf16 hint compiles to f32, "
                    "the runtime refuses the mode")
-            not_run.update({"ov-bf16": why, "ov-bf16-encoder": why})
+            not_run.update({"ov-bf16": why, "ov-bf16-encoder": why} | ({"ov-int8-bf16": why} if args.ov_int8 else {}))
         else:
             models["ov-bf16"] = models["ort-fp32-mha"]
+            if args.ov_int8:
+                models["ov-int8-bf16"] = args.ov_int8
             if set(ENCODER_OUTPUTS) <= {o for node in fused.graph.node for o in node.output}:
                 models["ov-bf16-encoder"] = models["ort-fp32-mha"]
             else:

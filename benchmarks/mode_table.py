@@ -5,7 +5,8 @@
 
 Rows: the model in fp32 on onnxruntime, its int8 file beside it (``<stem>.int8.onnx``, what
 ``dtd-export --quantize int8`` writes), the NNCF int8 file on OpenVINO (``<stem>.nncf_int8.onnx``,
-``benchmarks.nncf_int8``), OpenVINO fp32, OpenVINO ``bf16-encoder`` and ``bf16``
+``benchmarks.nncf_int8``), the same with the bf16 hint for its other ops, OpenVINO fp32, OpenVINO
+``bf16-encoder`` and ``bf16``
 (only on a CPU with native bf16: elsewhere OpenVINO compiles the bf16 hint to f32, so the row
 would repeat fp32 and is listed as not run, with the reason), what ``precision="fast"`` resolves
 to here, OpenCV SGM (the classical baseline), and optionally an untrained network of the same
@@ -58,6 +59,14 @@ def plan_rows(model: Path, *, untrained: Path | None = None, threads: int = 2, c
     else:
         rows.append({"row": "OpenVINO int8 (NNCF)", "method": Method.from_model(nncf, threads=threads, name="openvino-nncf-int8",
                                                                                backend="openvino")})
+    row = "OpenVINO int8 (NNCF) + bf16"
+    if not has_ov or not nncf.is_file():
+        rows.append({"row": row, "not_run": rows[-1]["not_run"]})
+    elif not caps.native_bf16:
+        rows.append({"row": row, "not_run": f"no native bf16 on this CPU ({caps.cpu_class})"})
+    else:
+        rows.append({"row": row, "method": Method.from_model(nncf, threads=threads, name="openvino-nncf-int8-bf16",
+                                                             backend="openvino", precision="bf16")})
     for precision in ("fp32", "bf16-encoder", "bf16"):
         row = f"OpenVINO {precision}"
         if not has_ov:

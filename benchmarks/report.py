@@ -276,6 +276,21 @@ def split_timing() -> str:
             f"{r['machine']['date'][:10]} (`{files[-1].name}`).{note} Command: `{r['command']}`")
 
 
+#: the AMD EPYC Zen 4 VM (family 25: native bf16 and VNNI, no AMX) of 2026-12-21
+ZEN4 = "amd-epyc-family25-avx512bf16-2c"
+
+
+def latency_zen4() -> str:
+    """The latency run on the Zen 4 VM, with its CPU note."""
+    from benchmarks.latency import render_table
+
+    files = newest(f"latency_{ZEN4}_*.json")
+    if not files:
+        raise FileNotFoundError(f"no latency_{ZEN4}_*.json")
+    note = json.loads(files[-1].read_text()).get("cpu_note", {}).get("note", "")
+    return render_table(files) + (f"\n\nCPU note ({files[-1].name}): {note}" if note else "")
+
+
 def fast_contract() -> str:
     """The shipped fast-mode contract (dtd_runtime/fast_contract.json) as int8_deviation prints it."""
     from benchmarks.int8_deviation import contract_markdown
@@ -287,7 +302,7 @@ TABLES: dict[Path, dict[str, Callable[[], str]]] = {
     HERE / "README.md": {"latency-amd": latency_amd, "coldstart-amd": _or_missing(coldstart_amd),
                          "levers-amd": _or_missing(levers_amd), "ceiling-amd": ceiling_amd,
                          "stages-amd": _or_missing(stages_amd), "prepost-amd": _or_missing(prepost_amd),
-                         "split-timing": _or_missing(split_timing),
+                         "split-timing": _or_missing(split_timing), "latency-zen4": _or_missing(latency_zen4),
                          "latency": latency, "stages": stages, "stages-openvino": stages_openvino,
                          "ceiling": ceiling, "eval-sgm": eval_sgm, "sgm-accuracy": sgm_accuracy},
     HERE.parent / "models" / "README.md": {"parity": parity},

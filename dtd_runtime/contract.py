@@ -40,7 +40,8 @@ MODEL_PRECISIONS = ("fp32", "int8")
 #: :data:`dtd_runtime.backends.BACKENDS` says which backend runs which
 PRECISIONS = {
     "fp32": "the model file's own precision (fp32, or int8 for a quantized file)",
-    "bf16": "OpenVINO on CPUs with native bf16 (AMX): products, attention and element-wise ops in bf16",
+    "bf16": "OpenVINO on CPUs with native bf16 (AMX): products, attention and element-wise ops in bf16 "
+            "(a static int8 file: its int8 MatMuls stay int8)",
     "bf16-encoder": "OpenVINO: the ViT encoder in bf16, the head (mask ... refinement) in fp32",
 }
 #: the symbolic precision that picks a backend, one of PRECISIONS and a model file per CPU (dtd_runtime.fast)

@@ -299,7 +299,7 @@ class FastChoice:
     backend: str
     precision: str  # one of PRECISIONS, what new_backend gets
     model: str  # the file that runs (the model given, or its int8 version)
-    model_precision: str  # what runs: the precision, or "int8" for an int8 file
+    model_precision: str  # what runs: the precision, or "int8" for an int8 file ("int8+bf16" with the bf16 hint)
     requested_model: str
     cpu_class: str
     cpu: str  # CpuCapabilities.describe()
@@ -426,7 +426,8 @@ def resolve_fast(model: str | os.PathLike, *, backend: str | None = None,
             continue
         basis = order.basis + (f" ({order.source})" if order.source else "")
         choice = FastChoice(mode=name, backend=mode.backend, precision=mode.precision, model=str(path),
-                            model_precision="int8" if mode.model_file != "fp32" else mode.precision,
+                            model_precision=mode.precision if mode.model_file == "fp32" else
+                            "int8" if mode.precision == "fp32" else f"int8+{mode.precision}",
                             requested_model=str(model), cpu_class=caps.cpu_class, cpu=caps.describe(),
                             order_class=order_class, order_basis=basis, figures=mode.figures(), task=mode.task,
                             deviation_px=mode.deviation_px, limits=table.limits,

@@ -12,7 +12,8 @@ MultiHeadAttention / BiasGelu / Gelu nodes of the default export itself.
   always set explicitly. Exact maths: the disparity matches onnxruntime to
   about 1e-4 px (benchmarks/latency.py records it).
 * ``"bf16"``: matrix products, attention and element-wise ops in bfloat16 on
-  AMX (the plugin chooses which ops run in bf16).
+  AMX (the plugin chooses which ops run in bf16). Also on a static QDQ int8 file
+  (``benchmarks/nncf_int8.py``): its quantized MatMuls run in int8, the rest in bf16.
 * ``"bf16-encoder"``: the graph is split where the head reads the encoder's
   two features (tensors ``encoder_coarse`` / ``encoder_fine``, named by
   dtd-export); the ViT runs in bf16, the head (mask, transformer, matching,
@@ -52,6 +53,18 @@ from dtd_runtime.errors import ModelError, UsageError
 #: precision -> OpenVINO INFERENCE_PRECISION_HINT of (encoder, head); head None: one graph
 PRECISION_HINTS: dict[str, tuple[str, str | None]] = dict(zip(
     PRECISIONS, (("f32", None), ("bf16", None), ("bf16", "f32")), strict=True))
+
+
+#: what else a bf16 precision accepts, for its error message
+STATIC_INT8_NOTE = {"bf16": " or a static QDQ int8 one (benchmarks/nncf_int8.py)", "bf16-encoder": ""}
+
+
+def static_int8(contract) -> bool:
+    """True for a static QDQ int8 file (``dtd.quantization_deviation`` mode "static ...": NNCF, or
+    ``dtd-export --quantize int8 --calibration-images``), whose int8 MatMuls OpenVINO keeps in int8 under
+    the bf16 hint, the other ops in bf16 (timed and judged with the NNCF file: benchmarks/README.md)."""
+    mode = str((contract.quantization_deviation or {}).get("mode", ""))
+    return contract.precision == "int8" and mode.replace(":", " ").split(" ")[0] == "static"
 
 
 def import_openvino() -> Any:
@@ -138,8 +151,9 @@ class OpenVinoBackend(NetworkBackend):
     def _load(self) -> None:
         enc_hint, head_hint = PRECISION_HINTS[self.precision]
         uses_bf16 = "bf16" in (enc_hint, head_hint)
-        if uses_bf16 and self.contract.precision != "fp32":
-            raise UsageError(f"precision={self.precision!r} needs an fp32 model; {self.path} is {self.contract.precision}")
+        if uses_bf16 and self.contract.precision != "fp32" and not (self.precision == "bf16" and static_int8(self.contract)):
+            raise UsageError(f"precision={self.precision!r} needs an fp32 model{STATIC_INT8_NOTE[self.precision]}; "
+                             f"{self.path} is {self.contract.precision}")
         ov = import_openvino()
         core = ov.Core()
         if uses_bf16 and not native_bf16(core):

@@ -54,9 +54,14 @@ def test_int8_row_says_why_when_the_file_is_missing(tmp_path, tiny):
     assert "lone.int8.onnx" in rows["onnxruntime int8"]["not_run"]
     if "openvino" in available_backends():
         assert "lone.nncf_int8.onnx" in rows["OpenVINO int8 (NNCF)"]["not_run"]
+        assert "lone.nncf_int8.onnx" in rows["OpenVINO int8 (NNCF) + bf16"]["not_run"]
         (tmp_path / "lone.nncf_int8.onnx").write_bytes(tiny[0].with_name("dtd_tiny.int8.onnx").read_bytes())
         rows = {r["row"]: r for r in plan_rows(lone, capabilities=AVX2)}
         assert rows["OpenVINO int8 (NNCF)"]["method"].backend == "openvino"
+        assert "no native bf16" in rows["OpenVINO int8 (NNCF) + bf16"]["not_run"]
+        rows = {r["row"]: r for r in plan_rows(lone, capabilities=AMX)}
+        both = rows["OpenVINO int8 (NNCF) + bf16"]["method"]
+        assert (both.model.name, both.backend, both.precision) == ("lone.nncf_int8.onnx", "openvino", "bf16")
 
 
 def test_every_row_on_the_same_pixels(tmp_path, tiny):

@@ -219,6 +219,25 @@ def test_the_shipped_table_never_chooses_a_failing_mode(tmp_path, caps):
         assert skipped["onnx-int8"] == "fails the contract: held-back EPE +6.70% > 2%"
 
 
+#: a Zen 4 EPYC as this session's VM reports it: native bf16 and VNNI, no AMX (class avx512-bf16)
+ZEN4 = CpuCapabilities("AMD EPYC Zen 4 (simulated)", frozenset({"avx512_bf16", "avx512_vnni", "avx512f", "avx2", "fma"}),
+                       ("FP32", "BF16", "INT8"))
+
+
+@pytest.mark.skipif(not HAS_OV, reason="the bf16 and NNCF modes run on OpenVINO")
+def test_the_shipped_table_on_a_native_bf16_cpu_takes_the_nncf_file_with_bf16(tmp_path):
+    """Class avx512-bf16: int8 + bf16 is measured fastest and passes; without the NNCF file full bf16 fails
+    (real pairs) and bf16-encoder is chosen."""
+    want_tool = load_contract().modes["openvino-nncf-int8-bf16"].quantization["tool"]
+    model = write_fp32(tmp_path / "m.onnx", encoder_outputs=True)
+    write_int8(tmp_path / "m.int8.onnx")
+    assert resolve_fast(model, capabilities=ZEN4).mode == "openvino-bf16-encoder"
+    write_nncf(tmp_path / "m.nncf_int8.onnx", tool=want_tool)
+    choice = resolve_fast(model, capabilities=ZEN4)
+    assert (choice.mode, choice.label, choice.order_class) == ("openvino-nncf-int8-bf16", "openvino int8+bf16", "avx512-bf16")
+    assert choice.model == str(tmp_path / "m.nncf_int8.onnx") and choice.skipped == ()
+
+
 @pytest.mark.parametrize("int8_kwargs,reason", [
     ({"mode": "static"}, "m.int8.onnx is quantized static/encoder, the contract measured dynamic/encoder"),
     ({"scope": "all"}, "m.int8.onnx is quantized dynamic/all, the contract measured dynamic/encoder"),
@@ -250,6 +269,28 @@ def test_the_nncf_file_beside_the_model(tmp_path, tool, want, reason):
     assert choice.mode == want and dict(choice.skipped).get("openvino-nncf-int8") == reason
     assert choice.model == str(tmp_path / ("m.nncf_int8.onnx" if reason is None else "m.int8.onnx"))
     assert fast.int8_path(model, "nncf-int8") == tmp_path / "m.nncf_int8.onnx"
+
+
+@pytest.mark.parametrize("caps", [AMX, AVX2], ids=["amx", "avx2"])
+def test_nncf_int8_with_bf16_for_the_rest(tmp_path, caps):
+    """The NNCF file on OpenVINO with the bf16 hint: chosen first where the CPU has native bf16, labelled
+    int8+bf16; skipped for want of native bf16 elsewhere."""
+    model = write_fp32(tmp_path / "m.onnx")
+    write_int8(tmp_path / "m.int8.onnx")
+    write_nncf(tmp_path / "m.nncf_int8.onnx")
+    t = table()
+    t["modes"]["openvino-nncf-int8-bf16"] = {**t["modes"]["openvino-nncf-int8"], "precision": "bf16",
+                                             "needs": ["native_bf16"]}
+    for cls in ("amx", "avx2"):
+        t["speed_order"][cls]["order"].insert(0, "openvino-nncf-int8-bf16")
+    choice = resolve_fast(model, contract=parse_contract_table(t), capabilities=caps)
+    if caps is AMX:
+        assert (choice.mode, choice.backend, choice.precision, choice.label) == (
+            "openvino-nncf-int8-bf16", "openvino", "bf16", "openvino int8+bf16")
+        assert choice.model == str(tmp_path / "m.nncf_int8.onnx") and choice.skipped == ()
+    else:
+        assert choice.mode == "onnx-int8"
+        assert dict(choice.skipped)["openvino-nncf-int8-bf16"].startswith("no native bf16")
 
 
 def test_an_int8_model_runs_itself_and_no_fp32_mode(tmp_path, contract):

@@ -210,6 +210,22 @@ def test_generator_writes_a_table_the_resolver_reads(tmp_path, bf16_epe, bf16_pa
     assert parsed.speed_orders["vnni"].basis == "assumed" and parsed.speed_orders["vnni"].modes == avx2.modes
 
 
+def test_generator_knows_nncf_int8_with_bf16(tmp_path):
+    """Variant nncf:openvino-bf16 becomes mode openvino-nncf-int8-bf16 (the NNCF file, bf16 hint, native bf16
+    needed), and latency.py's ov-int8-bf16 places it in the speed order."""
+    from benchmarks.int8_deviation import build_contract
+
+    r = _result("amd-epyc-2c", 0.0, keys=("fp32", "openvino_fp32"))
+    r["models"]["nncf_openvino-bf16"] = {**r["models"]["openvino_fp32"],
+                                         "quantization": {"mode": "static", "tool": "nncf 3.4.0 (test)"}}
+    latency = {"avx512-bf16": _latency(tmp_path, {"ov-int8-bf16": 0.3, "ov-fp32": 2.0, "ort-fp32-mha": 2.3})}
+    parsed = fast.parse_contract_table(json.loads(json.dumps(build_contract([("r.json", r)], latency))))
+    mode = parsed.modes["openvino-nncf-int8-bf16"]
+    assert (mode.backend, mode.precision, mode.model_file, mode.needs) == ("openvino", "bf16", "nncf-int8", ("native_bf16",))
+    assert mode.quantization == {"mode": "static", "tool": "nncf 3.4.0 (test)"} and mode.passes
+    assert parsed.speed_orders["avx512-bf16"].modes == ("openvino-nncf-int8-bf16", "openvino-fp32", "onnx-fp32")
+
+
 def test_shipped_table_is_what_the_generator_makes_of_its_sources():
     """dtd_runtime/fast_contract.json is not hand-edited: regenerated from the files it names, it is the same."""
     from benchmarks.int8_deviation import build_contract

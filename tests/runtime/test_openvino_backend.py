@@ -115,12 +115,32 @@ def test_bf16_encoder_needs_the_named_encoder_outputs(tmp_path):
         OpenVinoBackend(write_model(tmp_path / "m.onnx"), precision="bf16-encoder")
 
 
-def test_bf16_refuses_an_int8_model(tmp_path):
-    path = write_model(tmp_path / "q.onnx", metadata=contract_metadata(48, 96, **{"dtd.precision": "int8"}))
+def _int8_file(path, mode):
+    import json
+
+    return write_model(path, metadata=contract_metadata(48, 96, **{
+        "dtd.precision": "int8", "dtd.quantization_deviation": json.dumps({"mode": mode})}))
+
+
+def test_bf16_refuses_a_dynamic_int8_model(tmp_path):
+    path = _int8_file(tmp_path / "q.onnx", "dynamic: encoder weight MatMuls u8s8")
     assert OpenVinoBackend(path).contract.precision == "int8"  # fp32 inference of an int8 file is allowed
     for precision in ("bf16", "bf16-encoder"):
         with pytest.raises(UsageError, match="needs an fp32 model"):
             OpenVinoBackend(path, precision=precision)
+
+
+def test_bf16_takes_a_static_qdq_int8_model(tmp_path, monkeypatch):
+    """A static QDQ file (NNCF): bf16 passes the precision check (and then needs native bf16); bf16-encoder does not."""
+    path = _int8_file(tmp_path / "q.onnx", "static: NNCF QDQ (OpenVINO int8)")
+    with pytest.raises(UsageError, match=r"needs an fp32 model; .*q.onnx is int8"):
+        OpenVinoBackend(path, precision="bf16-encoder")
+    if openvino_backend.native_bf16(ov.Core()):
+        backend = OpenVinoBackend(path, precision="bf16")
+        assert backend.contract.precision == "int8" and backend.precision == "bf16"
+    monkeypatch.setattr(openvino_backend, "native_bf16", lambda core: False)
+    with pytest.raises(UsageError, match="no native bf16"):
+        OpenVinoBackend(path, precision="bf16")
 
 
 @pytest.mark.parametrize("precision", ["bf16", "bf16-encoder"])
