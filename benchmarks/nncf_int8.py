@@ -43,10 +43,24 @@ def calibration_feeds(folder: str | None, synthetic: int, height: int, width: in
     return feeds
 
 
+def quantized_ops(model) -> dict[str, int]:
+    """What a QDQ graph (an ``onnx.ModelProto``) quantizes: MatMul nodes, those with an input from a
+    DequantizeLinear, fused attention nodes (com.microsoft MultiHeadAttention), those with one."""
+    made_by = {out: node.op_type for node in model.graph.node for out in node.output}
+
+    def count(op: str) -> tuple[int, int]:
+        nodes = [n for n in model.graph.node if n.op_type == op]
+        return len(nodes), sum(any(made_by.get(i) == "DequantizeLinear" for i in n.input) for n in nodes)
+
+    (mm, qmm), (mha, qmha) = count("MatMul"), count("MultiHeadAttention")
+    return {"matmul": mm, "matmul_quantized": qmm, "attention": mha, "attention_quantized": qmha}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("model", help="fp32 export (dtd-export)")
-    p.add_argument("-o", "--output", required=True)
+    p.add_argument("-o", "--output")
+    p.add_argument("--inspect", action="store_true", help="print quantized_ops of MODEL (a QDQ file) and stop")
     p.add_argument("--calibration", help="folder of pair folders (left.*, right.*), not in the evaluation set")
     p.add_argument("--synthetic", type=int, default=4, help="synthetic calibration pairs (seeds 5000+)")
     p.add_argument("--scope", default="encoder", choices=["encoder", "all"],
@@ -55,9 +69,15 @@ def main(argv=None) -> int:
     p.add_argument("--preset", default="performance", choices=["performance", "mixed"],
                    help="symmetric (performance) or asymmetric activations (mixed)")
     args = p.parse_args(argv)
+    import onnx
+
+    if args.inspect:
+        print(json.dumps({"model": args.model, **quantized_ops(onnx.load(args.model, load_external_data=False))}))
+        return 0
+    if not args.output:
+        p.error("-o/--output is required (unless --inspect)")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     import nncf
-    import onnx
 
     from dtd_runtime.contract import build_metadata, parse_contract
     from dtd_runtime.io import write_bytes_atomic
@@ -93,7 +113,8 @@ def main(argv=None) -> int:
                               sources=contract.sources)
     data = finalize(quantized, new_meta, doc=f"int8 (NNCF) of {Path(args.model).name}")
     write_bytes_atomic(Path(args.output), data)
-    print(json.dumps({"output": args.output, "size_mb": len(data) / 1e6, "quantize_s": seconds, **info}, indent=2))
+    print(json.dumps({"output": args.output, "size_mb": len(data) / 1e6, "quantize_s": seconds, **info,
+                      "ops": quantized_ops(quantized)}, indent=2))
     return 0
 
 

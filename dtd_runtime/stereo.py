@@ -95,7 +95,11 @@ def image_disparity(disp_n: np.ndarray, valid_n: np.ndarray, size: tuple[int, in
     each of shape (H, W) -> (disparity, mask) at ``size`` = (w, h) of the image, as
     :meth:`StereoDepth.predict` returns them: values rescaled by w / W, valid only above
     :data:`DISPARITY_EPS`, 0 where invalid."""
-    disp, mask = resize_disparity(disp_n, valid_n, size)  # [h, w] px of the image width
+    return _above_eps(*resize_disparity(disp_n, valid_n, size))  # [h, w] px of the image width
+
+
+def _above_eps(disp: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(disparity, mask) with the mask True only above :data:`DISPARITY_EPS` and the disparity 0 elsewhere."""
     mask = mask & (disp > DISPARITY_EPS)
     return np.where(mask, disp, 0).astype(np.float32), mask
 
@@ -246,11 +250,10 @@ class StereoDepth:
             feature_mask = None
             t3 = time.perf_counter()
             timings["inference"] = t3 - t2
+            disp_c, mask_c = _above_eps(disp_c, mask_c)
         disp = np.zeros((h, w), np.float32)
         mask = np.zeros((h, w), bool)
-        disp[:keep], mask[:keep] = disp_c, mask_c
-        mask &= disp > DISPARITY_EPS
-        disp[~mask] = 0
+        disp[:keep], mask[:keep] = disp_c, mask_c  # both valid only above DISPARITY_EPS, 0 elsewhere
         t4 = time.perf_counter()
         timings["postprocess"] = t4 - t3
         depth = None

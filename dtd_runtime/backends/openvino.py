@@ -63,8 +63,9 @@ def static_int8(contract) -> bool:
     """True for a static QDQ int8 file (``dtd.quantization_deviation`` mode "static ...": NNCF, or
     ``dtd-export --quantize int8 --calibration-images``), whose int8 MatMuls OpenVINO keeps in int8 under
     the bf16 hint, the other ops in bf16 (timed and judged with the NNCF file: benchmarks/README.md)."""
-    mode = str((contract.quantization_deviation or {}).get("mode", ""))
-    return contract.precision == "int8" and mode.replace(":", " ").split(" ")[0] == "static"
+    from dtd_runtime.fast import quantization_matches  # lazy: fast imports the backends
+
+    return contract.precision == "int8" and quantization_matches(contract.quantization_deviation or {}, {"mode": "static"})
 
 
 def import_openvino() -> Any:
