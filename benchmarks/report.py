@@ -124,10 +124,10 @@ def ceiling(machine: str = INTEL) -> str:
     return "\n".join(lines)
 
 
-def ceiling_amd() -> str:
-    """The kernel ceiling on the AMD VM, with the whole graph of the same run against it."""
-    c = _load(f"ceiling_{AMD}_*.json")
-    lines = [ceiling(AMD), ""]
+def ceiling_amd(machine: str = AMD) -> str:
+    """The kernel ceiling on an AMD VM (default the AVX2 one), with the whole graph of the same run against it."""
+    c = _load(f"ceiling_{machine}_*.json")
+    lines = [ceiling(machine), ""]
     for name, w in c.get("whole_graph", {}).items():
         lines.append(f"- whole graph on {name}, same run: p50 {w['p50']:.3f} s = **{w['ratio_to_ceiling']:.2f}x** "
                      f"the ceiling ({c['total_seconds']:.3f} s)")
@@ -303,6 +303,7 @@ TABLES: dict[Path, dict[str, Callable[[], str]]] = {
                          "levers-amd": _or_missing(levers_amd), "ceiling-amd": ceiling_amd,
                          "stages-amd": _or_missing(stages_amd), "prepost-amd": _or_missing(prepost_amd),
                          "split-timing": _or_missing(split_timing), "latency-zen4": _or_missing(latency_zen4),
+                         "ceiling-zen4": _or_missing(lambda: ceiling_amd(ZEN4)),
                          "latency": latency, "stages": stages, "stages-openvino": stages_openvino,
                          "ceiling": ceiling, "eval-sgm": eval_sgm, "sgm-accuracy": sgm_accuracy},
     HERE.parent / "models" / "README.md": {"parity": parity},
