@@ -294,8 +294,9 @@ def latency_zen4() -> str:
 def fast_contract() -> str:
     """The shipped fast-mode contract (dtd_runtime/fast_contract.json) as int8_deviation prints it."""
     from benchmarks.int8_deviation import contract_markdown
+    from dtd_runtime.fast import DEFAULT_CONTRACT
 
-    return contract_markdown(json.loads((HERE.parent / "dtd_runtime" / "fast_contract.json").read_text()))
+    return contract_markdown(json.loads(DEFAULT_CONTRACT.read_text()))
 
 
 TABLES: dict[Path, dict[str, Callable[[], str]]] = {

@@ -19,6 +19,9 @@ AMX = CpuCapabilities("Intel Xeon (simulated)", frozenset({"amx_bf16", "amx_int8
                       ("FP32", "BF16", "INT8", "BIN", "EXPORT_IMPORT"))
 #: an AVX2-only CPU (this session's AMD EPYC)
 AVX2 = CpuCapabilities("AMD EPYC (simulated)", frozenset({"avx2", "fma"}), ("FP32", "INT8", "BIN", "EXPORT_IMPORT"))
+#: a Zen 4 AMD EPYC (2026-12-21): native bf16 and VNNI, no AMX (class avx512-bf16)
+ZEN4 = CpuCapabilities("AMD EPYC Zen 4 (simulated)", frozenset({"avx512_bf16", "avx512_vnni", "avx512f", "avx2", "fma"}),
+                       ("FP32", "BF16", "INT8"))
 #: VNNI without bf16, OpenVINO not installed
 VNNI = CpuCapabilities("Intel Core (simulated)", frozenset({"avx_vnni", "avx2", "fma"}), None)
 H, W = 48, 96

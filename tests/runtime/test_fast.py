@@ -19,7 +19,7 @@ from dtd_runtime.contract import PRECISIONS
 from dtd_runtime.errors import ModelError, UsageError
 from dtd_runtime.fast import FastContractError, load_contract, parse_contract_table, resolve_fast
 from dtd_runtime.stereo import StereoDepth
-from tests.runtime.fast_fixtures import AMX, AVX2, H, VNNI, W, table, write_fp32, write_int8, write_nncf, write_table
+from tests.runtime.fast_fixtures import AMX, AVX2, H, VNNI, W, ZEN4, table, write_fp32, write_int8, write_nncf, write_table
 
 HAS_OV = importlib.util.find_spec("openvino") is not None
 
@@ -217,11 +217,6 @@ def test_the_shipped_table_never_chooses_a_failing_mode(tmp_path, caps):
         assert skipped == {"openvino-bf16": "fails the contract: real EPE +9.18% > 2%"}
     else:
         assert skipped["onnx-int8"] == "fails the contract: held-back EPE +6.70% > 2%"
-
-
-#: a Zen 4 EPYC as this session's VM reports it: native bf16 and VNNI, no AMX (class avx512-bf16)
-ZEN4 = CpuCapabilities("AMD EPYC Zen 4 (simulated)", frozenset({"avx512_bf16", "avx512_vnni", "avx512f", "avx2", "fma"}),
-                       ("FP32", "BF16", "INT8"))
 
 
 @pytest.mark.skipif(not HAS_OV, reason="the bf16 and NNCF modes run on OpenVINO")
