@@ -3,11 +3,16 @@
     python -m benchmarks.nncf_int8 dtd.onnx -o dtd.nncf_int8.onnx [--calibration DIR] [--synthetic 4]
 
 NNCF inserts QuantizeLinear/DequantizeLinear pairs (8-bit, per-channel weights, transformer
-model type: MatMuls; softmax, norms and GELU stay fp32). ``--scope encoder`` (default) keeps
+model type: MatMuls; softmax, norms and GELU stay fp32). ``--attention matmul`` (default) first
+rewrites the ViT's fused attention (com.microsoft.MultiHeadAttention) into MatMul-Softmax-MatMul
+(``benchmarks.attention_forms.rewrite``), so that NNCF quantizes each block's q.k^T product as well
+(the softmax's product with v stays float); ``--attention mha`` quantizes the file as it is, whose
+attention NNCF leaves float (with the bf16 hint the matmul-form file took 0.91x the time of the
+mha-form one on the Zen 4 VM, 2026-12-21: benchmarks/README.md, "Attention forms"). ``--scope encoder`` (default) keeps
 every node outside the ViT (the exporter's ``net.encoder`` name scope) fp32, as the dtd-export
-int8 does: quantizing the head as well (``--scope all``) gave a disparity 120 px off fp32 on
-the recorded pair (OpenVINO, reference fixture weights, 2026-12-17). Calibrated
-calibrated on the pair folders of ``--calibration`` (``left.*``/``right.*``, resized to the
+int8 does: quantizing the head as well fails the fast-mode contract on the trained stand-in
+(``--scope encoder+transformer``: held-back EPE +5.8 %; ``--scope all``: disparities overflow;
+2026-12-21, benchmarks/README.md). Calibrated on the pair folders of ``--calibration`` (``left.*``/``right.*``, resized to the
 model's input) plus ``--synthetic`` textured-plane pairs (export.synthetic, seeds 5000+:
 not the held-back evaluation seeds). OpenVINO's CPU plugin reads the QDQ pairs as int8
 kernels; the file keeps the DTD contract (``dtd.precision = "int8"``), so the runtime loads
@@ -28,6 +33,8 @@ from pathlib import Path
 import numpy as np
 
 log = logging.getLogger("nncf_int8")
+#: --scope: the exporter's name scopes whose nodes NNCF may quantize (None: every node it picks)
+SCOPES = {"encoder": ("net.encoder",), "encoder+transformer": ("net.encoder", "net.transformer"), "all": None}
 
 
 def calibration_feeds(folder: str | None, synthetic: int, height: int, width: int) -> list[dict[str, np.ndarray]]:
@@ -43,17 +50,40 @@ def calibration_feeds(folder: str | None, synthetic: int, height: int, width: in
     return feeds
 
 
+#: ops that only move or select values: a DequantizeLinear behind them still feeds an int8 kernel
+_LAYOUT_OPS = {"Gather", "Transpose", "Reshape", "Squeeze", "Unsqueeze", "Flatten", "Slice", "Split"}
+
+
 def quantized_ops(model) -> dict[str, int]:
-    """What a QDQ graph (an ``onnx.ModelProto``) quantizes: MatMul nodes, those with an input from a
-    DequantizeLinear, fused attention nodes (com.microsoft MultiHeadAttention), those with one."""
-    made_by = {out: node.op_type for node in model.graph.node for out in node.output}
+    """What a QDQ graph (an ``onnx.ModelProto``) quantizes: MatMul nodes, those whose inputs are all
+    quantized (each from a DequantizeLinear, possibly through layout ops such as the Gather/Transpose
+    that pick q and k of a ViT block), those with one such input only, the attention products among
+    them (MatMuls with no constant input), and fused attention nodes (com.microsoft
+    MultiHeadAttention) with a quantized input."""
+    made_by = {out: node for node in model.graph.node for out in node.output}
+    constants = {init.name for init in model.graph.initializer}
 
-    def count(op: str) -> tuple[int, int]:
-        nodes = [n for n in model.graph.node if n.op_type == op]
-        return len(nodes), sum(any(made_by.get(i) == "DequantizeLinear" for i in n.input) for n in nodes)
+    def dequantized(name: str) -> bool:
+        node = made_by.get(name)
+        while node is not None and node.op_type in _LAYOUT_OPS:
+            node = made_by.get(node.input[0])
+        return node is not None and node.op_type == "DequantizeLinear"
 
-    (mm, qmm), (mha, qmha) = count("MatMul"), count("MultiHeadAttention")
-    return {"matmul": mm, "matmul_quantized": qmm, "attention": mha, "attention_quantized": qmha}
+    def constant(name: str) -> bool:
+        node = made_by.get(name)
+        while node is not None and node.op_type in _LAYOUT_OPS | {"DequantizeLinear"}:
+            name, node = node.input[0], made_by.get(node.input[0])
+        return name in constants or (node is not None and node.op_type == "Constant")
+
+    matmuls = [n for n in model.graph.node if n.op_type == "MatMul"]
+    products = [n for n in matmuls if not any(constant(i) for i in n.input)]  # activation x activation
+    mha = [n for n in model.graph.node if n.op_type == "MultiHeadAttention"]
+    return {"matmul": len(matmuls),
+            "matmul_quantized": sum(all(dequantized(i) for i in n.input) for n in matmuls),
+            "matmul_one_input_quantized": sum(sum(dequantized(i) for i in n.input) == 1 for n in matmuls),
+            "activation_products": len(products),
+            "activation_products_quantized": sum(all(dequantized(i) for i in n.input) for n in products),
+            "attention": len(mha), "attention_quantized": sum(any(dequantized(i) for i in n.input) for n in mha)}
 
 
 def main(argv=None) -> int:
@@ -63,9 +93,14 @@ def main(argv=None) -> int:
     p.add_argument("--inspect", action="store_true", help="print quantized_ops of MODEL (a QDQ file) and stop")
     p.add_argument("--calibration", help="folder of pair folders (left.*, right.*), not in the evaluation set")
     p.add_argument("--synthetic", type=int, default=4, help="synthetic calibration pairs (seeds 5000+)")
-    p.add_argument("--scope", default="encoder", choices=["encoder", "all"],
-                   help="encoder: quantize the ViT only (the head stays fp32); all: every node NNCF picks")
+    p.add_argument("--scope", default="encoder", choices=sorted(SCOPES),
+                   help="encoder: quantize the ViT only (the head stays fp32); encoder+transformer: the ViT and "
+                        "the head's self/cross transformer; all: every node NNCF picks")
     p.add_argument("--no-smooth-quant", action="store_true", help="switch NNCF's SmoothQuant off")
+    p.add_argument("--attention", default="matmul", choices=["mha", "matmul"],
+                   help="form of the ViT attention to quantize: matmul (default: rewritten to MatMul-Softmax-MatMul "
+                        "by benchmarks.attention_forms.rewrite, so NNCF quantizes q.k^T too) or mha (the fused "
+                        "MultiHeadAttention as exported: its products stay float)")
     p.add_argument("--preset", default="performance", choices=["performance", "mixed"],
                    help="symmetric (performance) or asymmetric activations (mixed)")
     args = p.parse_args(argv)
@@ -88,11 +123,16 @@ def main(argv=None) -> int:
     feeds = calibration_feeds(args.calibration, args.synthetic, contract.input_height, contract.input_width)
     t0 = time.perf_counter()
     model = onnx.load(args.model)
-    head = [n.name for n in model.graph.node if "'net.encoder'" not in next(
-        (p.value for p in n.metadata_props if p.key == "pkg.torch.onnx.name_scopes"), "")]
-    if args.scope == "encoder" and len(head) == len(model.graph.node):
-        raise SystemExit(f"{args.model}: no node in the net.encoder name scope (not a dtd-export model?)")
-    ignored = nncf.IgnoredScope(names=head) if args.scope == "encoder" else None
+    if args.attention != "mha":
+        from benchmarks.attention_forms import rewrite
+
+        model = rewrite(model, args.attention)
+    scopes = SCOPES[args.scope]
+    stay_float = [n.name for n in model.graph.node if scopes is not None and not any(f"'{name}'" in next(
+        (p.value for p in n.metadata_props if p.key == "pkg.torch.onnx.name_scopes"), "") for name in scopes)]
+    if scopes is not None and len(stay_float) == len(model.graph.node):
+        raise SystemExit(f"{args.model}: no node in the {'/'.join(scopes)} name scope (not a dtd-export model?)")
+    ignored = nncf.IgnoredScope(names=stay_float) if scopes is not None else None
     from nncf.quantization.advanced_parameters import AdvancedQuantizationParameters, AdvancedSmoothQuantParameters
 
     advanced = AdvancedQuantizationParameters(
@@ -103,7 +143,8 @@ def main(argv=None) -> int:
                               advanced_parameters=advanced)
     seconds = time.perf_counter() - t0
     info = {"tool": f"nncf {nncf.__version__} post-training quantization, ONNX backend, transformer model type, "
-                    f"preset {args.preset}, scope {args.scope}, smooth quant {'off' if args.no_smooth_quant else 'on'}", "calibration_pairs": len(feeds),
+                    f"preset {args.preset}, scope {args.scope}, smooth quant {'off' if args.no_smooth_quant else 'on'}, "
+                    f"attention {args.attention}", "calibration_pairs": len(feeds),
             "calibration": f"{args.calibration or 'none'} + {args.synthetic} synthetic (seeds 5000+)"}
     new_meta = build_metadata(config=contract.config, zeta=contract.zeta, input_height=contract.input_height,
                               input_width=contract.input_width, weights=contract.weights,

@@ -287,8 +287,21 @@ def latency_zen4() -> str:
     files = newest(f"latency_{ZEN4}_*.json")
     if not files:
         raise FileNotFoundError(f"no latency_{ZEN4}_*.json")
-    note = json.loads(files[-1].read_text()).get("cpu_note", {}).get("note", "")
-    return render_table(files) + (f"\n\nCPU note ({files[-1].name}): {note}" if note else "")
+    notes = [(f.name, json.loads(f.read_text()).get("cpu_note", {}).get("note", "")) for f in files]
+    return render_table(files) + "".join(f"\n\nCPU note ({name}): {note}" for name, note in notes if note)
+
+
+def attention_forms() -> str:
+    """The attention forms in the real graph and one block alone (benchmarks/attention_forms.py)."""
+    from benchmarks.attention_forms import render
+
+    files = newest("attention_forms_*.json")
+    if not files:
+        raise FileNotFoundError(f"no {RESULTS / 'attention_forms_*.json'}")
+    r = json.loads(files[-1].read_text())
+    return (f"{render(r)}\n\n{r['machine']['cpu']}, {r['threads']} threads, p50 of {r['runs']} interleaved rounds "
+            f"(whole graph) and {r['block_runs']} (one attention), {r['machine']['date'][:10]} (`{files[-1].name}`). "
+            f"Command: `{r['command']}`")
 
 
 def fast_contract() -> str:
@@ -305,6 +318,7 @@ TABLES: dict[Path, dict[str, Callable[[], str]]] = {
                          "stages-amd": _or_missing(stages_amd), "prepost-amd": _or_missing(prepost_amd),
                          "split-timing": _or_missing(split_timing), "latency-zen4": _or_missing(latency_zen4),
                          "ceiling-zen4": _or_missing(lambda: ceiling_amd(ZEN4)),
+                         "attention-forms": _or_missing(attention_forms),
                          "latency": latency, "stages": stages, "stages-openvino": stages_openvino,
                          "ceiling": ceiling, "eval-sgm": eval_sgm, "sgm-accuracy": sgm_accuracy},
     HERE.parent / "models" / "README.md": {"parity": parity},

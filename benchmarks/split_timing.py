@@ -18,17 +18,14 @@ Inputs: uniform random images in [0, 1] (seed 0); the head gets the f32 encoder'
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import statistics
 import sys
 import time
-from datetime import date
 from pathlib import Path
 
 import numpy as np
 
-HERE = Path(__file__).resolve().parent
 log = logging.getLogger("benchmarks.split_timing")
 
 
@@ -119,17 +116,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", type=Path, help="output (default benchmarks/results/split_timing_<machine>_<date>.json)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    from dtd_runtime.bench import machine_info, machine_slug
+    from benchmarks.results_file import write_record
+    from dtd_runtime.bench import machine_info
 
     result = time_parts(args.model, threads=args.threads, runs=args.runs, precisions=tuple(args.precisions))
     record = {"benchmark": "split_timing", "machine": machine_info(), "model": str(args.model),
               "threads": args.threads, "runs": args.runs, **result,
               "command": "python -m benchmarks.split_timing " + " ".join(sys.argv[1:] if argv is None else argv)}
     print(render(result))
-    path = args.json or HERE / "results" / f"split_timing_{machine_slug()}_{date.today().isoformat()}.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(record, indent=1) + "\n")
-    log.info("wrote %s", path)
+    write_record(record, "split_timing", args.json)
     return 0
 
 

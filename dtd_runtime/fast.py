@@ -363,7 +363,10 @@ def _int8_file(mode: FastMode, model: Path, own: ModelContract) -> tuple[Path | 
         q = own
     want = mode.quantization or {}
     if not quantization_matches(q.quantization_deviation, want):
-        have = "/".join(str(q.quantization_deviation.get(k, "?")).replace(":", " ").split(" ")[0] or "?" for k in want)
+        def shown(key: str) -> str:  # the file's field, as much of it as the contract's value names
+            field = str(q.quantization_deviation.get(key, "")) or "?"
+            return field if " " in want[key] else field.replace(":", " ").split(" ")[0] or "?"
+        have = "/".join(shown(k) for k in want)
         return None, f"{path.name} is quantized {have}, the contract measured {'/'.join(want.values())}"
     return path, ""
 

@@ -16,14 +16,21 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def _graph() -> onnx.ModelProto:
-    """x -> Q -> DQ -> MatMul(w) -> MatMul(w) (plain) -> MultiHeadAttention(q, k, v) from plain tensors."""
+    """x -> Q -> DQ -> xd; a = xd @ DQ(w8) (quantized weight); b = xd @ w (float weight: one input
+    quantized); s = xd @ Transpose(xd) (an activation product, both inputs quantized through a layout
+    op); c = s @ a (an activation product, not quantized); MultiHeadAttention(c, b, c) from plain tensors."""
     init = [numpy_helper.from_array(np.eye(4, dtype=np.float32), "w"),
+            numpy_helper.from_array(np.eye(4, dtype=np.int8), "w8"),
             numpy_helper.from_array(np.array(0.1, np.float32), "s"), numpy_helper.from_array(np.array(0, np.uint8), "z")]
     nodes = [helper.make_node("QuantizeLinear", ["x", "s", "z"], ["xq"]),
              helper.make_node("DequantizeLinear", ["xq", "s", "z"], ["xd"]),
-             helper.make_node("MatMul", ["xd", "w"], ["a"]),
-             helper.make_node("MatMul", ["a", "w"], ["b"]),
-             helper.make_node("MultiHeadAttention", ["b", "b", "b"], ["y"], domain="com.microsoft", num_heads=1)]
+             helper.make_node("DequantizeLinear", ["w8", "s"], ["wd"]),
+             helper.make_node("MatMul", ["xd", "wd"], ["a"]),                 # [1, 2, 4]
+             helper.make_node("MatMul", ["xd", "w"], ["b"]),                  # [1, 2, 4]
+             helper.make_node("Transpose", ["xd"], ["xt"], perm=[0, 2, 1]),   # [1, 4, 2]
+             helper.make_node("MatMul", ["xd", "xt"], ["sc"]),                # [1, 2, 2]
+             helper.make_node("MatMul", ["sc", "a"], ["c"]),                  # [1, 2, 4]
+             helper.make_node("MultiHeadAttention", ["c", "b", "c"], ["y"], domain="com.microsoft", num_heads=1)]
     graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 2, 4])],
                               [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 2, 4])], init)
     return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17), helper.make_opsetid("com.microsoft", 1)])
@@ -32,16 +39,68 @@ def _graph() -> onnx.ModelProto:
 def test_quantized_ops_counts_what_reads_a_dequantize():
     from benchmarks.nncf_int8 import quantized_ops
 
-    assert quantized_ops(_graph()) == {"matmul": 2, "matmul_quantized": 1, "attention": 1, "attention_quantized": 0}
+    assert quantized_ops(_graph()) == {"matmul": 4, "matmul_quantized": 2, "matmul_one_input_quantized": 1,
+                                       "activation_products": 2, "activation_products_quantized": 1,
+                                       "attention": 1, "attention_quantized": 0}
+
+
+def test_the_hand_built_graph_runs():
+    ort = pytest.importorskip("onnxruntime")
+    x = np.arange(8, dtype=np.float32).reshape(1, 2, 4) / 10
+    assert ort.InferenceSession(_graph().SerializeToString()).run(None, {"x": x})[0].shape == (1, 2, 4)
 
 
 @pytest.mark.parametrize("attention_from_dq", [False, True])
 def test_inspect_prints_the_counts(tmp_path, attention_from_dq):
     model = _graph()
     if attention_from_dq:
-        model.graph.node[-1].input[0] = "xd"
+        model.graph.node[-1].input[1] = "xd"
     onnx.save(model, str(tmp_path / "q.onnx"))
     done = subprocess.run([sys.executable, "-m", "benchmarks.nncf_int8", str(tmp_path / "q.onnx"), "--inspect"],
                           cwd=REPO, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
     assert json.loads(done.stdout)["attention_quantized"] == int(attention_from_dq)
+
+
+@pytest.mark.parametrize("attention, products", [("mha", 0), ("matmul", 4)])
+def test_the_matmul_form_lets_nncf_quantize_q_k(tmp_path, attention, products):
+    """On a tiny fused export (4 ViT blocks): the fused attention keeps its products float; rewritten to
+    MatMul-Softmax-MatMul, q.k^T of each block is quantized too, and the file runs on OpenVINO."""
+    pytest.importorskip("nncf")
+    ov = pytest.importorskip("openvino")
+    from tests.export.onnx_tiny import export_tiny_model
+
+    fp32 = export_tiny_model(tmp_path)
+    out = tmp_path / f"{attention}.nncf_int8.onnx"
+    done = subprocess.run([sys.executable, "-m", "benchmarks.nncf_int8", str(fp32), "-o", str(out), "--synthetic", "1",
+                           "--attention", attention], cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    ops = json.loads(done.stdout[done.stdout.index("{"):])["ops"]
+    assert ops["activation_products_quantized"] == products
+    assert ops["matmul_quantized"] == 4 * 4 + products  # qkv, projection, 2 MLP per block (+ q.k^T)
+    compiled = ov.Core().compile_model(str(out), "CPU")
+    rng = np.random.default_rng(0)
+    disparity = compiled({k: rng.random((1, 3, 64, 96), dtype=np.float32) for k in ("left", "right")})["disparity"]
+    assert np.isfinite(disparity).all()
+
+
+@pytest.mark.parametrize("scope, transformer_quantized", [("encoder", False), ("encoder+transformer", True)])
+def test_scope_picks_the_name_scopes_nncf_may_quantize(tmp_path, scope, transformer_quantized):
+    pytest.importorskip("nncf")
+    from benchmarks.nncf_int8 import main
+    from tests.export.onnx_tiny import export_tiny_model
+
+    fp32 = export_tiny_model(tmp_path)
+    out = tmp_path / "q.onnx"
+    assert main([str(fp32), "-o", str(out), "--synthetic", "1", "--scope", scope]) == 0
+    model = onnx.load(out)
+    made_by = {o: n for n in model.graph.node for o in n.output}
+
+    def scoped(node, name):
+        return any(f"'{name}'" in p.value for p in node.metadata_props)
+
+    quantized = [n for n in model.graph.node if n.op_type == "MatMul"
+                 and any(made_by.get(i) is not None and made_by[i].op_type == "DequantizeLinear" for i in n.input)]
+    assert any(scoped(n, "net.encoder") for n in quantized)
+    assert any(scoped(n, "net.transformer") for n in quantized) == transformer_quantized
+    assert not any(scoped(n, "net.global_matching") or scoped(n, "net.refinement") for n in quantized)

@@ -266,6 +266,20 @@ def test_the_nncf_file_beside_the_model(tmp_path, tool, want, reason):
     assert fast.int8_path(model, "nncf-int8") == tmp_path / "m.nncf_int8.onnx"
 
 
+def test_an_nncf_file_of_another_recipe_is_skipped_naming_both_recipes(tmp_path):
+    """The shipped contract names the whole NNCF tool line (attention form included): a file made with
+    the older --attention mha is skipped, and the reason shows both lines in full."""
+    want_tool = load_contract().modes["openvino-nncf-int8-bf16"].quantization["tool"]
+    assert want_tool.endswith(", attention matmul")
+    old_tool = want_tool.removesuffix(", attention matmul")
+    model = write_fp32(tmp_path / "m.onnx", encoder_outputs=True)
+    write_nncf(tmp_path / "m.nncf_int8.onnx", tool=old_tool)
+    choice = resolve_fast(model, capabilities=ZEN4)
+    assert choice.mode == "openvino-bf16-encoder"
+    assert dict(choice.skipped)["openvino-nncf-int8-bf16"] == (
+        f"m.nncf_int8.onnx is quantized static/{old_tool}, the contract measured static/{want_tool}")
+
+
 @pytest.mark.parametrize("caps", [AMX, AVX2], ids=["amx", "avx2"])
 def test_nncf_int8_with_bf16_for_the_rest(tmp_path, caps):
     """The NNCF file on OpenVINO with the bf16 hint: chosen first where the CPU has native bf16, labelled
