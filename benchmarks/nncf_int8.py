@@ -8,7 +8,9 @@ rewrites the ViT's fused attention (com.microsoft.MultiHeadAttention) into MatMu
 (``benchmarks.attention_forms.rewrite``), so that NNCF quantizes each block's q.k^T product as well
 (the softmax's product with v stays float); ``--attention mha`` quantizes the file as it is, whose
 attention NNCF leaves float (with the bf16 hint the matmul-form file took 0.91x the time of the
-mha-form one on the Zen 4 VM, 2026-12-21: benchmarks/README.md, "Attention forms"). ``--scope encoder`` (default) keeps
+mha-form one on the Zen 4 VM, 2026-12-21: benchmarks/README.md, "Attention forms").
+``--softmax-v-int8`` (a probe, :func:`quantize_softmax_v`) quantizes the softmax @ v product too,
+which fails the fast-mode contract on the stand-in. ``--scope encoder`` (default) keeps
 every node outside the ViT (the exporter's ``net.encoder`` name scope) fp32, as the dtd-export
 int8 does: quantizing the head as well fails the fast-mode contract on the trained stand-in
 (``--scope encoder+transformer``: held-back EPE +5.8 %; ``--scope all``: disparities overflow;
@@ -86,6 +88,50 @@ def quantized_ops(model) -> dict[str, int]:
             "attention": len(mha), "attention_quantized": sum(any(dequantized(i) for i in n.input) for n in mha)}
 
 
+def quantize_softmax_v(quantized, fp32, feeds: list[dict[str, np.ndarray]]):
+    """Add QDQ pairs to both inputs of each ViT attention's second product (softmax @ v) of a
+    matmul-form NNCF file, which NNCF leaves float: the softmax output as uint8 with scale 1/255
+    (its range is [0, 1]), v as symmetric int8 with scale max|v| / 127 over ``feeds`` (``fp32``,
+    the same graph unquantized, run on onnxruntime). Returns the count of products.
+
+    A measured probe, not a recipe: it fails the fast-mode contract by far on the stand-in (held-back
+    EPE 5.49 px against fp32's 2.41, benchmarks/README.md "Attention forms"): most of the 3,714
+    probabilities of a row are below one uint8 step.
+    """
+    import onnx
+    import onnxruntime as ort
+    from onnx import helper, numpy_helper
+
+    products = [n for n in quantized.graph.node if n.op_type == "MatMul" and n.name.endswith("_mha_ctx")]
+    if not products:
+        raise SystemExit("--softmax-v-int8 needs --attention matmul (no *_mha_ctx product in the graph)")
+    probe = onnx.ModelProto()
+    probe.CopyFrom(fp32)
+    probe.graph.output.extend(helper.make_tensor_value_info(n.input[1], onnx.TensorProto.FLOAT, None) for n in products)
+    session = ort.InferenceSession(probe.SerializeToString(), providers=["CPUExecutionProvider"])
+    vmax = np.zeros(len(products))
+    for feed in feeds:
+        vmax = np.maximum(vmax, [np.abs(v).max() for v in session.run([n.input[1] for n in products], feed)])
+    edits = {}
+    for node, top in zip(products, vmax):
+        p = node.name
+        quantized.graph.initializer.extend([
+            numpy_helper.from_array(np.array(1 / 255, np.float32), f"{p}_probs_scale"),
+            numpy_helper.from_array(np.array(0, np.uint8), f"{p}_probs_zero"),
+            numpy_helper.from_array(np.array(max(top, 1e-6) / 127, np.float32), f"{p}_v_scale"),
+            numpy_helper.from_array(np.array(0, np.int8), f"{p}_v_zero")])
+        edits[node.name] = [
+            helper.make_node("QuantizeLinear", [node.input[0], f"{p}_probs_scale", f"{p}_probs_zero"], [f"{p}_probs_q"]),
+            helper.make_node("DequantizeLinear", [f"{p}_probs_q", f"{p}_probs_scale", f"{p}_probs_zero"], [f"{p}_probs_dq"]),
+            helper.make_node("QuantizeLinear", [node.input[1], f"{p}_v_scale", f"{p}_v_zero"], [f"{p}_v_q"]),
+            helper.make_node("DequantizeLinear", [f"{p}_v_q", f"{p}_v_scale", f"{p}_v_zero"], [f"{p}_v_dq"])]
+        node.input[0], node.input[1] = f"{p}_probs_dq", f"{p}_v_dq"
+    nodes = [new for n in quantized.graph.node for new in edits.get(n.name, []) + [n]]
+    del quantized.graph.node[:]
+    quantized.graph.node.extend(nodes)
+    return len(products)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("model", help="fp32 export (dtd-export)")
@@ -97,6 +143,8 @@ def main(argv=None) -> int:
                    help="encoder: quantize the ViT only (the head stays fp32); encoder+transformer: the ViT and "
                         "the head's self/cross transformer; all: every node NNCF picks")
     p.add_argument("--no-smooth-quant", action="store_true", help="switch NNCF's SmoothQuant off")
+    p.add_argument("--softmax-v-int8", action="store_true",
+                   help="probe: quantize each attention's softmax @ v as well (quantize_softmax_v; fails the contract)")
     p.add_argument("--attention", default="matmul", choices=["mha", "matmul"],
                    help="form of the ViT attention to quantize: matmul (default: rewritten to MatMul-Softmax-MatMul "
                         "by benchmarks.attention_forms.rewrite, so NNCF quantizes q.k^T too) or mha (the fused "
@@ -141,10 +189,13 @@ def main(argv=None) -> int:
                               model_type=nncf.ModelType.TRANSFORMER,
                               preset=nncf.QuantizationPreset(args.preset), ignored_scope=ignored,
                               advanced_parameters=advanced)
+    if args.softmax_v_int8:
+        quantize_softmax_v(quantized, model, feeds)
     seconds = time.perf_counter() - t0
     info = {"tool": f"nncf {nncf.__version__} post-training quantization, ONNX backend, transformer model type, "
                     f"preset {args.preset}, scope {args.scope}, smooth quant {'off' if args.no_smooth_quant else 'on'}, "
-                    f"attention {args.attention}", "calibration_pairs": len(feeds),
+                    f"attention {args.attention}" + (", softmax @ v int8 (probe)" if args.softmax_v_int8 else ""),
+            "calibration_pairs": len(feeds),
             "calibration": f"{args.calibration or 'none'} + {args.synthetic} synthetic (seeds 5000+)"}
     new_meta = build_metadata(config=contract.config, zeta=contract.zeta, input_height=contract.input_height,
                               input_width=contract.input_width, weights=contract.weights,

@@ -104,3 +104,26 @@ def test_scope_picks_the_name_scopes_nncf_may_quantize(tmp_path, scope, transfor
     assert any(scoped(n, "net.encoder") for n in quantized)
     assert any(scoped(n, "net.transformer") for n in quantized) == transformer_quantized
     assert not any(scoped(n, "net.global_matching") or scoped(n, "net.refinement") for n in quantized)
+
+
+def test_softmax_v_probe_quantizes_both_products_of_each_block(tmp_path):
+    pytest.importorskip("nncf")
+    from benchmarks.nncf_int8 import main, quantized_ops
+    from tests.export.onnx_tiny import export_tiny_model
+
+    fp32 = export_tiny_model(tmp_path)
+    with pytest.raises(SystemExit, match="needs --attention matmul"):
+        main([str(fp32), "-o", str(tmp_path / "mha.onnx"), "--synthetic", "1", "--attention", "mha", "--softmax-v-int8"])
+    out = tmp_path / "av.onnx"
+    assert main([str(fp32), "-o", str(out), "--synthetic", "1", "--softmax-v-int8"]) == 0
+    model = onnx.load(out)
+    assert quantized_ops(model)["activation_products_quantized"] == 2 * 4  # q.k^T and softmax @ v, 4 blocks
+    scales = {i.name: float(numpy_helper.to_array(i)) for i in model.graph.initializer
+              if i.name.endswith(("_mha_ctx_probs_scale", "_mha_ctx_v_scale"))}
+    probs = [v for k, v in scales.items() if k.endswith("_mha_ctx_probs_scale")]
+    assert len(probs) == 4 and all(v == pytest.approx(1 / 255) for v in probs)
+    assert len([k for k in scales if k.endswith("_mha_ctx_v_scale")]) == 4
+    ort = pytest.importorskip("onnxruntime")
+    rng = np.random.default_rng(0)
+    feeds = {k: rng.random((1, 3, 64, 96), dtype=np.float32) for k in ("left", "right")}
+    assert np.isfinite(ort.InferenceSession(str(out)).run(["disparity"], feeds)[0]).all()
