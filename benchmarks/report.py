@@ -201,9 +201,9 @@ def levers_amd() -> str:
     return "\n".join(lines)
 
 
-def prepost_amd() -> str:
+def prepost_amd(machine: str = AMD) -> str:
     """StereoDepth.predict's own cost around the network (benchmarks/prepost.py)."""
-    c = _load(f"prepost_{AMD}_*.json")
+    c = _load(f"prepost_{machine}_*.json")
     lines = ["| size | input | rectify (ms) | preprocess (ms) | postprocess (ms) | depth (ms) | around the network (ms) |",
              "|---|---|---|---|---|---|---|"]
     for r in c["rows"]:
@@ -319,6 +319,7 @@ TABLES: dict[Path, dict[str, Callable[[], str]]] = {
                          "split-timing": _or_missing(split_timing), "latency-zen4": _or_missing(latency_zen4),
                          "ceiling-zen4": _or_missing(lambda: ceiling_amd(ZEN4)),
                          "attention-forms": _or_missing(attention_forms),
+                         "prepost-zen4": _or_missing(lambda: prepost_amd(ZEN4)),
                          "latency": latency, "stages": stages, "stages-openvino": stages_openvino,
                          "ceiling": ceiling, "eval-sgm": eval_sgm, "sgm-accuracy": sgm_accuracy},
     HERE.parent / "models" / "README.md": {"parity": parity},
