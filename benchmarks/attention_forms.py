@@ -108,9 +108,9 @@ _GRID_SAMPLE_MODES = {b"bilinear": b"linear", b"bicubic": b"cubic"}
 def _raise_opset(model) -> None:
     """Raise ``model``'s default-domain opset to 23 in place, with the one attribute change this graph needs.
 
-    Of the ops dtd-export writes, only GridSample changed meaning between opset 18 and 23 (mode
-    "bilinear" is "linear" from opset 20); the whole-graph parity check of :func:`measure` (and the
-    tests) catch any other.
+    GridSample's mode "bilinear" is named "linear" from opset 20 (onnxruntime refuses the old name
+    there); the whole-graph parity check of :func:`measure` and the tests catch any other op whose
+    meaning moved.
     """
     old = next((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), 0)
     for opset in model.opset_import:

@@ -82,6 +82,11 @@ def test_the_matmul_form_lets_nncf_quantize_q_k(tmp_path, attention, products):
     rng = np.random.default_rng(0)
     disparity = compiled({k: rng.random((1, 3, 64, 96), dtype=np.float32) for k in ("left", "right")})["disparity"]
     assert np.isfinite(disparity).all()
+    # OpenVINO runs the quantized q.k^T in int8: the layers that hold a block's scores run at i8/u8 precision
+    holding = [op.get_rt_info()["runtimePrecision"].astype(str) for op in compiled.get_runtime_model().get_ops()
+               if "_mha_scores" in op.get_rt_info()["originalLayersNames"].astype(str)
+               or "_mha_probs" in op.get_rt_info()["originalLayersNames"].astype(str)]
+    assert (len(holding) >= 4 and all(p in ("i8", "u8") for p in holding)) == (attention == "matmul")
 
 
 @pytest.mark.parametrize("scope, transformer_quantized", [("encoder", False), ("encoder+transformer", True)])
