@@ -95,8 +95,8 @@ def quantize_softmax_v(quantized, fp32, feeds: list[dict[str, np.ndarray]]):
     the same graph unquantized, run on onnxruntime). Returns the count of products.
 
     A measured probe, not a recipe: it fails the fast-mode contract by far on the stand-in (held-back
-    EPE 5.49 px against fp32's 2.41, benchmarks/README.md "Attention forms"): most of the 3,714
-    probabilities of a row are below one uint8 step.
+    EPE 5.49 px against fp32's 2.41, benchmarks/README.md "Attention forms"); which of the two
+    quantized inputs costs the accuracy is not measured.
     """
     import onnx
     import onnxruntime as ort
