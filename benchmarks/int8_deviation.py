@@ -106,7 +106,7 @@ def load_gt_cases(folder: Path, height: int, width: int) -> list[tuple]:
     from dtd_runtime.backends.base import network_feeds
     from dtd_runtime.datasets import discover, load_gt_maps
     from dtd_runtime.evaluation import read_pair
-    from dtd_runtime.image import to_float_rgb, uint16_bits
+    from dtd_runtime.image import pair_float_rgb
     from dtd_runtime.stereo import network_input
 
     out = []
@@ -115,9 +115,8 @@ def load_gt_cases(folder: Path, height: int, width: int) -> list[tuple]:
         if disparity is None:
             continue
         left, right = read_pair(case)  # [h, w, 3] RGB as stored
-        bits = uint16_bits(left, right) if left.dtype == np.uint16 else None
-        feeds = network_feeds(network_input(to_float_rgb(left, bits=bits), (width, height)),
-                              network_input(to_float_rgb(right, bits=bits), (width, height)))
+        left_f, right_f = pair_float_rgb(left, right)  # [h, w, 3] float RGB
+        feeds = network_feeds(network_input(left_f, (width, height)), network_input(right_f, (width, height)))
         out.append((f"{folder.name}/{case.name}", feeds["left"], feeds["right"], disparity,
                     (left.shape[1], left.shape[0])))
     return out

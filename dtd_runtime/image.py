@@ -13,7 +13,8 @@ silently. Arrays come back as uint8 or uint16 of shape (H, W) gray,
 
 Normalisation (:func:`to_float_rgb`): uint8 is divided by 255; uint16 by
 ``2**bits - 1`` where ``bits`` is given, or else the smallest of 8, 10, 12, 14,
-16 that holds the largest value of the images normalised together (a 12-bit
+16 that holds the largest value of the images normalised together
+(:func:`pair_float_rgb` for a stereo pair; a 12-bit
 sensor stored in uint16 maps to [0, 1] like an 8-bit one); floats must be
 finite and are clipped to [0, 1]. Alpha is dropped; gray is replicated to 3
 channels.
@@ -205,6 +206,16 @@ def uint16_bits(*images: np.ndarray) -> int:
     """Smallest of 8, 10, 12, 14, 16 bits holding every value of the uint16 ``images``."""
     peak = max(int(im.max()) if im.size else 0 for im in images)
     return next(b for b in _BIT_DEPTHS if peak < (1 << b))
+
+
+def pair_float_rgb(left: np.ndarray, right: np.ndarray, *, bits: int | None = None,
+                   color_order: str = "rgb") -> tuple[np.ndarray, np.ndarray]:
+    """A checked pair as float32 RGB in [0, 1], each of shape (H, W, 3) (:func:`to_float_rgb`); a uint16
+    pair shares one bit depth: ``bits``, or else the smallest holding both (:func:`uint16_bits`)."""
+    if left.dtype == np.uint16 and bits is None:
+        bits = uint16_bits(left, right)
+    return (to_float_rgb(left, bits=bits, color_order=color_order),
+            to_float_rgb(right, bits=bits, color_order=color_order))
 
 
 def check_image(image: np.ndarray, name: str) -> np.ndarray:

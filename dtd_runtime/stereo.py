@@ -5,7 +5,7 @@ Pipeline of :meth:`StereoDepth.predict`:
 1. check the pair (numpy uint8/uint16/float, gray/RGB/RGBA, same size,
    at least ``MIN_SIDE`` px, at most ``max_pixels``);
 2. rectify with the calibration's maps when it describes a raw rig;
-3. normalise to float RGB [0, 1] (:func:`dtd_runtime.image.to_float_rgb`;
+3. normalise to float RGB [0, 1] (:func:`dtd_runtime.image.pair_float_rgb`;
    a uint16 pair shares one bit depth);
 4. crop the bottom ``crop_bottom`` fraction of rows (e.g. 0.2 drops a car
    bonnet, as the DTD authors keep the top 4/5 of RobotCar frames);
@@ -38,7 +38,7 @@ from dtd_runtime.calibration import StereoCalibration
 from dtd_runtime.contract import FAST
 from dtd_runtime.errors import InputError, UsageError
 from dtd_runtime.geometry import disparity_to_depth, resize_disparity
-from dtd_runtime.image import check_image, to_float_rgb, uint16_bits
+from dtd_runtime.image import check_image, pair_float_rgb
 from dtd_runtime.limits import DEFAULT_MAX_PIXELS
 from dtd_runtime.sgm import SGMParams, sgm_disparity
 
@@ -220,11 +220,8 @@ class StereoDepth:
             left, right = self.rectifier(left, right)
         t1 = time.perf_counter()
         timings["rectify"] = t1 - t0
-        bits = self.bits
-        if left.dtype == np.uint16 and bits is None:
-            bits = uint16_bits(left, right)
-        left_rgb = _readonly(to_float_rgb(left, bits=bits, color_order=self.color_order))  # [H, W, 3], kept in the result
-        right_f = to_float_rgb(right, bits=bits, color_order=self.color_order)  # [H, W, 3]
+        left_rgb, right_f = pair_float_rgb(left, right, bits=self.bits, color_order=self.color_order)  # [H, W, 3]
+        left_rgb = _readonly(left_rgb)  # kept in the result
         h, w = left_rgb.shape[:2]
         keep = h - int(round(h * self.crop_bottom))
         left_f, right_f = left_rgb[:keep], right_f[:keep]

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from dtd_runtime.errors import InputError
-from dtd_runtime.image import decode_image, header_size, read_image, to_float_rgb, uint16_bits
+from dtd_runtime.image import decode_image, header_size, pair_float_rgb, read_image, to_float_rgb, uint16_bits
 from dtd_runtime.io import write_bytes_atomic
 from dtd_runtime.outputs import colorize_disparity, encode_disparity_png16, encode_npy, encode_ply, point_cloud
 
@@ -109,6 +109,19 @@ def test_uint16_bit_range(peak, bits):
     img = np.array([[peak]], np.uint16)
     assert uint16_bits(img) == bits
     assert to_float_rgb(img[:, :, None]).max() == pytest.approx(peak / (2 ** bits - 1))
+
+
+@pytest.mark.parametrize("bits, expected_bits", [(None, 12), (16, 16)])
+def test_a_uint16_pair_shares_one_bit_depth(bits, expected_bits):
+    """The darker image of a 12-bit pair is normalised by the pair's depth, not by its own (8 here)."""
+    left = np.full((4, 5), 4000, np.uint16)
+    right = np.full((4, 5), 200, np.uint16)
+    left_f, right_f = pair_float_rgb(left[:, :, None], right[:, :, None], bits=bits)
+    scale = 2 ** expected_bits - 1
+    assert left_f.shape == right_f.shape == (4, 5, 3) and left_f.dtype == np.float32
+    np.testing.assert_allclose(left_f, 4000 / scale, rtol=1e-6)
+    np.testing.assert_allclose(right_f, 200 / scale, rtol=1e-6)
+    assert to_float_rgb(right[:, :, None]).max() == pytest.approx(200 / 255)  # alone: its own 8 bits
 
 
 def test_png16_kitti_convention():
