@@ -128,9 +128,10 @@ def _raise_opset(model) -> None:
 
 def _scope(node, made_by: dict) -> list:
     """The metadata (torch name scope) for ``node``'s replacements: its own, else that of the nearest
-    node up its first input that has one. The fused attention and its qkv Split carry none
-    (export.optimize writes them); the block's qkv Linear does, so tools that select nodes by
-    scope (``benchmarks.nncf_int8 --scope encoder``) see the new nodes as the encoder's."""
+    node up its first input that has one. dtd-export gives the fused attention its block's attention
+    scope (``export.optimize``); files exported before it did (2026-12-21) carry none there, and the
+    nearest up the input is the block's qkv Linear. Either way tools that select nodes by scope
+    (``benchmarks.nncf_int8 --scope encoder``) see the new nodes as the encoder's."""
     for _ in range(8):
         if node is None or node.metadata_props:
             break

@@ -17,7 +17,8 @@ by ``com.microsoft.BiasGelu(MatMul(...), bias)`` (or ``Gelu(x)`` when x has no 1
 Add in front): the same x * 0.5 * (1 + erf(x / sqrt 2)) in one pass instead of five.
 
 ``fuse_contrib_ops`` applies both (the default export). Only patterns that match exactly are
-rewritten; everything else is left alone.
+rewritten; everything else is left alone. The new nodes keep the torch name scope of the nodes
+they replace (``pkg.torch.onnx.name_scopes`` metadata).
 """
 
 from __future__ import annotations
@@ -138,6 +139,16 @@ def _match_block(g: _Graph, transpose: onnx.NodeProto):
     return reshape.input[0], heads, head_dim, scale, out_r.output[0], remove
 
 
+def _keep_scope(source: onnx.NodeProto, *new: onnx.NodeProto) -> tuple[onnx.NodeProto, ...]:
+    """``new`` nodes given the metadata of the ``source`` node they replace (all but its FX node): the
+    exporter's torch module name scope, class hierarchy and stack trace, by which ``export.quantize``,
+    ``benchmarks.nncf_int8 --scope`` and ``benchmarks.stages`` select and attribute nodes."""
+    kept = [p for p in source.metadata_props if p.key != "pkg.torch.onnx.fx_node"]
+    for node in new:
+        node.metadata_props.extend(kept)
+    return new
+
+
 def fuse_encoder_attention(model: onnx.ModelProto) -> tuple[onnx.ModelProto, int]:
     """Rewrite every matching ViT attention into MultiHeadAttention; returns (model, count)."""
     g = _Graph(model.graph)
@@ -155,15 +166,16 @@ def fuse_encoder_attention(model: onnx.ModelProto) -> tuple[onnx.ModelProto, int
     for node in model.graph.node:
         r = inserted_before.get(id(node))
         if r is not None:
-            qkv, heads, head_dim, scale, out, _ = r
+            qkv, heads, head_dim, scale, out, pattern = r
             c = heads * head_dim
             split_name = out + "_qkv_split"
             sizes = split_name + "_sizes"
             model.graph.initializer.append(numpy_helper.from_array(np.array([c, c, c], np.int64), sizes))
             q, k, v = (f"{out}_{t}" for t in "qkv")
-            new_nodes.append(helper.make_node("Split", [qkv, sizes], [q, k, v], name=split_name, axis=-1))
-            new_nodes.append(helper.make_node("MultiHeadAttention", [q, k, v], [out], name=out + "_mha",
-                                              domain=MS_DOMAIN, num_heads=heads, scale=scale))
+            split = helper.make_node("Split", [qkv, sizes], [q, k, v], name=split_name, axis=-1)
+            mha = helper.make_node("MultiHeadAttention", [q, k, v], [out], name=out + "_mha",
+                                   domain=MS_DOMAIN, num_heads=heads, scale=scale)
+            new_nodes.extend(_keep_scope(pattern[6], split, mha))  # pattern[6]: MatMul(q, k^T)
         if id(node) not in removed:
             new_nodes.append(node)
     _set_nodes(model, new_nodes)
@@ -227,6 +239,7 @@ def fuse_gelu(model: onnx.ModelProto) -> tuple[onnx.ModelProto, int]:
                                      name=out + "_biasgelu", domain=MS_DOMAIN)
         else:
             fused = helper.make_node("Gelu", [x], [out], name=out + "_gelu", domain=MS_DOMAIN)
+        _keep_scope(nodes[1], fused)  # nodes[1]: the Erf
         replacement[id(nodes[-1])] = fused  # at the pattern's last node: inputs are all defined
     new_nodes = [replacement.get(id(n), n) for n in model.graph.node
                  if id(n) in replacement or id(n) not in removed]

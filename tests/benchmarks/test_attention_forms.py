@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import json
 
 import numpy as np
@@ -61,6 +62,22 @@ def test_rewritten_export_keeps_disparity_and_scope(tiny_fused, form):
     run = lambda m: ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"]).run(  # noqa: E731
         ["disparity"], feeds)[0]
     assert np.abs(run(base) - run(new)).max() <= 1e-3
+
+
+@pytest.mark.parametrize("old_file", [False, True])
+def test_rewritten_nodes_take_the_attention_scope_or_the_nearest_one_up(tiny_fused, old_file):
+    """A dtd-export file's attention carries its block's attention scope; in a file exported before it
+    did (Split and MultiHeadAttention stripped of metadata here) the new nodes take the qkv Linear's."""
+    base = onnx.load(tiny_fused)
+    if old_file:
+        for node in base.graph.node:
+            if node.op_type in ("Split", "MultiHeadAttention") and node.name.endswith(("_qkv_split", "_mha")):
+                del node.metadata_props[:]
+    new = rewrite(base, "matmul")
+    scores = [n for n in new.graph.node if n.name.endswith("_scores")]
+    leaves = {ast.literal_eval(next(p.value for p in n.metadata_props if p.key == "pkg.torch.onnx.name_scopes"))[-2]
+              for n in scores}
+    assert leaves == {f"net.encoder.blocks.{i}.attn{'.qkv' if old_file else ''}" for i in range(4)}
 
 
 def test_rewrite_refuses_what_it_cannot_rewrite(tiny_fused):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ast
+
 import numpy as np
 import onnx
 import onnxruntime as ort
@@ -44,6 +46,23 @@ def test_fused_attention_matches(tiny_path):
 def test_export_fuses_by_default(tmp_path):
     ops = [n.op_type for n in onnx.load(export_tiny_model(tmp_path)).graph.node]
     assert ops.count("MultiHeadAttention") == 4 and ops.count("BiasGelu") + ops.count("Gelu") == 8 and "Erf" not in ops
+
+
+def _scopes(node: onnx.NodeProto) -> str:
+    return next((p.value for p in node.metadata_props if p.key == "pkg.torch.onnx.name_scopes"), "")
+
+
+def test_fused_nodes_keep_the_torch_name_scope(tmp_path):
+    """Each block's Split and MultiHeadAttention carry its attention module's scope, each GELU its MLP's
+    (the ViT's) or FFN's (the head's): what quantization scopes and the stage profile select by."""
+    model = onnx.load(export_tiny_model(tmp_path))
+    for op, count in (("Split", 4), ("MultiHeadAttention", 4)):
+        nodes = [n for n in model.graph.node if n.op_type == op and n.name.endswith(("_qkv_split", "_mha"))]
+        assert len(nodes) == count
+        assert sorted(ast.literal_eval(_scopes(n))[-2] for n in nodes) == [f"net.encoder.blocks.{i}.attn" for i in range(4)]
+    gelus = [n for n in model.graph.node if n.op_type in ("BiasGelu", "Gelu")]
+    assert len(gelus) == 8 and all(_scopes(n) for n in gelus)
+    assert sum("'net.encoder'" in _scopes(n) for n in gelus) == 4  # the ViT MLPs; the rest are the head's
 
 
 def test_no_match_leaves_graph_alone(tiny_path):
