@@ -6,8 +6,11 @@ MatMuls stay fp32 behind Identity nodes):
 * ``dynamic`` (default, no calibration images): weight MatMuls (constant B) quantized u8s8
   (activations uint8 quantized per call, weights int8 per tensor); Convs, attention
   MatMuls, softmax and the matching stay fp32;
-* ``static`` (``calibration_images`` given): QDQ, every MatMul (attention included) with uint8
-  activations whose ranges come from running the fp32 model on the calibration pairs.
+* ``static`` (``calibration_images`` given): QDQ, every MatMul of the scope with uint8
+  activations whose ranges come from running the fp32 model on the calibration pairs: the
+  weight MatMuls, and attention's products only in an export without fused attention
+  (``--no-fuse-attention``; the default export's attention nodes hold no MatMul). The mode
+  string in the metadata counts both (:func:`qdq_matmuls`).
 
 The deviation (mean |disparity_int8 - disparity_fp32| in input pixels, share of pixels off by
 more than 1 px, per pair and overall) is measured on ``eval_pairs`` (pair folders, resized to
@@ -162,6 +165,23 @@ def _scoped_matmuls(model_path: Path, scope: str) -> list[str]:
     return names
 
 
+def qdq_matmuls(model: onnx.ModelProto) -> tuple[int, int]:
+    """(weight, activation) counts of the MatMuls of a QDQ ``model`` whose inputs are both dequantized:
+    a weight MatMul dequantizes an initializer, an activation product (attention's q.k^T or
+    softmax.v in an export without fused attention) two tensors computed in the graph. A fused
+    attention node holds its products inside it, none of them MatMuls."""
+    constants = {t.name for t in model.graph.initializer}
+    dequantized = {n.output[0]: n.input[0] in constants for n in model.graph.node if n.op_type == "DequantizeLinear"}
+    weights = products = 0
+    for node in model.graph.node:
+        if node.op_type == "MatMul" and all(i in dequantized for i in node.input[:2]):
+            if any(dequantized[i] for i in node.input[:2]):
+                weights += 1
+            else:
+                products += 1
+    return weights, products
+
+
 def _quantize(fp32_path: Path, work: Path, mode: str, calibration: Sequence | None, scope: str) -> Path:
     from onnxruntime.quantization import QuantFormat, QuantType, quantize_dynamic, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -237,12 +257,16 @@ def quantize_int8(fp32_path: str | os.PathLike, out_path: str | os.PathLike, *,
         except (OSError, RuntimeError, ValueError, TypeError, onnx.checker.ValidationError) as exc:
             raise ModelError(f"int8 quantization of {str(fp32_path)!r} failed: {first_line(exc)}") from exc
         deviation = measure_deviation(fp32_path, qpath, pairs, data=data)
-        deviation["mode"] = (f"{mode}: {scope} weight MatMuls u8s8 (weights int8 per tensor, activations uint8 "
-                             "per call), Conv fp32" if mode == "dynamic" else
-                             f"{mode}: QDQ, {scope} MatMuls (attention included) u8s8, per-channel weights, "
-                             f"{len(calibration or [])} calibration pairs, Conv fp32")
-        deviation["scope"] = scope
         proto = onnx.load(str(qpath))
+        if mode == "dynamic":
+            deviation["mode"] = (f"{mode}: {scope} weight MatMuls u8s8 (weights int8 per tensor, activations uint8 "
+                                 "per call), Conv fp32")
+        else:
+            weights, products = qdq_matmuls(proto)
+            deviation["mode"] = (f"{mode}: QDQ, {weights + products} {scope} MatMuls u8s8 ({products} of them "
+                                 f"activation products), per-channel weights, {len(calibration or [])} calibration "
+                                 "pairs, Conv fp32")
+        deviation["scope"] = scope
     new_meta = build_metadata(config=contract.config, zeta=contract.zeta, input_height=h, input_width=w,
                               weights=contract.weights, package_version=contract.package_version, precision="int8",
                               export_date=contract.export_date, source_sha256=contract.source_sha256,

@@ -28,7 +28,7 @@ from export.checkpoints import sha256_file
 from export.cli import main as cli_main
 from export.config import DTDConfig
 from export.onnx_export import compare_with_torch, export_onnx, ort_session, read_metadata, run_session
-from export.quantize import measure_deviation, quantize_int8, synthetic_pairs
+from export.quantize import measure_deviation, qdq_matmuls, quantize_int8, synthetic_pairs
 from tests.export.onnx_tiny import export_tiny_model, save_tiny_checkpoint, tiny_model
 
 PAIRS = (0, 1)
@@ -300,6 +300,46 @@ def test_int8_static_with_calibration_pairs(tiny_onnx, tmp_path):
     assert rep.mode == "static" and rep.deviation["pairs"] == 2
     assert parse_contract(read_metadata(rep.path)).precision == "int8"
     assert "QuantizeLinear" in {n.op_type for n in onnx.load(str(rep.path)).graph.node}
+    # the tiny ViT's 4 blocks: qkv, projection, 2 MLP each; the fused attention holds no MatMul
+    assert qdq_matmuls(onnx.load(str(rep.path))) == (16, 0)
+    assert rep.deviation["mode"].startswith("static: QDQ, 16 encoder MatMuls u8s8 (0 of them activation products)")
+
+
+def test_int8_static_quantizes_attention_products_of_an_unfused_export(tmp_path):
+    fp32 = export_tiny_model(tmp_path, fuse_attention=False)
+    pairs = synthetic_pairs(64, 96, 1)
+    rep = quantize_int8(fp32, tmp_path / "s.onnx", calibration_images=pairs, eval_pairs=pairs)
+    assert qdq_matmuls(onnx.load(str(rep.path))) == (16, 8)  # + q.k^T and softmax.v of each block
+    assert "24 encoder MatMuls u8s8 (8 of them activation products)" in rep.deviation["mode"]
+
+
+def test_int8_static_file_runs_its_matmuls_in_int8_under_openvino_bf16(tiny_onnx, tmp_path):
+    """dtd-export's static QDQ file is one ``static_int8`` accepts under the bf16 hint, as the NNCF file:
+    OpenVINO keeps its 16 quantized MatMuls in int8 (u8 activations), the rest in bf16.
+
+    Only that it runs is held here, not its disparities: on this random tiny network the file's
+    disparities under the bf16 hint are 4.3 px (mean disparity 2.0 px) from onnxruntime's run of it,
+    0.3 px under the f32 hint. Judged by task error on the stand-in instead (96x160, 5 calibration
+    pairs, ad hoc run 2026-12-21), the same recipe under bf16 gave held-back EPE +1.9 % and bad-3
+    +0.90 points against fp32: outside the fast contract, so no fast mode uses this file."""
+    ov = pytest.importorskip("openvino")
+    from dtd_runtime.backends import openvino as openvino_backend
+    from dtd_runtime.backends.openvino import OpenVinoBackend, static_int8
+
+    if not openvino_backend.native_bf16(ov.Core()):
+        pytest.skip("this CPU has no native bf16")
+    pairs = synthetic_pairs(64, 96, 1)
+    rep = quantize_int8(tiny_onnx, tmp_path / "s.onnx", calibration_images=pairs, eval_pairs=pairs)
+    assert static_int8(parse_contract(read_metadata(rep.path)))
+    backend = OpenVinoBackend(rep.path, precision="bf16")
+    assert backend.compiled.get_property("INFERENCE_PRECISION_HINT") == ov.Type.bf16
+    layers = [(op.get_rt_info()["layerType"].astype(str), op.get_rt_info()["runtimePrecision"].astype(str))
+              for op in backend.compiled.get_runtime_model().get_ops()]
+    assert sum(layer == ("FullyConnected", "u8") for layer in layers) == 16
+    assert ("FullyConnected", "bf16") in layers  # the head's MatMuls, not quantized, in bf16
+    _, left, right = pairs[0]  # [1, 3, 64, 96]
+    disparity, mask = backend.run_graph({"left": left, "right": right})
+    assert disparity.shape == mask.shape == (1, 1, 64, 96) and np.isfinite(disparity).all()
 
 
 def test_int8_refuses_bad_sources(tiny_int8, tmp_path):
