@@ -1,12 +1,15 @@
 """Kernel ceiling: how fast the network's FLOP-carrying ops run on this machine, each op alone.
 
-    python -m benchmarks.ceiling MODEL.onnx [--threads 2] [--runs 5] [--json out.json]
+    python -m benchmarks.ceiling MODEL.onnx [--threads 2] [--runs 5] [--rounds 3] [--json out.json]
 
 Every MatMul / Gemm / Conv / com.microsoft.MultiHeadAttention node of an fp32 export is copied
 into a one-node model with the same attributes and input shapes (random data; initializers keep
 their role as constants) and timed alone on onnxruntime and, when the ``[openvino]`` extra is
 installed, on OpenVINO's CPU plugin in f32. Each op is charged the best run of the faster
-runtime. Nodes with the same signature are timed once.
+runtime. Nodes with the same signature are timed once per round; with ``--rounds R`` every kernel
+is timed in each of R rounds over all kernels and charged its best round, so a slow stretch of a
+shared VM (on the Zen 4 VM the same MatMul's best of 5 moved 42-50 ms between rounds a few seconds
+apart) does not stand in the bound.
 
 The sum over the nodes, grouped by stage as ``benchmarks/stages.py`` groups them, bounds the
 whole network's fp32 latency from below for these runtimes' kernels. The bound leaves out every
@@ -128,8 +131,11 @@ def reference_gemm(n: int, threads: int, runs: int, backends) -> dict[str, float
     return {name: 2.0 * n ** 3 / fn(model, threads, runs) / 1e9 for name, fn in backends.items()}
 
 
-def ceiling(path: str | Path, *, threads: int = 2, runs: int = 5) -> dict:
-    """Best isolated-kernel seconds per stage and in total for the FLOP-carrying nodes of ``path``."""
+def ceiling(path: str | Path, *, threads: int = 2, runs: int = 5, rounds: int = 1) -> dict:
+    """Best isolated-kernel seconds per stage and in total for the FLOP-carrying nodes of ``path``:
+    each kernel's best of ``runs`` runs, the best of ``rounds`` rounds over all kernels."""
+    if rounds < 1 or runs < 1:
+        raise ValueError(f"runs={runs}, rounds={rounds}: expected at least 1 each")
     model = onnx.load(str(path))
     shapes = graph_shapes(model)
     stage_of, _ = graph_stages(model)
@@ -145,17 +151,24 @@ def ceiling(path: str | Path, *, threads: int = 2, runs: int = 5) -> dict:
             skipped += 1
             continue
         groups[signature(node, shapes, constants)].append(node)
+    models = {sig: one_node_model(nodes[0], shapes, constants, model.opset_import) for sig, nodes in groups.items()}
+    rounds_s: dict[str, dict[str, list[float]]] = {sig: collections.defaultdict(list) for sig in groups}
+    for r in range(rounds):
+        for k, (sig, nodes) in enumerate(groups.items()):
+            times = {name: fn(models[sig], threads, runs) for name, fn in backends.items()}
+            for name, t in times.items():
+                rounds_s[sig][name].append(t)
+            log.info("round %d/%d [%d/%d] %s x%d: %s", r + 1, rounds, k + 1, len(groups), nodes[0].op_type,
+                     len(nodes), ", ".join(f"{n} {t * 1e3:.1f} ms" for n, t in times.items()))
     kernels, per_stage = [], collections.defaultdict(lambda: {"gflop": 0.0, "seconds": 0.0})
-    for k, (sig, nodes) in enumerate(groups.items()):
+    for sig, nodes in groups.items():
         node = nodes[0]
-        one = one_node_model(node, shapes, constants, model.opset_import)
-        times = {name: fn(one, threads, runs) for name, fn in backends.items()}
+        times = {name: min(ts) for name, ts in rounds_s[sig].items()}  # [backend] best round
         best = min(times, key=times.get)
         gflop = node_flops(node, shapes) / 1e9
-        log.info("[%d/%d] %s x%d: %.2f GFLOP, %s", k + 1, len(groups), node.op_type, len(nodes), gflop,
-                 ", ".join(f"{n} {t * 1e3:.1f} ms" for n, t in times.items()))
         kernels.append({"op": node.op_type, "count": len(nodes), "inputs": json.loads(sig)[2], "gflop": gflop,
-                        "seconds": times, "best": best, "best_gflops_per_s": gflop / times[best]})
+                        "seconds": times, "rounds": {n: ts for n, ts in rounds_s[sig].items()},
+                        "best": best, "best_gflops_per_s": gflop / times[best]})
         for n in nodes:
             row = per_stage[stage_of.get(n.name, "other")]
             row["gflop"] += gflop
@@ -168,7 +181,7 @@ def ceiling(path: str | Path, *, threads: int = 2, runs: int = 5) -> dict:
             stages.append({"stage": group, "gflop": g, "seconds": s, "gflops_per_s": g / s})
     total_g = sum(r["gflop"] for r in stages)
     total_s = sum(r["seconds"] for r in stages)
-    return {"model": str(path), "threads": threads, "runs": runs, "backends": list(backends),
+    return {"model": str(path), "threads": threads, "runs": runs, "rounds": rounds, "backends": list(backends),
             "stages": stages, "total_gflop": total_g, "total_seconds": total_s,
             "total_gflops_per_s": total_g / total_s if total_s else 0.0, "kernels": kernels,
             "skipped_nodes": skipped}
@@ -206,19 +219,23 @@ def main(argv=None) -> int:
     p.add_argument("model", help="fp32 ONNX export")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--runs", type=int, default=5)
+    p.add_argument("--rounds", type=int, default=3,
+                   help="rounds over all kernels; each kernel is charged its best round (1: one pass)")
     p.add_argument("--gemm", type=int, default=2048, help="size n of the n^3 reference MatMul (0: skip)")
     p.add_argument("--json", help="output path (default benchmarks/results/ceiling_<machine>_fp32_<date>.json)")
     p.add_argument("--whole", type=int, default=3,
                    help="whole-graph runs per runtime before and again after the kernels (0: none); the "
                         "whole-graph p50 over both halves is reported against the ceiling of the same run")
     args = p.parse_args(argv)
+    if args.runs < 1 or args.rounds < 1:
+        p.error(f"--runs {args.runs} --rounds {args.rounds}: each must be at least 1")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     from dtd_runtime.bench import machine_info, machine_slug
 
     whole: dict[str, list[float]] = {}
     calls = whole_graph(args.model, args.threads) if args.whole else {}
     _time_whole(calls, args.whole, whole)
-    result = ceiling(args.model, threads=args.threads, runs=args.runs)
+    result = ceiling(args.model, threads=args.threads, runs=args.runs, rounds=args.rounds)
     _time_whole(calls, args.whole, whole)
     if whole:
         total = result["total_seconds"]

@@ -63,7 +63,7 @@ def test_same_shapes_share_a_signature(tiny):
 
 
 def test_bound_charges_every_flop_node_once(tiny):
-    r = ceiling(tiny, threads=1, runs=1)
+    r = ceiling(tiny, threads=1, runs=1, rounds=2)
     model = onnx.load(tiny)
     shapes = graph_shapes(model)
     _, flops = graph_stages(model)
@@ -74,6 +74,8 @@ def test_bound_charges_every_flop_node_once(tiny):
         assert row["gflop"] == pytest.approx(sum(flops.get(m, 0.0) for m in GROUPS[row["stage"]]) / 1e9, rel=1e-9)
     for k in r["kernels"]:
         assert k["seconds"][k["best"]] == min(k["seconds"].values()) > 0
+        # each runtime's time is its best round of the two
+        assert {n: min(ts) for n, ts in k["rounds"].items()} == k["seconds"] and all(len(ts) == 2 for ts in k["rounds"].values())
     charged = sum(k["count"] * k["seconds"][k["best"]] for k in r["kernels"])
     assert r["total_seconds"] == pytest.approx(charged, rel=1e-9)
     assert r["backends"] == list(timers()) == (["onnxruntime", "openvino"] if openvino_version() else ["onnxruntime"])
@@ -103,3 +105,12 @@ def test_main_times_the_whole_graph_in_the_same_run(tmp_path):
     for w in r["whole_graph"].values():
         assert len(w["times"]) == 4 and w["p50"] > 0
         assert r["total_seconds"] > 0 and w["ratio_to_ceiling"] == pytest.approx(w["p50"] / r["total_seconds"])
+
+
+@pytest.mark.parametrize("flag", [["--rounds", "0"], ["--runs", "0"]])
+def test_main_refuses_no_rounds_or_runs(tmp_path, flag, capsys):
+    from benchmarks import ceiling as ceiling_mod
+
+    with pytest.raises(SystemExit) as exc:
+        ceiling_mod.main([str(tmp_path / "m.onnx"), *flag])
+    assert exc.value.code == 2 and "each must be at least 1" in capsys.readouterr().err
