@@ -25,7 +25,7 @@ first, with its basis (the latency files it was measured from, or "assumed" and 
 the first mode that passes the contract and runs here (its backend installed, the CPU has what
 it needs, its model file exists: the model itself, or for an int8 ``model_file`` the file
 beside it (:data:`MODEL_FILES`: ``<name>.int8.onnx`` that ``dtd-export --quantize int8`` writes,
-``<name>.nncf_int8.onnx`` of ``benchmarks/nncf_int8.py``), quantized the way the contract
+``<name>.nncf_int8.onnx`` of ``dtd-export --quantize nncf-int8``), quantized the way the contract
 measured and from the same weights) is chosen, and one INFO line says what and why. Users measure their own model with ``benchmarks/int8_deviation.py --write-contract`` and
 pass the file (``fast_contract=``, ``--fast-contract``).
 """
@@ -56,9 +56,9 @@ CONTRACT_FORMAT_VERSION = 1
 DEFAULT_LIMITS = {"epe_relative_max": 0.02, "bad3_points_max": 0.5}
 #: what a mode may need beyond its backend -> words for a skip reason
 NEEDS = {"native_bf16": "native bf16 on this CPU", "encoder_outputs": "a model that names the encoder outputs"}
-#: which model file a mode runs -> the suffix of its name beside the model ("": the model given):
-#: ``int8``: ``dtd-export --quantize int8`` (onnxruntime dynamic or static QDQ); ``nncf-int8``:
-#: ``benchmarks/nncf_int8.py`` (NNCF post-training QDQ, OpenVINO's int8 kernels)
+#: which model file a mode runs -> the suffix of its name beside the model ("": the model given);
+#: an int8 kind is the ``dtd-export --quantize`` value that writes it: ``int8`` (onnxruntime dynamic
+#: or static QDQ), ``nncf-int8`` (NNCF post-training QDQ, OpenVINO's int8 kernels)
 MODEL_FILES = {"fp32": "", "int8": ".int8", "nncf-int8": ".nncf_int8"}
 #: largest contract file read, bytes
 MAX_CONTRACT_BYTES = 4_000_000
@@ -348,7 +348,7 @@ def _int8_file(mode: FastMode, model: Path, own: ModelContract) -> tuple[Path | 
     path = model if own.precision == "int8" else int8_path(model, mode.model_file)
     if own.precision != "int8":
         if not path.is_file():
-            return None, f"no {path.name} beside the model"
+            return None, f"no {path.name} beside the model (dtd-export --quantize {mode.model_file})"
         try:
             q = _model_contract(path)
         except DTDError as exc:

@@ -2,7 +2,7 @@
 
     dtd-export --dino-weights PATH [--checkpoint PATH] [--encoder dino_vits8|dinov2_vits14]
                [--height H --width W] [--zeta Z] [--normalization none|imagenet]
-               [--quantize int8 [--calibration-images DIR] [--eval-pairs DIR]]
+               [--quantize int8|nncf-int8 ... [--calibration-images DIR] [--eval-pairs DIR]]
                [--random-init] [--check] [--debug] -o model.onnx
 
 The architecture comes from the checkpoint when it carries a config (package checkpoints);
@@ -18,7 +18,12 @@ checkpoint says so (:attr:`export.checkpoints.Checkpoint.weights`), else ``unkno
 files used and their sha256 are recorded either way. The checkpoint is read once.
 ``--check`` loads the written file in the runtime's onnx backend and compares it with torch.
 With ``--quantize int8`` the int8 model is written next to the fp32 one as
-``<name>.int8.onnx``; both appear or neither does.
+``<name>.int8.onnx`` (onnxruntime quantization: dynamic, or static with ``--calibration-images``;
+its deviation from fp32 on ``--eval-pairs`` is recorded). With ``--quantize nncf-int8`` (extra
+``[nncf]``) the static int8 file of NNCF is written as ``<name>.nncf_int8.onnx``, calibrated on
+``--calibration-images`` plus 4 synthetic pairs, with the recipe the fast mode's contract
+measured (:mod:`export.nncf_quantize`): ``precision="fast"`` takes it from beside the model.
+``--quantize`` may be given twice for both. All files appear or none does.
 
 Progress goes to stderr; the written paths are printed on stdout. Errors: one line on stderr,
 exit code from :mod:`dtd_runtime.errors` (usage 2, input 3, model 5, output 6).
@@ -38,6 +43,8 @@ from dtd_runtime.errors import ModelError, OutputError, UsageError
 
 log = logging.getLogger("export.cli")
 PROG = "dtd-export"
+#: --quantize kind -> the suffix of its file beside the fp32 one (dtd_runtime.fast.MODEL_FILES)
+QUANTIZED = {"int8": ".int8", "nncf-int8": ".nncf_int8"}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -50,9 +57,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zeta", type=float, help="feature-distance mask threshold (default: the config's, 0.2)")
     p.add_argument("--normalization", choices=("none", "imagenet"),
                    help="input normalisation inside the graph (default 'none', the authors' test.py)")
-    p.add_argument("--quantize", choices=("int8",), help="also write an int8 model <name>.int8.onnx")
+    p.add_argument("--quantize", choices=QUANTIZED, action="append",
+                   help="also write an int8 model: int8 -> <name>.int8.onnx (onnxruntime), nncf-int8 -> "
+                        "<name>.nncf_int8.onnx (NNCF static int8 for OpenVINO, the fast mode's file; extra [nncf]); "
+                        "repeat for both")
     p.add_argument("--calibration-images", type=Path,
-                   help="folder of pair folders (left.*, right.*): static int8 calibrated on them (default: dynamic)")
+                   help="folder of pair folders (left.*, right.*), not in your evaluation set: int8 becomes static, "
+                        "calibrated on them (default: dynamic); nncf-int8 calibrates on them plus 4 synthetic pairs")
     p.add_argument("--eval-pairs", type=Path,
                    help="folder of pair folders for the int8 deviation (default: synthetic pairs)")
     p.add_argument("--random-init", action="store_true", help="untrained head (explicit; metadata says random)")
@@ -88,25 +99,32 @@ def _config_for(args: argparse.Namespace, checkpoint):
     return DTDConfig(**overrides)
 
 
-def _check_args(args: argparse.Namespace) -> tuple[Path, Path | None]:
+def _check_args(args: argparse.Namespace) -> tuple[Path, dict[str, Path]]:
     """UsageError/ModelError/OutputError for bad flags or paths, before anything is loaded;
-    returns (fp32 output, int8 output or None)."""
+    returns (fp32 output, {--quantize kind: its output})."""
     from export.onnx_export import check_output_path
 
     if args.checkpoint is None and not args.random_init:
         raise UsageError("--checkpoint is required (or pass --random-init for an untrained head, explicitly)")
     if args.dino_weights is None and not args.random_init:
         raise UsageError("--dino-weights is required (the official DINO checkpoint file)")
-    if args.quantize is None and (args.calibration_images is not None or args.eval_pairs is not None):
-        raise UsageError("--calibration-images / --eval-pairs only make sense with --quantize int8")
+    kinds = list(dict.fromkeys(args.quantize or []))
+    if not kinds and (args.calibration_images is not None or args.eval_pairs is not None):
+        raise UsageError("--calibration-images / --eval-pairs only make sense with --quantize int8 or nncf-int8")
+    if args.eval_pairs is not None and "int8" not in kinds:
+        raise UsageError("--eval-pairs measures the deviation of --quantize int8; nncf-int8 does not measure one "
+                         "(judge it with dtd-eval)")
     for flag in ("height", "width"):
         value = getattr(args, flag)
         if value is not None and value <= 0:
             raise UsageError(f"--{flag} {value} must be a positive integer")
     out = check_output_path(args.output)
-    int8_out = out.with_name(out.stem + ".int8" + (out.suffix or ".onnx")) if args.quantize else None
-    if int8_out is not None:
-        check_output_path(int8_out)
+    derived = {kind: check_output_path(out.with_name(out.stem + QUANTIZED[kind] + (out.suffix or ".onnx")))
+               for kind in kinds}
+    if "nncf-int8" in kinds:
+        from export.nncf_quantize import import_nncf
+
+        import_nncf()  # UsageError naming the extra, before the export runs
     for flag in ("dino_weights", "checkpoint"):
         path = getattr(args, flag)
         if path is not None and not path.is_file():
@@ -115,7 +133,7 @@ def _check_args(args: argparse.Namespace) -> tuple[Path, Path | None]:
         path = getattr(args, flag)
         if path is not None and not path.is_dir():
             raise UsageError(f"--{flag.replace('_', '-')} {str(path)!r} is not a folder")
-    return out, int8_out
+    return out, derived
 
 
 def _load(args: argparse.Namespace):
@@ -141,9 +159,8 @@ def run(args: argparse.Namespace) -> list[Path]:
     """Do the export; return the written paths."""
     from dtd_runtime.io import atomic_output
     from export.onnx_export import build_onnx
-    from export.quantize import quantize_int8
 
-    out, int8_out = _check_args(args)
+    out, derived = _check_args(args)
     loaded, height, width = _load(args)
     data, report = build_onnx(loaded, height=height, width=width, opset=args.opset,
                               fuse_attention=not args.no_fuse_attention)
@@ -155,14 +172,32 @@ def run(args: argparse.Namespace) -> list[Path]:
             raise OutputError(f"cannot write {str(out)!r}: {exc.strerror or exc}") from None
         if args.check:
             _check_with_runtime(loaded, Path(tmp), out, height, width)
-        if int8_out is not None:
-            q = quantize_int8(tmp, int8_out, calibration_images=args.calibration_images, eval_pairs=args.eval_pairs,
-                              source_name=out.name)
-            written.append(q.path)
+        try:
+            _quantized(args, Path(tmp), out, derived, written)
+        except BaseException:  # neither the fp32 model nor a derived file of this run appears
+            for path in written:
+                with contextlib.suppress(OSError):
+                    path.unlink()
+            raise
     written.insert(0, out)
     log.info("exported %s (%.1f MB, %dx%d, %s weights) in %.1f s", out, report.size_bytes / 1e6, height, width,
              report.weights, report.seconds)
     return written
+
+
+def _quantized(args: argparse.Namespace, tmp: Path, out: Path, derived: dict[str, Path], written: list[Path]) -> None:
+    """Write the ``--quantize`` files of the fp32 model at ``tmp`` (to become ``out``), appending each
+    path to ``written`` once it is written."""
+    for kind, path in derived.items():
+        if kind == "int8":
+            from export.quantize import quantize_int8
+
+            written.append(quantize_int8(tmp, path, calibration_images=args.calibration_images,
+                                         eval_pairs=args.eval_pairs, source_name=out.name).path)
+        else:
+            from export.nncf_quantize import quantize_nncf
+
+            written.append(quantize_nncf(tmp, path, calibration=args.calibration_images, source_name=out.name).path)
 
 
 def _check_with_runtime(loaded, path: Path, shown_as: Path, height: int, width: int) -> None:

@@ -10,7 +10,7 @@ MatMuls stay fp32 behind Identity nodes):
   activations whose ranges come from running the fp32 model on the calibration pairs: the
   weight MatMuls, and attention's products only in an export without fused attention
   (``--no-fuse-attention``; the default export's attention nodes hold no MatMul). The mode
-  string in the metadata counts both (:func:`qdq_matmuls`).
+  string in the metadata counts both (:func:`quantized_ops`).
 
 The deviation (mean |disparity_int8 - disparity_fp32| in input pixels, share of pixels off by
 more than 1 px, per pair and overall) is measured on ``eval_pairs`` (pair folders, resized to
@@ -165,21 +165,40 @@ def _scoped_matmuls(model_path: Path, scope: str) -> list[str]:
     return names
 
 
-def qdq_matmuls(model: onnx.ModelProto) -> tuple[int, int]:
-    """(weight, activation) counts of the MatMuls of a QDQ ``model`` whose inputs are both dequantized:
-    a weight MatMul dequantizes an initializer, an activation product (attention's q.k^T or
-    softmax.v in an export without fused attention) two tensors computed in the graph. A fused
-    attention node holds its products inside it, none of them MatMuls."""
-    constants = {t.name for t in model.graph.initializer}
-    dequantized = {n.output[0]: n.input[0] in constants for n in model.graph.node if n.op_type == "DequantizeLinear"}
-    weights = products = 0
-    for node in model.graph.node:
-        if node.op_type == "MatMul" and all(i in dequantized for i in node.input[:2]):
-            if any(dequantized[i] for i in node.input[:2]):
-                weights += 1
-            else:
-                products += 1
-    return weights, products
+#: ops that only move or select values: a DequantizeLinear behind them still feeds an int8 kernel
+_LAYOUT_OPS = {"Gather", "Transpose", "Reshape", "Squeeze", "Unsqueeze", "Flatten", "Slice", "Split"}
+
+
+def quantized_ops(model) -> dict[str, int]:
+    """What a QDQ graph (an ``onnx.ModelProto``) quantizes: MatMul nodes, those whose inputs are all
+    quantized (each from a DequantizeLinear, possibly through layout ops such as the Gather/Transpose
+    that pick q and k of a ViT block), those with one such input only, the attention products among
+    them (MatMuls with no constant input), and fused attention nodes (com.microsoft
+    MultiHeadAttention) with a quantized input."""
+    made_by = {out: node for node in model.graph.node for out in node.output}
+    constants = {init.name for init in model.graph.initializer}
+
+    def dequantized(name: str) -> bool:
+        node = made_by.get(name)
+        while node is not None and node.op_type in _LAYOUT_OPS:
+            node = made_by.get(node.input[0])
+        return node is not None and node.op_type == "DequantizeLinear"
+
+    def constant(name: str) -> bool:
+        node = made_by.get(name)
+        while node is not None and node.op_type in _LAYOUT_OPS | {"DequantizeLinear"}:
+            name, node = node.input[0], made_by.get(node.input[0])
+        return name in constants or (node is not None and node.op_type == "Constant")
+
+    matmuls = [n for n in model.graph.node if n.op_type == "MatMul"]
+    products = [n for n in matmuls if not any(constant(i) for i in n.input)]  # activation x activation
+    mha = [n for n in model.graph.node if n.op_type == "MultiHeadAttention"]
+    return {"matmul": len(matmuls),
+            "matmul_quantized": sum(all(dequantized(i) for i in n.input) for n in matmuls),
+            "matmul_one_input_quantized": sum(sum(dequantized(i) for i in n.input) == 1 for n in matmuls),
+            "activation_products": len(products),
+            "activation_products_quantized": sum(all(dequantized(i) for i in n.input) for n in products),
+            "attention": len(mha), "attention_quantized": sum(any(dequantized(i) for i in n.input) for n in mha)}
 
 
 def _quantize(fp32_path: Path, work: Path, mode: str, calibration: Sequence | None, scope: str) -> Path:
@@ -262,10 +281,10 @@ def quantize_int8(fp32_path: str | os.PathLike, out_path: str | os.PathLike, *,
             deviation["mode"] = (f"{mode}: {scope} weight MatMuls u8s8 (weights int8 per tensor, activations uint8 "
                                  "per call), Conv fp32")
         else:
-            weights, products = qdq_matmuls(proto)
-            deviation["mode"] = (f"{mode}: QDQ, {weights + products} {scope} MatMuls u8s8 ({products} of them "
-                                 f"activation products), per-channel weights, {len(calibration or [])} calibration "
-                                 "pairs, Conv fp32")
+            ops = quantized_ops(proto)
+            deviation["mode"] = (f"{mode}: QDQ, {ops['matmul_quantized']} {scope} MatMuls u8s8 "
+                                 f"({ops['activation_products_quantized']} of them activation products), "
+                                 f"per-channel weights, {len(calibration or [])} calibration pairs, Conv fp32")
         deviation["scope"] = scope
     new_meta = build_metadata(config=contract.config, zeta=contract.zeta, input_height=h, input_width=w,
                               weights=contract.weights, package_version=contract.package_version, precision="int8",

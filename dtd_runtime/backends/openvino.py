@@ -13,7 +13,7 @@ MultiHeadAttention / BiasGelu / Gelu nodes of the default export itself.
   about 1e-4 px (benchmarks/latency.py records it).
 * ``"bf16"``: matrix products, attention and element-wise ops in bfloat16 on
   AMX (the plugin chooses which ops run in bf16). Also on a static QDQ int8 file
-  (``benchmarks/nncf_int8.py``): its quantized MatMuls run in int8, the rest in bf16.
+  (``dtd-export --quantize nncf-int8``): its quantized MatMuls run in int8, the rest in bf16.
 * ``"bf16-encoder"``: the graph is split where the head reads the encoder's
   two features (tensors ``encoder_coarse`` / ``encoder_fine``, named by
   dtd-export); the ViT runs in bf16, the head (mask, transformer, matching,
@@ -56,7 +56,7 @@ PRECISION_HINTS: dict[str, tuple[str, str | None]] = dict(zip(
 
 
 #: what else a bf16 precision accepts, for its error message
-STATIC_INT8_NOTE = {"bf16": " or a static QDQ int8 one (benchmarks/nncf_int8.py)", "bf16-encoder": ""}
+STATIC_INT8_NOTE = {"bf16": " or a static QDQ int8 one (dtd-export --quantize nncf-int8)", "bf16-encoder": ""}
 
 
 def static_int8(contract) -> bool:

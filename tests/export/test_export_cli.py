@@ -121,3 +121,50 @@ def test_check_failure_writes_nothing(files, tmp_path, monkeypatch, capsys):
     assert cli_main(argv) == 5
     assert "--check failed" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_quantize_nncf_writes_the_file_fast_takes(files, tmp_path, capsys):
+    """--quantize nncf-int8 (with int8 too): three files; precision="fast" on a native-bf16 CPU picks the
+    NNCF file beside the model with bf16 for its other ops, as the shipped contract measured."""
+    pytest.importorskip("nncf")
+    from dtd_runtime.fast import resolve_fast
+    from tests.runtime.fast_fixtures import ZEN4
+
+    out = tmp_path / "r.onnx"
+    argv = ["--dino-weights", str(files["dino"]), "--checkpoint", str(files["untrained"]), "--random-init",
+            "--quantize", "nncf-int8", "--quantize", "int8", "-o", str(out)]
+    assert cli_main(argv) == 0
+    assert capsys.readouterr().out.split() == [str(out), str(tmp_path / "r.nncf_int8.onnx"), str(tmp_path / "r.int8.onnx")]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.int8.onnx", "r.nncf_int8.onnx", "r.onnx"]
+    nncf_meta = parse_contract(read_metadata(tmp_path / "r.nncf_int8.onnx"))
+    assert nncf_meta.precision == "int8" and nncf_meta.source_sha256 == parse_contract(read_metadata(out)).source_sha256
+    choice = resolve_fast(out, capabilities=ZEN4)
+    # the version the contract measured (the nncf extra pins it); another one makes another recipe
+    measured = nncf_meta.quantization_deviation["tool"].startswith("nncf 3.4.0 ")
+    assert ((choice.mode, os.path.basename(choice.model)) == ("openvino-nncf-int8-bf16", "r.nncf_int8.onnx")) == measured
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--quantize", "nncf-int8", "--eval-pairs", "."], "--eval-pairs measures the deviation of --quantize int8"),
+    (["--calibration-images", "."], "only make sense with --quantize int8 or nncf-int8"),
+])
+def test_quantize_flag_combinations_are_usage_errors(files, tmp_path, capsys, argv, match):
+    base = ["--dino-weights", str(files["dino"]), "--checkpoint", str(files["untrained"]), "--random-init"]
+    assert cli_main(base + argv + ["-o", str(tmp_path / "m.onnx")]) == 2
+    assert match in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_failing_nncf_step_leaves_no_file(files, tmp_path, monkeypatch, capsys):
+    pytest.importorskip("nncf")
+    from export import nncf_quantize
+
+    def broken(*args, **kwargs):
+        raise ModelError("NNCF quantization failed: simulated")
+
+    monkeypatch.setattr(nncf_quantize, "quantize_nncf", broken)
+    argv = ["--dino-weights", str(files["dino"]), "--checkpoint", str(files["untrained"]), "--random-init",
+            "--quantize", "int8", "--quantize", "nncf-int8", "-o", str(tmp_path / "m.onnx")]
+    assert cli_main(argv) == 5
+    assert "simulated" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []

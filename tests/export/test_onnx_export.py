@@ -28,7 +28,7 @@ from export.checkpoints import sha256_file
 from export.cli import main as cli_main
 from export.config import DTDConfig
 from export.onnx_export import compare_with_torch, export_onnx, ort_session, read_metadata, run_session
-from export.quantize import measure_deviation, qdq_matmuls, quantize_int8, synthetic_pairs
+from export.quantize import measure_deviation, quantize_int8, quantized_ops, synthetic_pairs
 from tests.export.onnx_tiny import export_tiny_model, save_tiny_checkpoint, tiny_model
 
 PAIRS = (0, 1)
@@ -301,7 +301,8 @@ def test_int8_static_with_calibration_pairs(tiny_onnx, tmp_path):
     assert parse_contract(read_metadata(rep.path)).precision == "int8"
     assert "QuantizeLinear" in {n.op_type for n in onnx.load(str(rep.path)).graph.node}
     # the tiny ViT's 4 blocks: qkv, projection, 2 MLP each; the fused attention holds no MatMul
-    assert qdq_matmuls(onnx.load(str(rep.path))) == (16, 0)
+    ops = quantized_ops(onnx.load(str(rep.path)))
+    assert (ops["matmul_quantized"], ops["activation_products_quantized"]) == (16, 0)
     assert rep.deviation["mode"].startswith("static: QDQ, 16 encoder MatMuls u8s8 (0 of them activation products)")
 
 
@@ -309,7 +310,8 @@ def test_int8_static_quantizes_attention_products_of_an_unfused_export(tmp_path)
     fp32 = export_tiny_model(tmp_path, fuse_attention=False)
     pairs = synthetic_pairs(64, 96, 1)
     rep = quantize_int8(fp32, tmp_path / "s.onnx", calibration_images=pairs, eval_pairs=pairs)
-    assert qdq_matmuls(onnx.load(str(rep.path))) == (16, 8)  # + q.k^T and softmax.v of each block
+    ops = quantized_ops(onnx.load(str(rep.path)))
+    assert (ops["matmul_quantized"], ops["activation_products_quantized"]) == (24, 8)  # + q.k^T, softmax.v per block
     assert "24 encoder MatMuls u8s8 (8 of them activation products)" in rep.deviation["mode"]
 
 

@@ -54,7 +54,7 @@ def write_int8(path: Path, *, mode: str = "dynamic", scope: str = "encoder", hei
 
 
 def write_nncf(path: Path, *, tool: str = "nncf 3.4.0 post-training quantization", scale: float = 12.0) -> Path:
-    """A tiny file labelled as benchmarks/nncf_int8.py labels its output (scale 12)."""
+    """A tiny file labelled as export.nncf_quantize labels its output (scale 12)."""
     over: dict[str, Any] = {KEY_PRECISION: "int8", KEY_QUANT_DEVIATION: json.dumps(
         {"mode": "static: NNCF QDQ (OpenVINO int8)", "tool": tool, "calibration_pairs": 8})}
     return _write_int8(path, over, H, W, None, scale)

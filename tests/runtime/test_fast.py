@@ -174,7 +174,7 @@ def test_resolves_on_simulated_cpus(tmp_path, contract, caps, files, backend, wa
         assert reasons["openvino-bf16"] == ("not backend onnx" if backend == "onnx" else
                                             "fails the contract: held-back EPE +2.10% > 2%")
     if "onnx-int8" in reasons and backend is None:
-        assert reasons["onnx-int8"] == "no m.int8.onnx beside the model"
+        assert reasons["onnx-int8"] == "no m.int8.onnx beside the model (dtd-export --quantize int8)"
 
 
 @pytest.mark.parametrize("breakage,reason", [
