@@ -7,6 +7,9 @@ a vehicle stack can catch :class:`DTDError` and keep running.
 
 from __future__ import annotations
 
+import importlib
+from types import ModuleType
+
 
 class DTDError(Exception):
     """Base class of every error raised on purpose by this package."""
@@ -54,6 +57,18 @@ def first_line(exc: BaseException, limit: int | None = None) -> str:
     lines = str(exc).strip().splitlines()
     line = lines[0].strip() if lines else type(exc).__name__
     return line if limit is None else line[:limit]
+
+
+def require_extra(module: str, purpose: str, extra: str, package: str | None = None) -> ModuleType:
+    """``module`` imported, or :class:`UsageError` saying that ``purpose`` needs it and which extra
+    of this package installs it (``extra``, e.g. "openvino" or "export,nncf"); ``package``: the
+    distribution's name where it is not the module's (default: the top-level module)."""
+    try:
+        return importlib.import_module(module)
+    except ImportError as exc:
+        package = package or module.split(".")[0]
+        raise UsageError(f"{purpose} needs the {package} package, which is not installed ({exc}); "
+                         f'install it with: pip install "dtd-runtime[{extra}]"') from None
 
 
 #: exit codes of the CLIs, documented in README.md

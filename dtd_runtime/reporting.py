@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Mapping, Sequence
 
 import numpy as np
 
-from dtd_runtime.errors import UsageError
+from dtd_runtime.errors import UsageError, require_extra
 from dtd_runtime.io import write_bytes_atomic
 from dtd_runtime.metrics import DISPARITY_METRIC_NAMES, METRIC_NAMES, EvalSettings, EvaluationReport, MethodResult
 
@@ -29,8 +29,6 @@ if TYPE_CHECKING:
 
 METRIC_LABELS = ("AbsRel", "SqRel", "RMSE", "RMSElog", "d<1.25", "d<1.25^2", "d<1.25^3")
 DISPARITY_LABELS = ("EPE", "bad-1", "bad-3")
-#: what to install for :func:`render_plot`
-PLOT_EXTRA = 'pip install "dtd-runtime[plot]"'
 
 
 def _bin_label(settings: EvalSettings, b: int) -> str:
@@ -135,10 +133,7 @@ def format_csv(report: EvaluationReport) -> str:
 
 def require_matplotlib() -> None:
     """Raise :class:`UsageError` naming the ``[plot]`` extra when matplotlib is not installed."""
-    try:
-        import matplotlib  # noqa: F401
-    except ImportError:
-        raise UsageError(f"the plot (--plot) needs matplotlib, which is not installed: {PLOT_EXTRA}") from None
+    require_extra("matplotlib", "the plot (--plot)", "plot")
 
 
 def render_plot(report: EvaluationReport, metrics: Sequence[str] = ("abs_rel", "rmse")) -> bytes:

@@ -47,13 +47,11 @@ import numpy as np
 from dtd_runtime import ros
 from dtd_runtime.backends import backend_label
 from dtd_runtime.calibration import StereoCalibration
-from dtd_runtime.errors import CalibrationError, DTDError, InputError, OutputError, UsageError, first_line
+from dtd_runtime.errors import CalibrationError, DTDError, InputError, OutputError, UsageError, first_line, require_extra
 from dtd_runtime.geometry import disparity_to_depth
 from dtd_runtime.progress import progress_bar
 from dtd_runtime.stereo import DISPARITY_EPS, StereoDepth
 
-#: how to get the optional dependency, named in the UsageError without it
-ROS_EXTRA = 'pip install "dtd-runtime[ros]"'
 #: output topic suffix -> message type
 OUTPUT_TYPES = {
     "depth": "sensor_msgs/msg/Image",
@@ -66,10 +64,7 @@ _SIDES = ("left", "right")
 
 def require_rosbags() -> None:
     """:class:`UsageError` naming the ``[ros]`` extra unless ``rosbags`` is importable."""
-    try:
-        import rosbags.highlevel  # noqa: F401
-    except ImportError:
-        raise UsageError(f"reading ROS bags needs the rosbags package: {ROS_EXTRA}") from None
+    require_extra("rosbags.highlevel", "reading ROS bags", "ros")
 
 
 def _read_errors() -> tuple[type[BaseException], ...]:

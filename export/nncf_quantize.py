@@ -3,7 +3,7 @@
     dtd-export ... --quantize nncf-int8 [--calibration-images DIR] -o dtd.onnx   # writes dtd.nncf_int8.onnx too
     quantize_nncf("dtd.onnx", "dtd.nncf_int8.onnx", calibration="pairs/")        # the same from Python
 
-NNCF (``pip install 'dtd-runtime[export,nncf]'``, pinned: its API moves between releases) inserts
+NNCF (``pip install "dtd-runtime[export,nncf]"``, pinned: its API moves between releases) inserts
 QuantizeLinear/DequantizeLinear pairs: 8-bit, per-channel weights, transformer model type, so the
 MatMuls are quantized while softmax, norms and GELU stay fp32. The recipe (:data:`RECIPE`, the
 defaults of :func:`quantize_nncf`) is the one the fast mode's contract measured
@@ -43,7 +43,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from dtd_runtime.errors import ModelError, UsageError
+from dtd_runtime.errors import ModelError, UsageError, require_extra
 
 log = logging.getLogger(__name__)
 #: scope -> the exporter's name scopes whose nodes NNCF may quantize (None: every node it picks)
@@ -71,12 +71,7 @@ class NncfReport:
 
 def import_nncf() -> Any:
     """The ``nncf`` module, or UsageError saying how to install it."""
-    try:
-        import nncf
-    except ImportError as exc:
-        raise UsageError(f"int8 by NNCF needs the nncf package ({exc}); install it with: "
-                         "pip install 'dtd-runtime[export,nncf]'") from None
-    return nncf
+    return require_extra("nncf", "int8 by NNCF", "export,nncf")
 
 
 @contextlib.contextmanager

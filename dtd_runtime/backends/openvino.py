@@ -48,7 +48,7 @@ import numpy as np
 from dtd_runtime.backends.base import NetworkBackend, Port
 from dtd_runtime.backends.model_cache import cache_folder, cache_key, file_sha256
 from dtd_runtime.contract import ENCODER_OUTPUTS, OUTPUT_NAMES, PRECISIONS
-from dtd_runtime.errors import ModelError, UsageError
+from dtd_runtime.errors import ModelError, UsageError, require_extra
 
 #: precision -> OpenVINO INFERENCE_PRECISION_HINT of (encoder, head); head None: one graph
 PRECISION_HINTS: dict[str, tuple[str, str | None]] = dict(zip(
@@ -70,12 +70,7 @@ def static_int8(contract) -> bool:
 
 def import_openvino() -> Any:
     """The ``openvino`` module, or UsageError saying how to install it."""
-    try:
-        import openvino
-    except ImportError as exc:
-        raise UsageError(f"backend 'openvino' needs the openvino package ({exc}); "
-                         "install it with: pip install 'dtd-runtime[openvino]'") from None
-    return openvino
+    return require_extra("openvino", "backend 'openvino'", "openvino")
 
 
 def openvino_version() -> str | None:

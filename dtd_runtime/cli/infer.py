@@ -39,7 +39,7 @@ from dtd_runtime.cli.bag import add_bag_arguments, check_bag_arguments, run_bag
 from dtd_runtime.cli.common import (ArgumentParser, add_backend_arguments, check_fast_arguments, fast_choice_line,
                                     providers_from_args, run_cli)
 from dtd_runtime.contract import FAST
-from dtd_runtime.errors import DTDError, InputError, OutputError, UsageError
+from dtd_runtime.errors import DTDError, InputError, OutputError, UsageError, require_extra
 from dtd_runtime.image import read_image
 from dtd_runtime.limits import DEFAULT_MAX_PIXELS
 from dtd_runtime.outputs import (encode_disparity_png16, encode_mask_png, encode_npy, encode_ply, encode_preview_png,
@@ -273,10 +273,7 @@ def _engine(args: argparse.Namespace, calibration: StereoCalibration | None,
 
 def run_demo(args: argparse.Namespace, save: Sequence[str]) -> int:
     """Motorcycle pair from scikit-image, its calibration, outputs into --out-dir, error against GT."""
-    try:
-        from skimage.data import stereo_motorcycle
-    except ImportError:
-        raise UsageError('--demo needs scikit-image: pip install -e ".[demo]"') from None
+    stereo_motorcycle = require_extra("skimage.data", "--demo", "demo", "scikit-image").stereo_motorcycle
     if args.calib or args.calib_right or args.focal is not None or args.left or args.pairs:
         raise UsageError("--demo brings its own pair and calibration; drop the image and calibration arguments")
     left, right, gt = stereo_motorcycle()

@@ -83,7 +83,7 @@ def test_an_unfused_export_is_refused_in_the_matmul_form(tmp_path):
 
 def test_missing_nncf_names_the_extra(tiny, tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "nncf", None)
-    with pytest.raises(UsageError, match=r"pip install 'dtd-runtime\[export,nncf\]'"):
+    with pytest.raises(UsageError, match=r'pip install "dtd-runtime\[export,nncf\]"'):
         quantize_nncf(tiny, tmp_path / "q.onnx", synthetic=1)
 
 

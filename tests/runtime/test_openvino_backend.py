@@ -167,7 +167,7 @@ def test_bf16_runs_where_the_cpu_has_it(tmp_path):
 
 def test_missing_openvino_is_a_usage_error(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "openvino", None)
-    with pytest.raises(UsageError, match=r"pip install 'dtd-runtime\[openvino\]'"):
+    with pytest.raises(UsageError, match=r'pip install "dtd-runtime\[openvino\]"'):
         OpenVinoBackend(write_model(tmp_path / "m.onnx"))
 
 
