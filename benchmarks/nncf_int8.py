@@ -22,6 +22,7 @@ import json
 import logging
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -117,7 +118,7 @@ def main(argv=None) -> int:
     seconds = time.perf_counter() - t0
     info = {"tool": tool, "calibration_pairs": len(feeds),
             "calibration": f"{args.calibration or 'none'} + {args.synthetic} synthetic (seeds {SYNTHETIC_SEED}+)"}
-    path, size = write_int8(quantized, args.model, args.output, info)
+    path, size = write_int8(quantized, contract, args.output, info, Path(args.model).name)
     print(json.dumps({"output": str(path), "size_mb": size / 1e6, "quantize_s": seconds, **info,
                       "ops": quantized_ops(quantized)}, indent=2))
     return 0

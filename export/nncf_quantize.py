@@ -156,23 +156,21 @@ def quantize_model(model, feeds: Sequence[dict[str, np.ndarray]], *, scope: str 
     return quantized, model, tool
 
 
-def write_int8(quantized, fp32_path: str | os.PathLike, out_path: str | os.PathLike,
-               info: dict[str, Any], source_name: str | None = None) -> tuple[Path, int]:
-    """Write ``quantized`` atomically with the fp32 file's contract, ``dtd.precision = "int8"`` and
-    ``dtd.quantization_deviation = {"mode": MODE, **info}``; returns (path, bytes written).
-    ``source_name``: the fp32 model's name in the description (default: ``fp32_path``'s)."""
-    from dtd_runtime.contract import build_metadata, parse_contract
+def write_int8(quantized, contract, out_path: str | os.PathLike, info: dict[str, Any], source_name: str) -> tuple[Path, int]:
+    """Write ``quantized`` atomically with the fp32 file's ``contract`` (``dtd_runtime.contract.parse_contract``
+    of it), ``dtd.precision = "int8"`` and ``dtd.quantization_deviation = {"mode": MODE, **info}``;
+    ``source_name``: the fp32 model's name in the description. Returns (path, bytes written)."""
+    from dtd_runtime.contract import build_metadata
     from dtd_runtime.io import write_bytes_atomic
-    from export.onnx_export import check_output_path, finalize, read_metadata
+    from export.onnx_export import check_output_path, finalize
 
     target = check_output_path(out_path)
-    contract = parse_contract(read_metadata(fp32_path), source=str(fp32_path))
     meta = build_metadata(config=contract.config, zeta=contract.zeta, input_height=contract.input_height,
                           input_width=contract.input_width, weights=contract.weights,
                           package_version=contract.package_version, precision="int8",
                           export_date=contract.export_date, source_sha256=contract.source_sha256,
                           quantization_deviation={"mode": MODE, **info}, sources=contract.sources)
-    data = finalize(quantized, meta, doc=f"int8 (NNCF) of {source_name or Path(fp32_path).name}")
+    data = finalize(quantized, meta, doc=f"int8 (NNCF) of {source_name}")
     write_bytes_atomic(target, data)
     return target, len(data)
 
@@ -195,11 +193,12 @@ def quantize_nncf(fp32_path: str | os.PathLike, out_path: str | os.PathLike, *,
     import onnx
 
     from dtd_runtime.contract import parse_contract
-    from export.onnx_export import read_metadata
+    from export.onnx_export import check_output_path, read_metadata
     from export.quantize import quantized_ops
 
     t0 = time.perf_counter()
     fp32_path = Path(fp32_path)
+    check_output_path(out_path)  # before the calibration runs
     contract = parse_contract(read_metadata(fp32_path), source=str(fp32_path))
     if contract.precision != "fp32":
         raise UsageError(f"{str(fp32_path)!r} is already {contract.precision}; quantize the fp32 export")
@@ -210,7 +209,7 @@ def quantize_nncf(fp32_path: str | os.PathLike, out_path: str | os.PathLike, *,
     info = {"tool": tool, "calibration_pairs": len(feeds),
             "calibration": f"{Path(calibration).name if calibration else 'none'} + {synthetic} synthetic "
                            f"(seeds {SYNTHETIC_SEED}+)"}
-    path, size = write_int8(quantized, fp32_path, out_path, info, source_name)
+    path, size = write_int8(quantized, contract, out_path, info, source_name or fp32_path.name)
     seconds = time.perf_counter() - t0
     ops = quantized_ops(quantized)
     log.info("wrote %s (%.1f MB, %d of %d MatMuls quantized) in %.1f s", path, size / 1e6, ops["matmul_quantized"],

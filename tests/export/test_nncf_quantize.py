@@ -98,3 +98,12 @@ def test_calibration_takes_the_folders_pairs_then_synthetic_ones(tmp_path):
     assert len(feeds) == 4 and all(f["left"].shape == f["right"].shape == (1, 3, 64, 96) for f in feeds)
     np.testing.assert_allclose(feeds[0]["left"], 128 / 255, atol=1e-6)  # the folder's first, resized
     assert not np.allclose(feeds[2]["left"], feeds[3]["left"])  # seeds 5000 and 5001
+
+
+def test_a_missing_output_folder_fails_before_calibrating(tiny, tmp_path, monkeypatch):
+    from dtd_runtime.errors import OutputError
+    from export import nncf_quantize
+
+    monkeypatch.setattr(nncf_quantize, "calibration_feeds", lambda *a, **k: pytest.fail("calibrated"))
+    with pytest.raises(OutputError, match="does not exist"):
+        quantize_nncf(tiny, tmp_path / "nope" / "q.onnx")
