@@ -427,7 +427,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--weights", default="reference fixtures (random, ../shared/reference)",
                         help="what --fp32 holds, for the record (e.g. 'standin')")
     parser.add_argument("--nncf", type=Path, metavar="INT8.onnx",
-                        help="int8 file of benchmarks/nncf_int8.py for the variants nncf:openvino, nncf:openvino-bf16 (int8 + bf16 hint) / nncf:onnx")
+                        help="NNCF int8 file (dtd-export --quantize nncf-int8) for the variants nncf:openvino, nncf:openvino-bf16 (int8 + bf16 hint) / nncf:onnx")
     parser.add_argument("--write-contract", type=Path, metavar="OUT.json",
                         help="also write the fast mode's contract table (dtd_runtime/fast_contract.json's format)")
     parser.add_argument("--contract-from", type=Path, action="append", default=[], metavar="RESULTS.json",
@@ -482,7 +482,7 @@ def main(argv: list[str] | None = None) -> int:
     sessions = {"fp32": ort_session(fp32, args.threads)}
     result["models"] = {"fp32": {"size_bytes": fp32.stat().st_size}}
     for mode, scope in variants:
-        if mode == "nncf":  # a given int8 file (benchmarks/nncf_int8.py) on onnxruntime or OpenVINO
+        if mode == "nncf":  # a given NNCF int8 file (export.nncf_quantize) on onnxruntime or OpenVINO
             if args.nncf is None or scope not in ("openvino", "openvino-bf16", "onnx"):
                 parser.error("variant nncf:openvino|openvino-bf16|onnx needs --nncf FILE")
             key = f"nncf_{scope}"

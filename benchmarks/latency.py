@@ -260,7 +260,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--model", required=True, help="fp32 ONNX export, dtd-export --no-fuse-attention (the baseline)")
     p.add_argument("--int8", help="int8 ONNX export of the same (dtd-export --no-fuse-attention --quantize int8)")
-    p.add_argument("--ov-int8", help="static int8 file for OpenVINO (python -m benchmarks.nncf_int8)")
+    p.add_argument("--ov-int8", help="static int8 file for OpenVINO (dtd-export --quantize nncf-int8)")
     p.add_argument("--dino", default=str(REFERENCE / "dino_vits8_random_fp16.pth"))
     p.add_argument("--checkpoint", default=str(REFERENCE / "dtd_head_random.pth"))
     p.add_argument("--threads", type=int, default=2)

@@ -5,7 +5,7 @@
 
 Rows: the model in fp32 on onnxruntime, its int8 file beside it (``<stem>.int8.onnx``, what
 ``dtd-export --quantize int8`` writes), the NNCF int8 file on OpenVINO (``<stem>.nncf_int8.onnx``,
-``benchmarks.nncf_int8``), the same with the bf16 hint for its other ops, OpenVINO fp32, OpenVINO
+``dtd-export --quantize nncf-int8``), the same with the bf16 hint for its other ops, OpenVINO fp32, OpenVINO
 ``bf16-encoder`` and ``bf16``
 (only on a CPU with native bf16: elsewhere OpenVINO compiles the bf16 hint to f32, so the row
 would repeat fp32 and is listed as not run, with the reason), what ``precision="fast"`` resolves
@@ -55,7 +55,7 @@ def plan_rows(model: Path, *, untrained: Path | None = None, threads: int = 2, c
     nncf = int8_path(model, "nncf-int8")
     if not has_ov or not nncf.is_file():
         rows.append({"row": "OpenVINO int8 (NNCF)", "not_run": "OpenVINO not installed (extra [openvino])" if not has_ov
-                     else f"no {nncf.name} beside the model (python -m benchmarks.nncf_int8)"})
+                     else f"no {nncf.name} beside the model (dtd-export --quantize nncf-int8)"})
     else:
         rows.append({"row": "OpenVINO int8 (NNCF)", "method": Method.from_model(nncf, threads=threads, name="openvino-nncf-int8",
                                                                                backend="openvino")})
