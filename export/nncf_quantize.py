@@ -76,14 +76,19 @@ def import_nncf() -> Any:
 
 @contextlib.contextmanager
 def _output_to_stderr():
-    """NNCF's progress bars and its logger's lines go to stderr meanwhile: stdout is for the CLIs' results."""
-    handlers = [h for h in logging.getLogger("nncf").handlers
+    """Meanwhile NNCF's progress bars and its logger's warnings go to stderr (stdout is for the CLIs'
+    results), and its INFO lines (one per node it leaves unquantized, hundreds) are dropped."""
+    nncf_log = logging.getLogger("nncf")
+    handlers = [h for h in nncf_log.handlers
                 if isinstance(h, logging.StreamHandler) and not isinstance(h, logging.FileHandler)]
     streams = [h.setStream(sys.stderr) for h in handlers]  # setStream returns the old stream
+    level = nncf_log.level
+    nncf_log.setLevel(max(level, logging.WARNING))
     try:
         with contextlib.redirect_stdout(sys.stderr):
             yield
     finally:
+        nncf_log.setLevel(level)
         for handler, stream in zip(handlers, streams):
             if stream is not None:
                 handler.setStream(stream)
@@ -203,7 +208,7 @@ def quantize_nncf(fp32_path: str | os.PathLike, out_path: str | os.PathLike, *,
     if contract.precision != "fp32":
         raise UsageError(f"{str(fp32_path)!r} is already {contract.precision}; quantize the fp32 export")
     feeds = calibration_feeds(calibration, synthetic, contract.input_height, contract.input_width)
-    log.info("NNCF int8 of %s: %d calibration pairs", fp32_path.name, len(feeds))
+    log.info("NNCF int8 of %s: %d calibration pairs", source_name or fp32_path.name, len(feeds))
     quantized, _, tool = quantize_model(onnx.load(str(fp32_path)), feeds, scope=scope, attention=attention,
                                         smooth_quant=smooth_quant, preset=preset)
     info = {"tool": tool, "calibration_pairs": len(feeds),

@@ -134,7 +134,10 @@ def test_quantize_nncf_writes_the_file_fast_takes(files, tmp_path, capsys):
     argv = ["--dino-weights", str(files["dino"]), "--checkpoint", str(files["untrained"]), "--random-init",
             "--quantize", "nncf-int8", "--quantize", "int8", "-o", str(out)]
     assert cli_main(argv) == 0
-    assert capsys.readouterr().out.split() == [str(out), str(tmp_path / "r.nncf_int8.onnx"), str(tmp_path / "r.int8.onnx")]
+    captured = capsys.readouterr()
+    assert captured.out.split() == [str(out), str(tmp_path / "r.nncf_int8.onnx"), str(tmp_path / "r.int8.onnx")]
+    # stderr: our lines name the final files, not the temporary one; NNCF's per-node INFO lines are dropped
+    assert ".tmp" not in captured.err and "INFO:nncf" not in captured.err and "Not adding" not in captured.err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r.int8.onnx", "r.nncf_int8.onnx", "r.onnx"]
     nncf_meta = parse_contract(read_metadata(tmp_path / "r.nncf_int8.onnx"))
     assert nncf_meta.precision == "int8" and nncf_meta.source_sha256 == parse_contract(read_metadata(out)).source_sha256
