@@ -17,11 +17,16 @@ from dtd_runtime.contract import ENCODER_OUTPUTS
 log = logging.getLogger(__name__)
 
 
-def _in_encoder(node: onnx.NodeProto) -> bool | None:
-    """True/False from the exporter's name scopes; None for a node without them (added by a rewrite)."""
+#: the node metadata where the torch exporter records the module name scopes of a node
+NAME_SCOPES_KEY = "pkg.torch.onnx.name_scopes"
+
+
+def in_scope(node: onnx.NodeProto, scope: str) -> bool | None:
+    """Whether the exporter put ``node`` under the torch module ``scope`` (e.g. "net.encoder"), from its
+    name scopes; None for a node without them (added by a graph rewrite that did not copy them)."""
     for p in node.metadata_props:
-        if p.key == "pkg.torch.onnx.name_scopes":
-            return "'net.encoder'" in p.value
+        if p.key == NAME_SCOPES_KEY:
+            return f"'{scope}'" in p.value
     return None
 
 
@@ -36,7 +41,7 @@ def name_encoder_outputs(model: onnx.ModelProto) -> tuple[onnx.ModelProto, tuple
     g = model.graph
     encoder_out: set[str] = set()
     for node in g.node:
-        inside = _in_encoder(node)
+        inside = in_scope(node, "net.encoder")
         if inside is None:  # a rewrite's node: where its inputs come from
             inside = any(i in encoder_out for i in node.input)
         if inside:

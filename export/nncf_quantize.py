@@ -129,6 +129,7 @@ def quantize_model(model, feeds: Sequence[dict[str, np.ndarray]], *, scope: str 
     ``model``, calibrated on ``feeds`` (:func:`calibration_feeds`). ``attention``: the form NNCF sees
     (:func:`export.attention_forms.rewrite`: "matmul" or "mha")."""
     from export.attention_forms import rewrite
+    from export.naming import in_scope
 
     if scope not in SCOPES:
         raise UsageError(f"scope={scope!r}, expected one of {', '.join(map(repr, SCOPES))}")
@@ -141,8 +142,8 @@ def quantize_model(model, feeds: Sequence[dict[str, np.ndarray]], *, scope: str 
 
     model = rewrite(model, attention)
     scopes = SCOPES[scope]
-    stay_float = [n.name for n in model.graph.node if scopes is not None and not any(f"'{name}'" in next(
-        (p.value for p in n.metadata_props if p.key == "pkg.torch.onnx.name_scopes"), "") for name in scopes)]
+    stay_float = [n.name for n in model.graph.node
+                  if scopes is not None and not any(in_scope(n, name) for name in scopes)]
     if scopes is not None and len(stay_float) == len(model.graph.node):
         raise ModelError(f"no node in the {'/'.join(scopes)} name scope (not a dtd-export model?)")
     ignored = nncf.IgnoredScope(names=stay_float) if scopes is not None else None

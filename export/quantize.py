@@ -34,6 +34,7 @@ import onnx
 from dtd_runtime.contract import build_metadata, parse_contract
 from dtd_runtime.errors import InputError, ModelError, UsageError, first_line
 from dtd_runtime.io import write_bytes_atomic
+from export.naming import in_scope
 from export.onnx_export import check_output_path, finalize, ort_session, read_metadata, run_session
 
 log = logging.getLogger(__name__)
@@ -157,8 +158,7 @@ def _scoped_matmuls(model_path: Path, scope: str) -> list[str]:
     for node in model.graph.node:
         if node.op_type != "MatMul":
             continue
-        scopes = next((p.value for p in node.metadata_props if p.key == "pkg.torch.onnx.name_scopes"), "")
-        if scope == "all" or "'net.encoder'" in scopes:
+        if scope == "all" or in_scope(node, "net.encoder"):
             names.append(node.name)
     if not names:
         raise ModelError(f"no MatMul nodes in scope {scope!r} in {str(model_path)!r} (not a dtd-export model?)")
