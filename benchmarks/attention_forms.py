@@ -264,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
         nncf[form] = file
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     from benchmarks.results_file import write_record
-    from dtd_runtime.bench import machine_info
+    from dtd_runtime.bench.latency import machine_info
 
     result = measure(args.model, threads=args.threads, runs=args.runs, block_runs=args.block_runs,
                      forms=tuple(args.forms), nncf=nncf)

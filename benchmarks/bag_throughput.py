@@ -46,11 +46,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dtd_runtime.bench import machine_info, machine_slug
+from dtd_runtime.bench.latency import machine_info, machine_slug
 from dtd_runtime.calibration import StereoCalibration
-from dtd_runtime.image import read_image
-from dtd_runtime.io import write_bytes_atomic, write_files_atomic
-from dtd_runtime.rosbag import process_bag
+from dtd_runtime.io.image import read_image
+from dtd_runtime.io.files import write_bytes_atomic, write_files_atomic
+from dtd_runtime.ros import process_bag
 from dtd_runtime.stereo import StereoDepth
 from tests.runtime import synthetic
 from tests.runtime.rosbag_fixtures import (LEFT, MS, RIGHT, camera_infos, scaled_rig, stereo_messages,

@@ -230,7 +230,7 @@ def main(argv=None) -> int:
     if args.runs < 1 or args.rounds < 1:
         p.error(f"--runs {args.runs} --rounds {args.rounds}: each must be at least 1")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    from dtd_runtime.bench import machine_info, machine_slug
+    from dtd_runtime.bench.latency import machine_info, machine_slug
 
     whole: dict[str, list[float]] = {}
     calls = whole_graph(args.model, args.threads) if args.whole else {}

@@ -62,7 +62,7 @@ def main(argv=None) -> int:
         mode, model, threads, cache = args.child
         print(json.dumps(start(mode, model, int(threads), cache)))
         return 0
-    from dtd_runtime.bench import machine_info, machine_slug
+    from dtd_runtime.bench.latency import machine_info, machine_slug
 
     results = {}
     for spec in args.mode:

@@ -50,7 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dtd_runtime.bench import machine_slug
+from dtd_runtime.bench.latency import machine_slug
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("DTD_SHARED", REPO.parent / "shared"))
@@ -60,7 +60,7 @@ log = logging.getLogger("benchmarks.int8_deviation")
 
 def time_session(session, left, right, runs: int) -> float:
     """Median seconds of ``runs`` onnxruntime calls after one warm-up."""
-    from dtd_runtime.bench import time_calls
+    from dtd_runtime.bench.latency import time_calls
     from export.onnx_export import run_session
 
     return time_calls(lambda: run_session(session, left, right), runs=runs, warmup=1).p50
@@ -75,7 +75,7 @@ class OpenVinoSession:
         self.backend = OpenVinoBackend(path, threads=threads, precision=precision)
 
     def run(self, output_names, feeds):
-        from dtd_runtime.contract import OUTPUT_NAMES
+        from dtd_runtime.model.contract import OUTPUT_NAMES
 
         assert list(output_names) == list(OUTPUT_NAMES)
         return self.backend.run_graph(feeds)
@@ -104,9 +104,9 @@ def load_gt_cases(folder: Path, height: int, width: int) -> list[tuple]:
     GT disparity px at the GT resolution, (w, h) of the image). So the contract's task figures are
     what ``dtd-eval`` and the mode table measure for the same mode."""
     from dtd_runtime.backends.base import network_feeds
-    from dtd_runtime.datasets import discover, load_gt_maps
-    from dtd_runtime.evaluation import read_pair
-    from dtd_runtime.image import pair_float_rgb
+    from dtd_runtime.evaluation.datasets import discover, load_gt_maps
+    from dtd_runtime.evaluation.evaluate import read_pair
+    from dtd_runtime.io.image import pair_float_rgb
     from dtd_runtime.stereo import network_input
 
     out = []
@@ -128,7 +128,7 @@ def task_errors(session, cases) -> dict:
     :func:`dtd_runtime.evaluation.evaluate` does, over each case's GT pixels with disparity > 0, the
     same pixels for every session; ``mean`` averages the cases alike."""
     from dtd_runtime.backends.base import network_outputs
-    from dtd_runtime.metrics import disparity_at, score_disparity
+    from dtd_runtime.evaluation.metrics import disparity_at, score_disparity
     from dtd_runtime.stereo import image_disparity
     from export.onnx_export import run_session
 
@@ -183,8 +183,8 @@ def nncf_quantization(path: Path) -> dict:
     """What the fast mode requires of a ``.nncf_int8.onnx`` file: its ``dtd.quantization_deviation``
     mode's first word ("static") and the whole tool line (NNCF version, preset, scope: another preset or
     scope is another configuration, with figures of its own)."""
-    from dtd_runtime.backends.model_file import read_model_file
-    from dtd_runtime.contract import parse_contract
+    from dtd_runtime.model.file import read_model_file
+    from dtd_runtime.model.contract import parse_contract
 
     q = parse_contract(read_model_file(path, 1)[1], source=str(path)).quantization_deviation
     return {"mode": str(q.get("mode", "")).replace(":", " ").split(" ")[0], "tool": str(q.get("tool", ""))}
@@ -352,7 +352,7 @@ def write_contract(out: Path, results: list[tuple[str, dict]], latency_args: lis
     import glob
 
     from dtd_runtime.fast import parse_contract_table
-    from dtd_runtime.io import write_bytes_atomic
+    from dtd_runtime.io.files import write_bytes_atomic
 
     latency: dict[str, list[str]] = {}
     for arg in latency_args:
@@ -534,7 +534,7 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out or REPO / "benchmarks" / "results" / (
         f"int8_deviation_{result['machine']}_{datetime.now(timezone.utc):%Y-%m-%d}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
-    from dtd_runtime.io import write_bytes_atomic
+    from dtd_runtime.io.files import write_bytes_atomic
 
     write_bytes_atomic(out, (json.dumps(result, indent=2, sort_keys=True) + "\n").encode())
     print(f"wrote {out}")

@@ -96,7 +96,7 @@ def serve(kind: str, path: str, threads: int, pair_file: str, dino: str | None, 
     """
     import time
 
-    from dtd_runtime.bench import peak_rss_mb
+    from dtd_runtime.bench.latency import peak_rss_mb
 
     z = np.load(pair_file)
     t0 = time.perf_counter()
@@ -155,7 +155,6 @@ LABELS = {"ort-fp32": "onnxruntime fp32 (plain graph)", "ort-fp32-mha": "onnxrun
           "ov-int8": "OpenVINO int8 (NNCF static QDQ of the fused file)",
           "ov-int8-bf16": "OpenVINO int8 (NNCF) + bf16 for the rest",
           "torch-fp32": "torch eager fp32", "torch-bf16": "torch eager bf16 autocast", "sgbm": "OpenCV SGBM (8-path)"}
-BF16_MODES = ("ov-bf16", "ov-bf16-encoder", "ov-int8-bf16", "torch-bf16")
 
 
 def _dev(r: dict) -> str:
@@ -228,7 +227,7 @@ def _models(args, tmp: Path) -> tuple[dict[str, str], dict[str, str], int]:
     from dtd_runtime.backends.openvino import import_openvino, native_bf16, openvino_version
 
     if openvino_version():  # optional extra [openvino]
-        from dtd_runtime.contract import ENCODER_OUTPUTS
+        from dtd_runtime.model.contract import ENCODER_OUTPUTS
 
         models["ov-fp32"] = models["ort-fp32-mha"]
         if args.ov_int8:
@@ -278,7 +277,7 @@ def main(argv=None) -> int:
         serve(w[0], w[1], int(w[2]), w[3], w[4] or None, w[5] or None)
         return 0
 
-    from dtd_runtime.bench import Timing, machine_info, machine_slug
+    from dtd_runtime.bench.latency import Timing, machine_info, machine_slug
 
     feeds = reference_feeds(192, 320)
     left, right = feeds["left"], feeds["right"]

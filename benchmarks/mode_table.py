@@ -43,7 +43,7 @@ def plan_rows(model: Path, *, untrained: Path | None = None, threads: int = 2, c
     :class:`~dtd_runtime.backends.capabilities.CpuCapabilities` (default: this CPU's)."""
     from dtd_runtime.backends import available_backends
     from dtd_runtime.backends.capabilities import cpu_capabilities
-    from dtd_runtime.evaluation import Method
+    from dtd_runtime.evaluation.evaluate import Method
     from dtd_runtime.fast import int8_path, resolve_fast
 
     caps = capabilities or cpu_capabilities()
@@ -90,7 +90,7 @@ def plan_rows(model: Path, *, untrained: Path | None = None, threads: int = 2, c
 
 def score(rows: list[dict], data: Path) -> dict[str, dict]:
     """Every runnable row on the task set ``data`` in one pass: row name -> its figures."""
-    from dtd_runtime.evaluation import evaluate
+    from dtd_runtime.evaluation.evaluate import evaluate
 
     methods = [r["method"] for r in rows if "method" in r]
     result = evaluate(methods, data, aggregation="dataset-bins")
@@ -141,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     import onnxruntime
 
     from dtd_runtime.backends.capabilities import cpu_capabilities
-    from dtd_runtime.bench import machine_slug
+    from dtd_runtime.bench.latency import machine_slug
 
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")

@@ -104,7 +104,7 @@ def main(argv=None) -> int:
     if not args.output:
         p.error("-o/--output is required (unless --inspect)")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    from dtd_runtime.contract import parse_contract
+    from dtd_runtime.model.contract import parse_contract
     from export.onnx_export import read_metadata
 
     contract = parse_contract(read_metadata(args.model), source=args.model)

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from dtd_runtime.bench import Timing
+from dtd_runtime.bench.latency import Timing
 
 LEVELS = {"disabled": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
           "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
@@ -137,7 +137,7 @@ def main(argv=None) -> int:
         print(f"{n:66s} start {results[n]['session_start_s']:.2f} s, p50 {results[n]['p50']:.3f} s, "
               f"p90 {results[n]['p90']:.3f} s, {results[n]['ratio_to_first']:.3f}x")
     if args.json:
-        from dtd_runtime.bench import machine_info
+        from dtd_runtime.bench.latency import machine_info
 
         Path(args.json).write_text(json.dumps({"model": args.model, "runtime": "openvino" if args.openvino else
                                                "onnxruntime", "threads": args.threads, "runs": args.runs,

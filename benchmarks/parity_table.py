@@ -85,8 +85,8 @@ def main(argv=None) -> int:
         print(f"parity_table: error: {args.reference / 'dtd_reference.npz'} not found (--reference)", file=sys.stderr)
         return 2
 
-    from dtd_runtime.bench import machine_info, machine_slug
-    from dtd_runtime.io import write_bytes_atomic
+    from dtd_runtime.bench.latency import machine_info, machine_slug
+    from dtd_runtime.io.files import write_bytes_atomic
 
     result = measure(args.reference, args.threads)
     result.update(machine=machine_info(), date=date.today().isoformat(),

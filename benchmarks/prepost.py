@@ -68,7 +68,7 @@ def main(argv=None) -> int:
         print(f"| {r['size']} | {r['input']} | {m['rectify']:.1f} | {m['preprocess']:.1f} | {m['postprocess']:.1f} | "
               f"{m['depth']:.1f} | {m['around_network']:.1f} |")
     if args.json:
-        from dtd_runtime.bench import machine_info
+        from dtd_runtime.bench.latency import machine_info
 
         Path(args.json).write_text(json.dumps({"machine": machine_info(), "threads": args.threads, "runs": args.runs,
                                                "rows": rows, "command": "python -m benchmarks.prepost " +

@@ -341,7 +341,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--check", action="store_true", help="exit 1 if a table is out of date; write nothing")
     args = p.parse_args(argv)
-    from dtd_runtime.io import write_bytes_atomic
+    from dtd_runtime.io.files import write_bytes_atomic
 
     stale = []
     for path, tables in TABLES.items():

@@ -3,8 +3,8 @@
     python benchmarks/sgm_accuracy.py [--data DIR] [--num-disparities N] [--out FILE]
 
 For each case of ``index.json`` with GT: the pair is read with
-:func:`dtd_runtime.image.read_image`, the GT decoded per its manifest's
-``ground_truth.format`` with :func:`dtd_runtime.gt.read_gt` (0 = invalid),
+:func:`dtd_runtime.io.image.read_image`, the GT decoded per its manifest's
+``ground_truth.format`` with :func:`dtd_runtime.io.gt.read_gt` (0 = invalid),
 and ``StereoDepth(backend="sgm")`` (default :class:`~dtd_runtime.sgm.SGMParams`)
 predicts disparity. Scored on pixels valid in both GT and prediction:
 EPE (mean |d - d_gt|, px) and bad-3 (share with error > 3 px); ``coverage``
@@ -27,8 +27,8 @@ from pathlib import Path
 import numpy as np
 
 from dtd_runtime import __version__
-from dtd_runtime.gt import read_gt
-from dtd_runtime.image import read_image
+from dtd_runtime.io.gt import read_gt
+from dtd_runtime.io.image import read_image
 from dtd_runtime.sgm import SGMParams
 from dtd_runtime.stereo import StereoDepth
 
@@ -90,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
               "date": date, "machine": machine, "platform": platform.platform(), "cpu_count": os.cpu_count(),
               "dtd_runtime": __version__, "sgm_params": params.__dict__, "cases": rows}
     out.parent.mkdir(parents=True, exist_ok=True)
-    from dtd_runtime.io import write_bytes_atomic
+    from dtd_runtime.io.files import write_bytes_atomic
 
     write_bytes_atomic(out, (json.dumps(record, indent=1) + "\n").encode())
     print(markdown(rows))

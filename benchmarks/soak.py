@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dtd_runtime.bench import current_rss_mb, machine_info, peak_rss_mb, synthetic_pair
+from dtd_runtime.bench.latency import current_rss_mb, machine_info, peak_rss_mb, synthetic_pair
 from dtd_runtime.calibration import StereoCalibration
 from dtd_runtime.errors import DTDError
 from dtd_runtime.stereo import StereoDepth

@@ -117,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     from benchmarks.results_file import write_record
-    from dtd_runtime.bench import machine_info
+    from dtd_runtime.bench.latency import machine_info
 
     result = time_parts(args.model, threads=args.threads, runs=args.runs, precisions=tuple(args.precisions))
     record = {"benchmark": "split_timing", "machine": machine_info(), "model": str(args.model),

@@ -212,7 +212,7 @@ def main(argv=None) -> int:
     tf = sum(flops.values()) / 1e9
     print(f"{'total (kernel time)':36s} {total_t * 1e3:9.1f} {'':7s} {tf:8.2f} {tf / total_t if total_t else 0:8.1f}")
     if args.json:
-        from dtd_runtime.bench import machine_info
+        from dtd_runtime.bench.latency import machine_info
 
         Path(args.json).write_text(json.dumps({"model": args.model, "backend": args.backend,
                                                "precision": args.precision, "threads": args.threads, "runs": args.runs,

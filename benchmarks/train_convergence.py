@@ -27,7 +27,7 @@ from pathlib import Path
 
 import torch
 
-from dtd_runtime.io import write_bytes_atomic
+from dtd_runtime.io.files import write_bytes_atomic
 from export.config import DTDConfig
 from export.synthetic import SyntheticStereo
 from export.train import TrainConfig, train

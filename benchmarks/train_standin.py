@@ -55,7 +55,7 @@ from pathlib import Path
 import torch
 from torch.utils.data import ConcatDataset
 
-from dtd_runtime.io import atomic_output, write_bytes_atomic
+from dtd_runtime.io.files import atomic_output, write_bytes_atomic
 from export.checkpoints import PACKAGE_FORMAT, read_package_checkpoint, save_checkpoint
 from export.config import DTDConfig
 from export.data import CaseFolders

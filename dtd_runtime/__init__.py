@@ -16,7 +16,7 @@ from dtd_runtime.errors import (
     UsageError,
 )
 
-__version__ = "0.1.0"
+from dtd_runtime._version import __version__
 
 logging.getLogger(__name__).addHandler(logging.NullHandler())
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 #: default limit on an input image (``read_image``, ``StereoDepth(max_pixels=...)``, ``--max-pixels``)
 DEFAULT_MAX_PIXELS = 50_000_000
-#: largest GT map accepted (``dtd_runtime.gt``)
+#: largest GT map accepted (``dtd_runtime.io.gt``)
 MAX_GT_PIXELS = 100_000_000
 #: largest PFM accepted (``dtd_runtime.io.decode_pfm``)
 MAX_PFM_PIXELS = 100_000_000

@@ -8,7 +8,7 @@ OpenCV samples: ``P1 = 8 * cn * block_size**2`` for disparity changes of
 1 px and ``P2 = 32 * cn * block_size**2`` for larger jumps.
 
 StereoSGBM matches 8-bit images only: inputs are normalised to [0, 1] first
-(:func:`dtd_runtime.image.to_float_rgb`) and quantised to 8-bit gray, so a
+(:func:`dtd_runtime.io.image.to_float_rgb`) and quantised to 8-bit gray, so a
 16-bit input loses its low bits here (the ONNX backend keeps them).
 
 A new matcher is created per call: OpenCV's matcher keeps scratch buffers on

@@ -5,7 +5,7 @@ Pipeline of :meth:`StereoDepth.predict`:
 1. check the pair (numpy uint8/uint16/float, gray/RGB/RGBA, same size,
    at least ``MIN_SIDE`` px, at most ``max_pixels``);
 2. rectify with the calibration's maps when it describes a raw rig;
-3. normalise to float RGB [0, 1] (:func:`dtd_runtime.image.pair_float_rgb`;
+3. normalise to float RGB [0, 1] (:func:`dtd_runtime.io.image.pair_float_rgb`;
    a uint16 pair shares one bit depth);
 4. crop the bottom ``crop_bottom`` fraction of rows (e.g. 0.2 drops a car
    bonnet, as the DTD authors keep the top 4/5 of RobotCar frames);
@@ -31,14 +31,15 @@ from typing import TYPE_CHECKING, Mapping, Sequence
 import cv2
 import numpy as np
 
-from dtd_runtime.backends import backend_info, check_providers, new_backend, resolve_precision
+from dtd_runtime.backends import backend_info, check_fast_providers, check_providers, new_backend, resolve_precision
 from dtd_runtime.backends.base import NetworkBackend
 from dtd_runtime.backends.providers import ProviderSpec
 from dtd_runtime.calibration import StereoCalibration
-from dtd_runtime.contract import FAST
+from dtd_runtime.model.contract import FAST
 from dtd_runtime.errors import InputError, UsageError
+from dtd_runtime.fast import new_fast_backend
 from dtd_runtime.geometry import disparity_to_depth, resize_disparity
-from dtd_runtime.image import check_image, pair_float_rgb
+from dtd_runtime.io.image import check_image, pair_float_rgb
 from dtd_runtime.limits import DEFAULT_MAX_PIXELS
 from dtd_runtime.sgm import SGMParams, sgm_disparity
 
@@ -181,9 +182,13 @@ class StereoDepth:
         #: the network backend (None for SGM), from :func:`dtd_runtime.backends.new_backend`
         self.network: NetworkBackend | None = None
         if model is not None:
-            self.network = new_backend(backend if precision == FAST else backend or "onnx", model, threads=threads,
-                                       precision=precision, providers=providers, cache_dir=cache_dir,
-                                       fast_contract=fast_contract)
+            if precision == FAST:
+                check_fast_providers(providers)
+                self.network = new_fast_backend(model, backend=backend, threads=threads, cache_dir=cache_dir,
+                                                contract=fast_contract)
+            else:
+                self.network = new_backend(backend or "onnx", model, threads=threads, precision=precision,
+                                           providers=providers, cache_dir=cache_dir)
         #: the registry name of the backend that runs: one of dtd_runtime.backends.BACKENDS
         self.backend = "sgm" if self.network is None else self.network.name
         #: "fp32"/"int8" (the model file's, onnxruntime), "fp32"/"bf16"/"bf16-encoder" (OpenVINO) or "classical" (SGM)

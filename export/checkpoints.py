@@ -20,9 +20,9 @@ from typing import Any, Mapping
 
 import torch
 
-from dtd_runtime.contract import WEIGHTS
+from dtd_runtime.model.contract import WEIGHTS
 from dtd_runtime.errors import ModelError, UsageError, first_line
-from dtd_runtime.io import atomic_output
+from dtd_runtime.io.files import atomic_output
 from export.config import DTDConfig
 
 log = logging.getLogger(__name__)

@@ -157,7 +157,7 @@ def _load(args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> list[Path]:
     """Do the export; return the written paths."""
-    from dtd_runtime.io import atomic_output
+    from dtd_runtime.io.files import atomic_output
     from export.onnx_export import build_onnx
 
     out, derived = _check_args(args)

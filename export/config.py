@@ -13,7 +13,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
-from dtd_runtime import robotcar
+from dtd_runtime.evaluation import robotcar
 from dtd_runtime.errors import UsageError
 
 #: ImageNet statistics DINO was trained with (train.py feeds them; test.py does not)

@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 import torch
 
-from dtd_runtime import robotcar
+from dtd_runtime.evaluation import robotcar
 from dtd_runtime.errors import CalibrationError, InputError, UsageError
 from export.losses import reference_intrinsics
 

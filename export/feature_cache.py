@@ -48,7 +48,7 @@ import torch
 from torch.utils.data import Dataset
 
 from dtd_runtime.errors import InputError, OutputError, UsageError
-from dtd_runtime.io import atomic_output, write_bytes_atomic
+from dtd_runtime.io.files import atomic_output, write_bytes_atomic
 
 log = logging.getLogger(__name__)
 

@@ -13,7 +13,7 @@ import os
 from dataclasses import dataclass, field
 from typing import Any
 
-from dtd_runtime.contract import WEIGHTS
+from dtd_runtime.model.contract import WEIGHTS
 from dtd_runtime.errors import UsageError
 from export.checkpoints import Checkpoint, load_encoder_for_checkpoint, load_encoder_weights, load_head_weights
 from export.config import DTDConfig

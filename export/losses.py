@@ -47,14 +47,14 @@ from collections.abc import Sequence
 import torch
 import torch.nn.functional as F
 
-from dtd_runtime import robotcar
+from dtd_runtime.evaluation import robotcar
 from dtd_runtime.errors import InputError, UsageError
 from export.matching import right_of_query
 
 #: the two disparity-unit conventions a loss (and a checkpoint) can be trained in
 UNITS = ("reference", "pixels")
 
-# RobotCar Bumblebee XB3 wide pair at 1280x960 (dtd_runtime.robotcar), as the authors' RobotCar loader hard-codes it
+# RobotCar Bumblebee XB3 wide pair at 1280x960 (dtd_runtime.evaluation.robotcar), as the authors' RobotCar loader hard-codes it
 ROBOTCAR_FX = robotcar.FX_PX  # px, fx = fy
 ROBOTCAR_CX = robotcar.CX_PX  # px
 ROBOTCAR_CY = robotcar.CY_PX  # px at 960 rows; the loader multiplies it by 4/5 for the 768 kept rows

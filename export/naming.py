@@ -1,7 +1,7 @@
 """Contract naming of an exported graph: the tensors a split runtime cuts at.
 
 :func:`name_encoder_outputs` renames the two encoder features the head reads to
-:data:`dtd_runtime.contract.ENCODER_OUTPUTS` (coarse, fine), so OpenVINO's ``bf16-encoder``
+:data:`dtd_runtime.model.contract.ENCODER_OUTPUTS` (coarse, fine), so OpenVINO's ``bf16-encoder``
 precision can run the encoder in bf16 and the head in fp32. Names only: the maths is unchanged.
 """
 
@@ -12,7 +12,7 @@ import math
 
 import onnx
 
-from dtd_runtime.contract import ENCODER_OUTPUTS
+from dtd_runtime.model.contract import ENCODER_OUTPUTS
 
 log = logging.getLogger(__name__)
 

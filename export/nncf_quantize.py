@@ -163,11 +163,11 @@ def quantize_model(model, feeds: Sequence[dict[str, np.ndarray]], *, scope: str 
 
 
 def write_int8(quantized, contract, out_path: str | os.PathLike, info: dict[str, Any], source_name: str) -> tuple[Path, int]:
-    """Write ``quantized`` atomically with the fp32 file's ``contract`` (``dtd_runtime.contract.parse_contract``
+    """Write ``quantized`` atomically with the fp32 file's ``contract`` (``dtd_runtime.model.contract.parse_contract``
     of it), ``dtd.precision = "int8"`` and ``dtd.quantization_deviation = {"mode": MODE, **info}``;
     ``source_name``: the fp32 model's name in the description. Returns (path, bytes written)."""
-    from dtd_runtime.contract import build_metadata
-    from dtd_runtime.io import write_bytes_atomic
+    from dtd_runtime.model.contract import build_metadata
+    from dtd_runtime.io.files import write_bytes_atomic
     from export.onnx_export import check_output_path, finalize
 
     target = check_output_path(out_path)
@@ -198,7 +198,7 @@ def quantize_nncf(fp32_path: str | os.PathLike, out_path: str | os.PathLike, *,
     """
     import onnx
 
-    from dtd_runtime.contract import parse_contract
+    from dtd_runtime.model.contract import parse_contract
     from export.onnx_export import check_output_path, read_metadata
     from export.quantize import quantized_ops
 

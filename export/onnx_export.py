@@ -1,6 +1,6 @@
 """ONNX export of the DTD network: one self-contained file the torch-free runtime can run.
 
-The graph (contract in :mod:`dtd_runtime.contract`): inputs ``left``, ``right`` of shape
+The graph (contract in :mod:`dtd_runtime.model.contract`): inputs ``left``, ``right`` of shape
 (1, 3, H, W), RGB float32 in [0, 1] (the checkpoint's input normalisation happens inside
 the graph); outputs ``disparity`` (1, 1, H, W) in pixels of the network input, positive,
 left-referenced (the raw output times ``config.px_per_unit(W)``, a constant of the graph),
@@ -34,9 +34,9 @@ import torch
 from torch import nn
 
 from dtd_runtime import __version__
-from dtd_runtime.contract import INPUT_NAMES, OUTPUT_NAMES, WEIGHTS, build_metadata
+from dtd_runtime.model.contract import INPUT_NAMES, OUTPUT_NAMES, WEIGHTS, build_metadata
 from dtd_runtime.errors import ModelError, OutputError, UsageError, first_line
-from dtd_runtime.io import write_bytes_atomic
+from dtd_runtime.io.files import write_bytes_atomic
 from export.loading import LoadedModel
 from export.model import DTDNet
 from export.naming import name_encoder_outputs

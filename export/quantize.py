@@ -31,9 +31,9 @@ from typing import Any, Sequence
 import numpy as np
 import onnx
 
-from dtd_runtime.contract import build_metadata, parse_contract
+from dtd_runtime.model.contract import build_metadata, parse_contract
 from dtd_runtime.errors import InputError, ModelError, UsageError, first_line
-from dtd_runtime.io import write_bytes_atomic
+from dtd_runtime.io.files import write_bytes_atomic
 from export.naming import in_scope
 from export.onnx_export import check_output_path, finalize, ort_session, read_metadata, run_session
 

@@ -278,8 +278,8 @@ def write_cases(root, dataset: "SyntheticStereo", focal_px: float, baseline_m: f
     Z = fx * baseline / d). Returns the case names."""
     from pathlib import Path
 
-    from dtd_runtime.io import write_bytes_atomic
-    from dtd_runtime.outputs import encode_pfm
+    from dtd_runtime.io.files import write_bytes_atomic
+    from dtd_runtime.io.outputs import encode_pfm
 
     names = []
     for i in range(len(dataset)):

@@ -41,7 +41,7 @@ from torch.utils.data import DataLoader, Dataset, Subset
 from torch.utils.data.distributed import DistributedSampler
 
 from dtd_runtime.errors import OutputError, UsageError
-from dtd_runtime.progress import progress_bar
+from dtd_runtime.io.progress import progress_bar
 from export.checkpoints import (Checkpoint, load_encoder_for_checkpoint, load_head_weights, read_package_checkpoint,
                                 save_checkpoint)
 from export.config import DTDConfig

@@ -1,8 +1,8 @@
 """What every network backend shares: the file checks, the contract, the graph check and ``run``.
 
-A backend runs an exported DTD ONNX model (graph contract in :mod:`dtd_runtime.contract`).
+A backend runs an exported DTD ONNX model (graph contract in :mod:`dtd_runtime.model.contract`).
 :class:`NetworkBackend` does, in this order: the file checks of
-:func:`dtd_runtime.backends.model_file.read_model_file` (missing, empty, not ONNX, truncated,
+:func:`dtd_runtime.model.file.read_model_file` (missing, empty, not ONNX, truncated,
 external data outside the model folder), the metadata contract (read from the protobuf, so the
 same for every backend), the backend's own loading (:meth:`NetworkBackend._load`), and the check
 that the loaded graph has inputs ``left``/``right`` of shape (1, 3, H, W) float32 at the
@@ -18,16 +18,13 @@ from __future__ import annotations
 import os
 from abc import ABC, abstractmethod
 from pathlib import Path
-from typing import TYPE_CHECKING, ClassVar, NamedTuple, Sequence
+from typing import Any, ClassVar, NamedTuple, Sequence
 
 import numpy as np
 
-from dtd_runtime.contract import INPUT_NAMES, OUTPUT_NAMES, ModelContract, parse_contract
+from dtd_runtime.model.contract import INPUT_NAMES, OUTPUT_NAMES, ModelContract, parse_contract
 from dtd_runtime.errors import DTDError, ModelError, first_line
-from dtd_runtime.backends.model_file import read_model_file
-
-if TYPE_CHECKING:
-    from dtd_runtime.fast import FastChoice
+from dtd_runtime.model.file import read_model_file
 
 
 class Port(NamedTuple):
@@ -66,7 +63,7 @@ class NetworkBackend(ABC):
     provider: str = ""
     #: with ``new_backend(..., precision="fast")``: what the fast mode chose and why
     #: (:class:`dtd_runtime.fast.FastChoice`); None for an explicit precision
-    fast_choice: "FastChoice | None" = None
+    fast_choice: Any = None
 
     def __init__(self, path: str | os.PathLike, *, threads: int = 2, precision: str | None = None) -> None:
         p, meta = read_model_file(path, threads)

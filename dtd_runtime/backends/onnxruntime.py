@@ -11,7 +11,7 @@ One ``InferenceSession`` per instance, ``intra_op_num_threads`` set explicitly,
 
 ``cache_dir`` (default None: no cache): with the CPU provider alone, the graph after
 onnxruntime's optimisations is saved there once (``ort-<key>.onnx``, key: model SHA-256,
-onnxruntime version, optimisation level, providers, CPU; :mod:`dtd_runtime.backends.model_cache`)
+onnxruntime version, optimisation level, providers, CPU; :mod:`dtd_runtime.model.cache`)
 and later sessions load it with graph optimisations off, which shortens session start. The
 results are those of the uncached session (tested). An unusable entry is rebuilt. With other
 providers the cache is not used (their own caches, e.g. ``--trt-cache``, apply).
@@ -27,9 +27,9 @@ import numpy as np
 import onnxruntime as ort
 
 from dtd_runtime.backends.base import NetworkBackend, Port
-from dtd_runtime.backends.model_cache import cache_folder, cache_key, cpu_signature, discard, file_sha256
+from dtd_runtime.model.cache import cache_folder, cache_key, cpu_signature, discard, file_sha256
 from dtd_runtime.backends.providers import ProviderSpec, active_provider, resolve_providers
-from dtd_runtime.contract import OUTPUT_NAMES
+from dtd_runtime.model.contract import OUTPUT_NAMES
 from dtd_runtime.errors import ModelError, first_line
 
 log = logging.getLogger(__name__)

@@ -20,15 +20,15 @@ MultiHeadAttention / BiasGelu / Gelu nodes of the default export itself.
   propagation, refinement) in f32. Two compiled models, one call.
 
 Both bf16 modes are approximations: measure their deviation on your data with
-your weights (``python -m benchmarks.int8_deviation --variants
-noise:0.5,openvino:bf16-encoder``) before using them. They are refused on CPUs
+your weights (``dtd-bench --contract OUT.json --model M.onnx --data HELD_BACK`` scores
+every mode against fp32) before using them. They are refused on CPUs
 without native bf16 (where OpenVINO would emulate or silently fall back).
 
 ``cache_dir`` (default None: no cache): OpenVINO's ``CACHE_DIR``, in
 ``<cache_dir>/openvino/<model SHA-256 + OpenVINO version>`` (the file's own folder, so an edited
 model file never meets the blob of its old content); later compiles import the blob instead of
 compiling (``cache_hit``). Results are those of a fresh compile (tested); a corrupt blob is
-recompiled by OpenVINO itself (tested). :mod:`dtd_runtime.backends.model_cache`.
+recompiled by OpenVINO itself (tested). :mod:`dtd_runtime.model.cache`.
 
 One compiled model per instance, ``INFERENCE_NUM_THREADS`` = ``threads``,
 one stream, latency hint. ``run`` is thread-safe: each call takes an idle
@@ -46,8 +46,8 @@ from typing import Any, Sequence
 import numpy as np
 
 from dtd_runtime.backends.base import NetworkBackend, Port
-from dtd_runtime.backends.model_cache import cache_folder, cache_key, file_sha256
-from dtd_runtime.contract import ENCODER_OUTPUTS, OUTPUT_NAMES, PRECISIONS
+from dtd_runtime.model.cache import cache_folder, cache_key, file_sha256
+from dtd_runtime.model.contract import ENCODER_OUTPUTS, OUTPUT_NAMES, PRECISIONS, quantization_matches
 from dtd_runtime.errors import ModelError, UsageError, require_extra
 
 #: precision -> OpenVINO INFERENCE_PRECISION_HINT of (encoder, head); head None: one graph
@@ -63,8 +63,6 @@ def static_int8(contract) -> bool:
     """True for a static QDQ int8 file (``dtd.quantization_deviation`` mode "static ...": NNCF, or
     ``dtd-export --quantize int8 --calibration-images``), whose int8 MatMuls OpenVINO keeps in int8 under
     the bf16 hint, the other ops in bf16 (timed and judged with the NNCF file: benchmarks/README.md)."""
-    from dtd_runtime.fast import quantization_matches  # lazy: fast imports the backends
-
     return contract.precision == "int8" and quantization_matches(contract.quantization_deviation or {}, {"mode": "static"})
 
 

@@ -1,4 +1,4 @@
-"""``dtd-infer --bag``: the ROS bag options of dtd-infer and their run (:func:`dtd_runtime.rosbag.process_bag`).
+"""``dtd-infer --bag``: the ROS bag options of dtd-infer and their run (:func:`dtd_runtime.ros.process_bag`).
 
     dtd-infer --bag IN --left-topic T --right-topic T [--left-info-topic T --right-info-topic T |
               --calib FILE] --out-bag OUT [--output-ns /dtd] [--sync-tolerance-ms 5] [--copy-input]
@@ -59,7 +59,7 @@ def check_bag_arguments(args: argparse.Namespace) -> None:
 def run_bag(args: argparse.Namespace, calibration: StereoCalibration | None,
             make_engine: Callable[[], StereoDepth]) -> int:
     """Run one bag; summary on stdout; exit 0, or the code of the skipped pairs' errors."""
-    from dtd_runtime.rosbag import process_bag, require_rosbags
+    from dtd_runtime.ros import process_bag, require_rosbags
 
     require_rosbags()  # before loading a model
     engine = make_engine()

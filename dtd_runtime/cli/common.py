@@ -16,7 +16,7 @@ from typing import Callable, Iterator, Sequence
 
 from dtd_runtime.backends import BACKENDS
 from dtd_runtime.backends.providers import PROVIDER_NAMES, providers_from_cli
-from dtd_runtime.contract import FAST, REQUESTED_PRECISIONS
+from dtd_runtime.model.contract import FAST, REQUESTED_PRECISIONS
 from dtd_runtime.errors import DTDError, UsageError
 
 
@@ -41,8 +41,8 @@ def add_precision_arguments(p: argparse.ArgumentParser) -> None:
                    help="; ".join(f"{name}: {what}" for name, what in REQUESTED_PRECISIONS.items()).replace("%", "%%")
                    + " (default fp32; the bf16 modes are approximations; fast says what it chose on stderr)")
     p.add_argument("--fast-contract", metavar="FILE",
-                   help="with --precision fast: contract table measured on your model (python -m "
-                   "benchmarks.int8_deviation --write-contract; default: the package's, measured on the stand-in)")
+                   help="with --precision fast: contract table measured on your model (dtd-bench --contract; "
+                   "default: the package's, measured on the stand-in)")
     p.add_argument("--cache-dir", metavar="DIR",
                    help="compiled-model cache folder (OpenVINO CACHE_DIR, onnxruntime's optimised model): "
                    "faster restarts")

@@ -9,13 +9,13 @@ Methods (any number, scored in one pass on identical GT pixels):
 - ``--pred preds.npy --gt gt.npy``: the authors' format, disparities [N, h, w] in their units
   (depth = ``--scale-factor`` / (disp + 1e-6), default 23.998) and GT depths [N, H, W]; no ``--data``.
 
-Disparity metrics (EPE px, bad-1 %, bad-3 %; :data:`dtd_runtime.metrics.DISPARITY_METRIC_NAMES`) are
+Disparity metrics (EPE px, bad-1 %, bad-3 %; :data:`dtd_runtime.evaluation.metrics.DISPARITY_METRIC_NAMES`) are
 scored beside the depth metrics wherever the GT is a disparity map (``n/a`` otherwise).
 
 Outputs: the table on stdout, ``--json``, ``--csv``, ``--plot`` (PNG: GT histogram over the bins and
 per-bin error curves per method; needs the ``[plot]`` extra). Errors are one line on stderr with the
 exit code of their class (:mod:`dtd_runtime.errors`); ``--debug`` adds tracebacks. The work is done by
-:mod:`dtd_runtime.evaluation` and :mod:`dtd_runtime.reporting`.
+:mod:`dtd_runtime.evaluation` and :mod:`dtd_runtime.evaluation.reporting`.
 """
 
 from __future__ import annotations
@@ -31,11 +31,11 @@ from typing import Sequence
 from dtd_runtime.cli.common import (ArgumentParser, add_precision_arguments, add_provider_arguments,
                                     check_fast_arguments, fast_choice_line, providers_from_args, run_cli)
 from dtd_runtime.backends import BACKENDS
-from dtd_runtime.contract import FAST, PRECISIONS
+from dtd_runtime.model.contract import FAST, PRECISIONS
 from dtd_runtime.errors import UsageError
-from dtd_runtime.evaluation import EvaluationResult, Method, evaluate, evaluate_authors_files, unique_names
-from dtd_runtime.metrics import AGGREGATIONS, AUTHORS_SCALE_FACTOR, EvalSettings
-from dtd_runtime.reporting import check_plot_path, format_table, write_reports
+from dtd_runtime.evaluation.evaluate import EvaluationResult, Method, evaluate, evaluate_authors_files, unique_names
+from dtd_runtime.evaluation.metrics import AGGREGATIONS, AUTHORS_SCALE_FACTOR, EvalSettings
+from dtd_runtime.evaluation.reporting import check_plot_path, format_table, write_reports
 
 LOG = logging.getLogger("dtd_runtime.cli.eval")
 #: precisions only OpenVINO runs: ``--precision bf16`` evaluates the model on OpenVINO

@@ -38,14 +38,14 @@ from dtd_runtime.backends import NETWORK_BACKENDS, backend_label, find_model
 from dtd_runtime.cli.bag import add_bag_arguments, check_bag_arguments, run_bag
 from dtd_runtime.cli.common import (ArgumentParser, add_backend_arguments, check_fast_arguments, fast_choice_line,
                                     providers_from_args, run_cli)
-from dtd_runtime.contract import FAST
+from dtd_runtime.model.contract import FAST
 from dtd_runtime.errors import DTDError, InputError, OutputError, UsageError, require_extra
-from dtd_runtime.image import read_image
+from dtd_runtime.io.image import read_image
 from dtd_runtime.limits import DEFAULT_MAX_PIXELS
-from dtd_runtime.outputs import (encode_disparity_png16, encode_mask_png, encode_npy, encode_ply, encode_preview_png,
+from dtd_runtime.io.outputs import (encode_disparity_png16, encode_mask_png, encode_npy, encode_ply, encode_preview_png,
                                  point_cloud)
-from dtd_runtime.io import write_files_atomic
-from dtd_runtime.progress import progress_bar, progress_write
+from dtd_runtime.io.files import write_files_atomic
+from dtd_runtime.io.progress import progress_bar, progress_write
 from dtd_runtime.sgm import SGMParams
 from dtd_runtime.stereo import StereoDepth, StereoResult
 

@@ -22,7 +22,7 @@ def tiny(tmp_path_factory):
 def test_task_errors_equal_the_evaluation_of_the_same_model(tiny):
     """fp32 on onnxruntime both ways: the same EPE, bad-1, bad-3 per case as dtd-eval's evaluate()."""
     from benchmarks.int8_deviation import load_gt_cases, task_errors
-    from dtd_runtime.evaluation import Method, evaluate
+    from dtd_runtime.evaluation.evaluate import Method, evaluate
     from export.onnx_export import ort_session
 
     model, cases = tiny

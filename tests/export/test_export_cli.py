@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from dtd_runtime import backends
-from dtd_runtime.contract import parse_contract
+from dtd_runtime.model.contract import parse_contract
 from dtd_runtime.errors import ModelError
 import export
 from export import checkpoints, onnx_export

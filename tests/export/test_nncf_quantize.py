@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from dtd_runtime.contract import parse_contract
+from dtd_runtime.model.contract import parse_contract
 from dtd_runtime.errors import ModelError, UsageError
 from dtd_runtime.fast import DEFAULT_CONTRACT, load_contract, quantization_matches
 from export.nncf_quantize import RECIPE, calibration_feeds, quantize_nncf, recipe

@@ -22,7 +22,7 @@ import torch
 import export
 from dtd_runtime import __version__
 from dtd_runtime.backends.capabilities import cpu_capabilities
-from dtd_runtime.contract import INPUT_NAMES, OUTPUT_NAMES, parse_contract
+from dtd_runtime.model.contract import INPUT_NAMES, OUTPUT_NAMES, parse_contract
 from dtd_runtime.errors import ModelError, OutputError, UsageError
 from export.checkpoints import sha256_file
 from export.cli import main as cli_main
@@ -105,7 +105,7 @@ def test_openvino_runs_the_same_file_within_1e3_px(full_none, reference, i):
 
 def test_encoder_outputs_are_named_and_split_exactly(tiny_onnx, monkeypatch):
     """dtd-export names the encoder/head boundary; OpenVINO's split there is the same maths."""
-    from dtd_runtime.contract import ENCODER_OUTPUTS
+    from dtd_runtime.model.contract import ENCODER_OUTPUTS
 
     model = onnx.load(str(tiny_onnx))
     shapes = {vi.name: [d.dim_value for d in vi.type.tensor_type.shape.dim] for vi in model.graph.value_info}
@@ -194,7 +194,7 @@ NO_TORCH = textwrap.dedent("""
     sys.modules["torch"] = None  # any "import torch" now raises ImportError
     import numpy as np
     import onnxruntime as ort
-    from dtd_runtime.contract import parse_contract
+    from dtd_runtime.model.contract import parse_contract
     for path in sys.argv[1:]:
         s = ort.InferenceSession(path, providers=["CPUExecutionProvider"])
         c = parse_contract(s.get_modelmeta().custom_metadata_map, source=path)

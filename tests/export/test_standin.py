@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from dtd_runtime.datasets import discover, load_gt_maps
+from dtd_runtime.evaluation.datasets import discover, load_gt_maps
 from dtd_runtime.errors import UsageError
 from export.config import DTDConfig
 from export.data import CaseFolders, load_rgb, to_tensor
@@ -160,7 +160,7 @@ def test_trained_encoder_blocks_reach_the_loaded_and_exported_model(tmp_path):
     pytest.importorskip("onnxruntime")
     import onnxruntime as ort
 
-    from dtd_runtime.contract import KEY_SOURCES
+    from dtd_runtime.model.contract import KEY_SOURCES
     from export.loading import load_model
     from export.onnx_export import export_onnx
     from export.train import TrainConfig, train

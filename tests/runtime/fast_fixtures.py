@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from dtd_runtime.backends.capabilities import CpuCapabilities
-from dtd_runtime.contract import ENCODER_OUTPUTS, KEY_PRECISION, KEY_QUANT_DEVIATION
+from dtd_runtime.model.contract import ENCODER_OUTPUTS, KEY_PRECISION, KEY_QUANT_DEVIATION
 from tests.runtime.onnx_fixtures import build_model, contract_metadata, onnx, write_model
 
 #: an Intel Xeon with AMX as last session's machine reported it

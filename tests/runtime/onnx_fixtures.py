@@ -8,7 +8,7 @@
 
 and ``mask`` = 1 everywhere (with ``mask_above=t``: 1 where the mean |left - right| > t,
 so a test controls the feature mask). ``metadata=True`` attaches
-:func:`dtd_runtime.contract.build_metadata`, a dict overrides/extends it,
+:func:`dtd_runtime.model.contract.build_metadata`, a dict overrides/extends it,
 ``None`` writes a model without the contract.
 """
 
@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from dtd_runtime import __version__
-from dtd_runtime.contract import build_metadata
+from dtd_runtime.model.contract import build_metadata
 
 onnx = pytest.importorskip("onnx")
 from onnx import TensorProto, helper, numpy_helper  # noqa: E402

@@ -12,7 +12,7 @@ from dtd_runtime.backends import (BACKENDS, NETWORK_BACKENDS, available_backends
                                   resolve_precision)
 from dtd_runtime.backends.base import NetworkBackend, Port
 from dtd_runtime.backends.onnxruntime import OnnxBackend
-from dtd_runtime.contract import PRECISIONS, REQUESTED_PRECISIONS
+from dtd_runtime.model.contract import PRECISIONS, REQUESTED_PRECISIONS
 from dtd_runtime.errors import ModelError, UsageError, first_line
 
 

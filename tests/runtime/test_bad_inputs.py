@@ -20,14 +20,14 @@ import pytest
 
 from tests.runtime.onnx_fixtures import contract_metadata, with_external_data, write_model
 from dtd_runtime import __version__
-from dtd_runtime.bench import synthetic_pair
+from dtd_runtime.bench.latency import synthetic_pair
 from dtd_runtime.calibration import StereoCalibration
 from dtd_runtime.cli.infer import main as infer_main
 from dtd_runtime.errors import (EXIT_CODES, CalibrationError, DTDError, InputError, ModelError, OutputError,
                                 UsageError)
-from dtd_runtime.gt import decode_gt, read_gt
-from dtd_runtime.image import decode_image, read_image, to_float_rgb
-from dtd_runtime.io import read_pfm
+from dtd_runtime.io.gt import decode_gt, read_gt
+from dtd_runtime.io.image import decode_image, read_image, to_float_rgb
+from dtd_runtime.io.files import read_pfm
 from dtd_runtime.backends.onnxruntime import OnnxBackend
 from dtd_runtime.sgm import SGMParams
 from dtd_runtime.stereo import StereoDepth
@@ -284,7 +284,7 @@ def test_checkpoint_with_code_payload_is_refused(layout, tmp_path, capsys, resto
 
 # ---------------------------------------------------------------- batches: no partial results
 def test_failure_mid_batch_keeps_finished_pairs_and_lists_the_failure(tmp_path, capsys, monkeypatch):
-    import dtd_runtime.io as dio
+    import dtd_runtime.io.files as dio
 
     lefts, rights = tmp_path / "L", tmp_path / "R"
     lefts.mkdir(), rights.mkdir()
@@ -336,7 +336,9 @@ def test_interrupt_exits_130(tmp_path, capsys, monkeypatch):
 
 # ---------------------------------------------------------------- library boundaries (each raised a stray error before)
 def _stray_cases(tmp: Path) -> dict:
-    from dtd_runtime import geometry, io as dio, outputs, sgm
+    from dtd_runtime import geometry, sgm
+    from dtd_runtime.io import files as dio
+    from dtd_runtime.io import outputs
 
     rgb = np.zeros((64, 200, 3), np.float32)
     return {

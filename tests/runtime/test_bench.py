@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from dtd_runtime.bench import Timing, synthetic_pair, time_calls
+from dtd_runtime.bench.latency import Timing, synthetic_pair, time_calls
 from dtd_runtime.cli.bench import main
 from dtd_runtime.errors import UsageError
 
@@ -62,7 +62,7 @@ def test_peak_rss_is_the_childs_own_not_the_parents():
 
     import numpy as np
 
-    from dtd_runtime.bench import peak_rss_mb
+    from dtd_runtime.bench.latency import peak_rss_mb
 
     ballast = np.ones(300 * 1024 * 1024 // 8)  # the parent holds 300 MiB when it forks
     code = "from dtd_runtime.bench import peak_rss_mb; print(peak_rss_mb())"

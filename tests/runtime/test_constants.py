@@ -3,9 +3,12 @@ the authors' code writes out."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
-from dtd_runtime import limits, robotcar
+from dtd_runtime import limits
+from dtd_runtime.evaluation import robotcar
 
 
 @pytest.mark.parametrize("height, kept", [(960, 768), (820, 656), (5, 4), (4, 3), (1, 0)])
@@ -24,7 +27,19 @@ def test_robotcar_conventions():
 
 
 def test_pixel_limits_in_one_place():
-    from dtd_runtime import gt, image, io, stereo
+    from dtd_runtime import stereo
+    from dtd_runtime.io import gt
+    from dtd_runtime.io import image
+    from dtd_runtime.io import files as io
 
     assert image.DEFAULT_MAX_PIXELS is limits.DEFAULT_MAX_PIXELS is stereo.DEFAULT_MAX_PIXELS
     assert gt.MAX_GT_PIXELS is limits.MAX_GT_PIXELS and io.MAX_PFM_PIXELS is limits.MAX_PFM_PIXELS
+
+
+def test_the_package_version_is_pyproject_s():
+    import tomllib
+
+    from dtd_runtime import __version__
+
+    project = tomllib.loads((Path(__file__).resolve().parents[2] / "pyproject.toml").read_text())["project"]
+    assert __version__ == project["version"]

@@ -11,7 +11,7 @@ import pytest
 
 from dtd_runtime.cli.eval import main
 from dtd_runtime.errors import EXIT_CODES, UsageError
-from dtd_runtime.metrics import DISPARITY_METRIC_NAMES, METRIC_NAMES
+from dtd_runtime.evaluation.metrics import DISPARITY_METRIC_NAMES, METRIC_NAMES
 from tests.fixtures import require_fixture
 
 
@@ -219,8 +219,8 @@ def test_plot_without_matplotlib_is_a_usage_error_naming_the_extra(dataset, tmp_
 
 
 def test_evaluate_from_python_matches_the_cli(dataset, tmp_path, capsys):
-    from dtd_runtime.evaluation import Method, evaluate
-    from dtd_runtime.reporting import format_table, render_plot, report_dict
+    from dtd_runtime.evaluation.evaluate import Method, evaluate
+    from dtd_runtime.evaluation.reporting import format_table, render_plot, report_dict
 
     data, good, noisy = dataset
     result = evaluate([Method.from_predictions(good), Method.from_predictions(noisy)], data, aggregation="per-image")

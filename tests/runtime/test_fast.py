@@ -15,7 +15,7 @@ import dtd_runtime.backends as backends
 from dtd_runtime import fast
 from dtd_runtime.backends import capabilities
 from dtd_runtime.backends.capabilities import CPU_CLASSES, FLAGS, CpuCapabilities, read_cpuinfo
-from dtd_runtime.contract import PRECISIONS
+from dtd_runtime.model.contract import PRECISIONS
 from dtd_runtime.errors import ModelError, UsageError
 from dtd_runtime.fast import FastContractError, load_contract, parse_contract_table, resolve_fast
 from dtd_runtime.stereo import StereoDepth
@@ -342,7 +342,7 @@ def test_one_info_line_says_what_and_why(tmp_path, contract, monkeypatch, caplog
     write_int8(tmp_path / "m.int8.onnx")
     with caplog.at_level(logging.INFO, logger="dtd_runtime"):
         engine = StereoDepth(model, precision="fast", fast_contract=contract)
-    lines = [r for r in caplog.records if r.name == "dtd_runtime.fast"]
+    lines = [r for r in caplog.records if r.name == "dtd_runtime.fast.resolve"]
     assert len(lines) == 1 and lines[0].levelno == logging.INFO
     msg = lines[0].getMessage()
     assert msg.startswith("precision=fast: fast = onnx int8 on m.int8.onnx (mode onnx-int8; CPU ") and want in msg

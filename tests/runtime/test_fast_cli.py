@@ -73,7 +73,7 @@ def test_eval_json_records_what_fast_chose(setup, tmp_path, capsys):
     runs = {m["method"]: m["run"] for m in json.loads(out.read_text())["methods"]}
     assert runs["m"]["fast"] == json.loads(json.dumps(choice.to_dict()))
     assert runs["m"]["model"] == choice.model and runs["m"]["precision"] == choice.precision
-    from dtd_runtime.evaluation import Method
+    from dtd_runtime.evaluation.evaluate import Method
 
     assert Method.sgm().describe() == {"model": None, "backend": "sgm", "precision": None, "threads": 2, "providers": None}
     assert "fast" not in Method.from_model(model).describe()

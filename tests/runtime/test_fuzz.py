@@ -31,14 +31,15 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from dtd_runtime import calibration as cal, calibration_yaml as cal_yaml
+from dtd_runtime import calibration as cal
+from dtd_runtime.calibration.formats import ros as cal_yaml
 from dtd_runtime.calibration import StereoCalibration
-from dtd_runtime.contract import REQUIRED_KEYS, build_metadata, parse_contract
+from dtd_runtime.model.contract import REQUIRED_KEYS, build_metadata, parse_contract
 from dtd_runtime.errors import DTDError
-from dtd_runtime.gt import decode_gt
-from dtd_runtime.image import decode_image
-from dtd_runtime.io import decode_pfm
-from dtd_runtime.outputs import encode_pfm
+from dtd_runtime.io.gt import decode_gt
+from dtd_runtime.io.image import decode_image
+from dtd_runtime.io.files import decode_pfm
+from dtd_runtime.io.outputs import encode_pfm
 
 EXAMPLES = int(os.environ.get("DTD_FUZZ_EXAMPLES", "60"))
 FUZZ = settings(max_examples=EXAMPLES, deadline=None, database=None, derandomize=EXAMPLES <= 100,

@@ -14,9 +14,9 @@ import pytest
 from hypothesis import given, settings as hsettings, strategies as st
 
 from dtd_runtime.errors import DTDError, InputError
-from dtd_runtime.datasets import discover, load_gt_depth
-from dtd_runtime.gt import ENCODINGS, decode_gt, guess_encoding, read_gt
-from dtd_runtime.outputs import encode_pfm
+from dtd_runtime.evaluation.datasets import discover, load_gt_depth
+from dtd_runtime.io.gt import ENCODINGS, decode_gt, guess_encoding, read_gt
+from dtd_runtime.io.outputs import encode_pfm
 
 DISP = np.array([[0.0, 10.5, 20.25], [40.0, 0.0, 63.75]], np.float32)
 

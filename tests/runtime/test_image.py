@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from dtd_runtime.errors import InputError
-from dtd_runtime.image import decode_image, header_size, pair_float_rgb, read_image, to_float_rgb, uint16_bits
-from dtd_runtime.io import write_bytes_atomic
-from dtd_runtime.outputs import colorize_disparity, encode_disparity_png16, encode_npy, encode_ply, point_cloud
+from dtd_runtime.io.image import decode_image, header_size, pair_float_rgb, read_image, to_float_rgb, uint16_bits
+from dtd_runtime.io.files import write_bytes_atomic
+from dtd_runtime.io.outputs import colorize_disparity, encode_disparity_png16, encode_npy, encode_ply, point_cloud
 
 
 def _png_header_only(w: int, h: int) -> bytes:

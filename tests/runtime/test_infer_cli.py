@@ -239,7 +239,7 @@ def test_debug_shows_traceback(tmp_path, capsys):
 
 def test_failure_mid_write_leaves_nothing(moto, tmp_path, capsys, monkeypatch):
     d, _, _ = moto
-    import dtd_runtime.io as dio
+    import dtd_runtime.io.files as dio
 
     real = dio.os.replace
     calls = []

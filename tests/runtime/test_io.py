@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from dtd_runtime.errors import InputError, OutputError
-from dtd_runtime.io import atomic_output, decode_pfm, read_pfm, write_bytes_atomic
-from dtd_runtime.outputs import encode_pfm
+from dtd_runtime.io.files import atomic_output, decode_pfm, read_pfm, write_bytes_atomic
+from dtd_runtime.io.outputs import encode_pfm
 
 
 @pytest.mark.parametrize("shape", [(4, 5), (3, 7, 3), (1, 1)])

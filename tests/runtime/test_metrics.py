@@ -11,7 +11,7 @@ from hypothesis import given, settings as hsettings, strategies as st
 from hypothesis.extra.numpy import arrays
 
 from dtd_runtime.errors import InputError, UsageError
-from dtd_runtime.metrics import (
+from dtd_runtime.evaluation.metrics import (
     DISPARITY_METRIC_NAMES,
     METRIC_NAMES,
     DepthEvaluator,
@@ -26,7 +26,7 @@ from dtd_runtime.metrics import (
     score_disparity,
     score_image,
 )
-from dtd_runtime.image import resize_bilinear
+from dtd_runtime.io.image import resize_bilinear
 from tests.fixtures import require_fixture
 
 REL = 1e-6

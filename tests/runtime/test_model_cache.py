@@ -1,4 +1,4 @@
-"""``cache_dir=``: the compiled-model cache of both network backends (dtd_runtime.backends.model_cache).
+"""``cache_dir=``: the compiled-model cache of both network backends (dtd_runtime.model.cache).
 
 Results with the cache equal those without it, on a miss and on a hit; an unusable entry is
 rebuilt, never fatal; an edited model file never meets its old entry; a bad ``cache_dir`` is a
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from tests.runtime.onnx_fixtures import contract_metadata, write_model
-from dtd_runtime.backends import model_cache
+from dtd_runtime.model import cache as model_cache
 from dtd_runtime.backends.onnxruntime import OnnxBackend
 from dtd_runtime.errors import UsageError
 

@@ -14,9 +14,9 @@ SCRIPT = textwrap.dedent("""
     import sys
     sys.modules["torch"] = None  # any "import torch" now raises ImportError
     import numpy as np
-    import dtd_runtime, dtd_runtime.calibration, dtd_runtime.geometry, dtd_runtime.image, dtd_runtime.io
-    import dtd_runtime.backends.onnxruntime, dtd_runtime.progress, dtd_runtime.sgm, dtd_runtime.stereo, dtd_runtime.cli.infer
-    import dtd_runtime.datasets, dtd_runtime.evaluation, dtd_runtime.outputs, dtd_runtime.reporting, dtd_runtime.cli.eval
+    import dtd_runtime, dtd_runtime.calibration, dtd_runtime.geometry, dtd_runtime.io.image, dtd_runtime.io
+    import dtd_runtime.backends.onnxruntime, dtd_runtime.io.progress, dtd_runtime.sgm, dtd_runtime.stereo, dtd_runtime.cli.infer
+    import dtd_runtime.evaluation.datasets, dtd_runtime.evaluation, dtd_runtime.io.outputs, dtd_runtime.evaluation.reporting, dtd_runtime.cli.eval
     from dtd_runtime.stereo import StereoDepth
     from dtd_runtime.calibration import StereoCalibration
     rng = np.random.default_rng(0)
@@ -52,7 +52,7 @@ def test_top_level_exports_are_lazy():
     import dtd_runtime
 
     assert dtd_runtime.StereoDepth.__name__ == "StereoDepth"
-    assert dtd_runtime.StereoCalibration.__module__ == "dtd_runtime.calibration"
+    assert dtd_runtime.StereoCalibration.__module__ == "dtd_runtime.calibration.core"
     import pytest
 
     with pytest.raises(AttributeError):

@@ -15,7 +15,7 @@ from tests.runtime.onnx_fixtures import build_model, contract_metadata, write_mo
 from dtd_runtime.backends import openvino as openvino_backend
 from dtd_runtime.calibration import StereoCalibration
 from dtd_runtime.errors import ModelError, UsageError
-from dtd_runtime.backends.model_file import model_metadata
+from dtd_runtime.model.file import model_metadata
 from dtd_runtime.stereo import StereoDepth
 
 ov = pytest.importorskip("openvino")

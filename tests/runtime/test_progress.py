@@ -6,7 +6,7 @@ import io
 
 import pytest
 
-from dtd_runtime.progress import progress_bar, progress_write
+from dtd_runtime.io.progress import progress_bar, progress_write
 
 
 class FakeTTY(io.StringIO):

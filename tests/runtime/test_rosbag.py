@@ -1,4 +1,4 @@
-"""ROS bags in and out (dtd_runtime.ros, dtd_runtime.rosbag, dtd-infer --bag) on a small synthetic raw rig.
+"""ROS bags in and out (dtd_runtime.ros, dtd_runtime.ros, dtd-infer --bag) on a small synthetic raw rig.
 
 Bags are written with rosbags (ROS 2 MCAP and sqlite3, ROS 1) holding distorted raw images of
 the synthetic rig of tests/runtime/synthetic.py (scaled to 320x240) and the CameraInfo pair
@@ -20,11 +20,11 @@ import pytest
 
 pytest.importorskip("rosbags")
 
-from dtd_runtime import ros  # noqa: E402
+from dtd_runtime.ros import messages as ros  # noqa: E402
 from dtd_runtime.cli.infer import main as infer_main  # noqa: E402
 from dtd_runtime.calibration import StereoCalibration  # noqa: E402
 from dtd_runtime.errors import InputError  # noqa: E402
-from dtd_runtime.rosbag import bag_kind, match_stamps, process_bag  # noqa: E402
+from dtd_runtime.ros import bag_kind, match_stamps, process_bag  # noqa: E402
 from dtd_runtime.sgm import SGMParams  # noqa: E402
 from dtd_runtime.stereo import StereoDepth  # noqa: E402
 from tests.runtime import synthetic  # noqa: E402
@@ -444,7 +444,7 @@ def test_output_messages_on_plain_objects():
 
 
 def test_ros_modules_import_without_torch(tmp_path, scene):
-    """dtd_runtime.ros / dtd_runtime.rosbag and a bag run need neither torch nor ROS."""
+    """dtd_runtime.ros / dtd_runtime.ros and a bag run need neither torch nor ROS."""
     import subprocess
 
     bag = write_bag(tmp_path / "in", "mcap", messages(scene, [T0]))

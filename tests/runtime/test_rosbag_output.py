@@ -16,10 +16,10 @@ import pytest
 
 pytest.importorskip("rosbags")
 
-import dtd_runtime.rosbag as rosbag  # noqa: E402
-from dtd_runtime import ros  # noqa: E402
+import dtd_runtime.ros.bag as rosbag  # noqa: E402
+from dtd_runtime.ros import messages as ros  # noqa: E402
 from dtd_runtime.cli.infer import main as infer_main  # noqa: E402
-from dtd_runtime.rosbag import process_bag  # noqa: E402
+from dtd_runtime.ros import process_bag  # noqa: E402
 from dtd_runtime.sgm import SGMParams  # noqa: E402
 from dtd_runtime.stereo import StereoDepth  # noqa: E402
 from tests.runtime.onnx_fixtures import write_model  # noqa: E402
@@ -63,8 +63,8 @@ def test_fast_output_writes_the_same_bag_as_rosbags(tmp_path, rig_pair, monkeypa
     bag = _bag(tmp_path, rig_pair, kind)
     suffix = ".bag" if kind == "ros1" else ""
     direct = []
-    real = rosbag._mcap_direct_writer
-    monkeypatch.setattr(rosbag, "_mcap_direct_writer", lambda st: direct.append(real(st)) or direct[-1])
+    real = rosbag.mcap_direct_writer
+    monkeypatch.setattr(rosbag, "mcap_direct_writer", lambda st: direct.append(real(st)) or direct[-1])
     outputs = {}
     for fast in (True, False):
         monkeypatch.setattr(rosbag, "FAST_OUTPUT", fast)
@@ -86,10 +86,10 @@ def _write_mcap(path: Path, sizes: list[int], direct: bool) -> bytes:
     writer.open()
     if direct:
         storage = writer.storage
-        fast = rosbag._mcap_direct_writer(storage)
+        fast = rosbag.mcap_direct_writer(storage)
         assert fast is not None
         storage.write = fast
-    ts = rosbag._typestore(2)
+    ts = rosbag.typestore(2)
     conns = [writer.add_connection(f"/t{i}", "std_msgs/msg/String", typestore=ts) for i in range(2)]
     rng = np.random.default_rng(0)
     for i, size in enumerate(sizes):
@@ -110,12 +110,12 @@ def test_direct_mcap_records_match_rosbags_at_the_chunk_limit(tmp_path):
 
 
 def test_reused_builder_gives_the_messages_of_result_messages():
-    ts = rosbag._typestore(2)
+    ts = rosbag.typestore(2)
     types = ros.MessageTypes.from_typestore(ts)
     header = ts.types["std_msgs/msg/Header"](stamp=ts.types["builtin_interfaces/msg/Time"](sec=1, nanosec=2),
                                              frame_id="left")
     calib = SimpleNamespace(fx=100.0, baseline=0.1, doffs=1.5, cx=20.0, cy=10.0)
-    build, serialize = ros.ResultMessageBuilder(), rosbag._ReusedSerializer(ts, 2)
+    build, serialize = ros.ResultMessageBuilder(), rosbag.ReusedSerializer(ts, 2)
     rng = np.random.default_rng(3)
     for shape, color_dtype in (((24, 40), np.float32), ((24, 40), None), ((24, 40), np.float64), ((30, 41), np.float32)):
         disp = rng.uniform(0, 30, shape).astype(np.float32)
@@ -131,16 +131,16 @@ def test_reused_builder_gives_the_messages_of_result_messages():
 
 
 def test_reused_serializer_for_ros1_and_changing_frame_ids():
-    ts = rosbag._typestore(1)
-    serialize = rosbag._ReusedSerializer(ts, 1)
+    ts = rosbag.typestore(1)
+    serialize = rosbag.ReusedSerializer(ts, 1)
     Image, Header, Time = (ts.types[t] for t in ("sensor_msgs/msg/Image", "std_msgs/msg/Header",
                                                  "builtin_interfaces/msg/Time"))
     for frame in ("abcdef", "abcde", "a"):  # same or different sizes, different padding
         msg = Image(header=Header(seq=0, stamp=Time(sec=1, nanosec=2), frame_id=frame), height=2, width=3,
                     encoding="mono8", is_bigendian=0, step=3, data=np.arange(6, dtype=np.uint8))
         assert bytes(serialize(msg, "sensor_msgs/msg/Image")) == bytes(ts.serialize_ros1(msg, "sensor_msgs/msg/Image"))
-    ts2 = rosbag._typestore(2)
-    serialize2 = rosbag._ReusedSerializer(ts2, 2)
+    ts2 = rosbag.typestore(2)
+    serialize2 = rosbag.ReusedSerializer(ts2, 2)
     Image2, Header2 = ts2.types["sensor_msgs/msg/Image"], ts2.types["std_msgs/msg/Header"]
     for frame in ("abcdef", "abcde", "abcdefg"):
         msg = Image2(header=Header2(stamp=ts2.types["builtin_interfaces/msg/Time"](sec=1, nanosec=2), frame_id=frame),

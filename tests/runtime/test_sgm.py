@@ -66,8 +66,8 @@ def test_motorcycle_accuracy():
 def test_real_pairs_with_gt(stereo_dir, case, max_epe, max_bad3):
     import json
 
-    from dtd_runtime.gt import read_gt
-    from dtd_runtime.image import read_image
+    from dtd_runtime.io.gt import read_gt
+    from dtd_runtime.io.image import read_image
     from dtd_runtime.stereo import StereoDepth
 
     folder = stereo_dir / case

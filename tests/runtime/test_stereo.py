@@ -11,7 +11,7 @@ from tests.runtime.onnx_fixtures import build_model, contract_metadata, with_ext
 from dtd_runtime.calibration import StereoCalibration
 from dtd_runtime.errors import InputError, ModelError, UsageError
 from dtd_runtime.backends import find_model, user_cache_model_path
-from dtd_runtime.backends.model_file import external_data_locations
+from dtd_runtime.model.file import external_data_locations
 from dtd_runtime.backends.onnxruntime import OnnxBackend
 from dtd_runtime.stereo import StereoDepth, StereoResult
 

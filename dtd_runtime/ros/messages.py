@@ -2,13 +2,13 @@
 
 Every function here reads or builds messages through their fields only (``msg.height``,
 ``msg.encoding``, ``msg.header.stamp``, ...), so the same code serves messages deserialised by
-``rosbags`` (ROS 1 and ROS 2 bags, :mod:`dtd_runtime.rosbag`) and live ``rclpy``/``rospy``
+``rosbags`` (ROS 1 and ROS 2 bags, :mod:`dtd_runtime.ros`) and live ``rclpy``/``rospy``
 messages in a node.
 
 Input (:func:`image_to_numpy`): ``sensor_msgs/Image`` in ``mono8``, ``mono16``, ``rgb8``,
 ``bgr8``, ``rgba8``, ``bgra8`` and the Bayer encodings ``bayer_{rggb,bggr,gbrg,grbg}{8,16}``
 (demosaiced to RGB), and ``sensor_msgs/CompressedImage`` in JPEG or PNG. The result is what
-:func:`dtd_runtime.image.read_image` returns for a file: uint8/uint16 of shape (H, W) gray,
+:func:`dtd_runtime.io.image.read_image` returns for a file: uint8/uint16 of shape (H, W) gray,
 (H, W, 3) RGB or (H, W, 4) RGBA. ``step`` row padding and ``is_bigendian`` are honoured. Any
 other encoding is an :class:`UnsupportedEncodingError` naming the topic and the encoding.
 
@@ -41,7 +41,7 @@ import numpy as np
 
 from dtd_runtime.calibration import StereoCalibration
 from dtd_runtime.errors import InputError, OutputError
-from dtd_runtime.image import DEFAULT_MAX_PIXELS, decode_image
+from dtd_runtime.io.image import DEFAULT_MAX_PIXELS, decode_image
 
 
 class UnsupportedEncodingError(InputError):
@@ -196,13 +196,6 @@ def camera_info_key(msg: Any) -> tuple:
     return (int(msg.width), int(msg.height), str(msg.distortion_model),
             *(tuple(float(v) for v in np.asarray(_field(msg, lo, lo.upper()), np.float64).reshape(-1))
               for lo in ("d", "k", "r", "p")))
-
-
-def calibration_from_camera_info(left: Any, right: Any, *, rectified: bool | None = None,
-                                 source: str | tuple[str, str] = ("left camera_info", "right camera_info"),
-                                 ) -> StereoCalibration:
-    """:meth:`StereoCalibration.from_camera_info` of a left/right ``CameraInfo`` pair."""
-    return StereoCalibration.from_camera_info(left, right, rectified=rectified, source=source)
 
 
 # ---- output messages --------------------------------------------------------

@@ -1,52 +1,36 @@
-"""``precision="fast"``: the fastest configuration this CPU runs that meets the accuracy contract.
+"""The fast mode's contract table: per mode its measured accuracy and verdict, per CPU class a speed order.
 
-    engine = StereoDepth("dtd.onnx", precision="fast")       # or --precision fast on dtd-infer/-bench/-eval
-    engine.fast_choice.summary()                              # what it chose, why, and its contract figures
-    choice = resolve_fast("dtd.onnx")                         # the same choice, without loading anything
+**The accuracy contract**: a mode's EPE at most 2 % above fp32's (relative) and its bad-3px at
+most 0.5 points above, on the same GT pixels, on every task set of the measurement (the stand-in
+model's held-back synthetic set, day and night, and the real pairs with GT). A mode that fails it
+is never chosen, whatever its speed; a mode without figures is not chosen either.
 
-**The accuracy contract** (issue 17): a mode's EPE at most 2 % above fp32's (relative) and its
-bad-3px at most 0.5 points above, on the same GT pixels, on every task set of the measurement
-(the stand-in model's held-back synthetic set, day and night, and the real pairs with GT). A mode
-that fails it is never chosen, whatever its speed; a mode without figures is not chosen either.
-
-**The contract table** (:data:`DEFAULT_CONTRACT`, ``dtd_runtime/fast_contract.json``, package
-data) is written by ``python -m benchmarks.int8_deviation --write-contract`` from a stand-in
-measurement. Per mode it holds what the mode runs (backend, one of
-:data:`dtd_runtime.contract.PRECISIONS`, which model file), what it needs (``native_bf16``: the
-CPU computes in bf16; ``encoder_outputs``: the file names the encoder's outputs), its measured
+**The table** (:data:`DEFAULT_CONTRACT`, ``dtd_runtime/fast/fast_contract.json``, package data)
+is written from a stand-in measurement. Per mode it holds what the mode runs (backend, one of
+:data:`dtd_runtime.model.contract.PRECISIONS`, which model file), what it needs (``native_bf16``:
+the CPU computes in bf16; ``encoder_outputs``: the file names the encoder's outputs), its measured
 figures (EPE change, bad-3 change, mean deviation from fp32) with the measurement they came from
 (stand-in, input size, machine, date, command), and its verdict, which :func:`load_contract`
 recomputes from the figures and the limits (a table whose verdict disagrees is refused). Per CPU
 class (:data:`dtd_runtime.backends.capabilities.CPU_CLASSES`) it holds a speed order, fastest
 first, with its basis (the latency files it was measured from, or "assumed" and why).
-
-**The resolver** (:func:`resolve_fast`) takes the CPU class of
-:func:`dtd_runtime.backends.capabilities.cpu_capabilities` and walks that class's speed order:
-the first mode that passes the contract and runs here (its backend installed, the CPU has what
-it needs, its model file exists: the model itself, or for an int8 ``model_file`` the file
-beside it (:data:`MODEL_FILES`: ``<name>.int8.onnx`` that ``dtd-export --quantize int8`` writes,
-``<name>.nncf_int8.onnx`` of ``dtd-export --quantize nncf-int8``), quantized the way the contract
-measured and from the same weights) is chosen, and one INFO line says what and why. Users measure their own model with ``benchmarks/int8_deviation.py --write-contract`` and
-pass the file (``fast_contract=``, ``--fast-contract``).
 """
+
 
 from __future__ import annotations
 
 import json
-import logging
 import math
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
 from dtd_runtime.backends import NETWORK_BACKENDS as _BACKENDS
-from dtd_runtime.backends import capabilities as cpu
-from dtd_runtime.backends.capabilities import CPU_CLASSES, CpuCapabilities
-from dtd_runtime.contract import ENCODER_OUTPUTS, MODEL_PRECISIONS, PRECISIONS, ModelContract, parse_contract
-from dtd_runtime.errors import DTDError, UsageError
-
-log = logging.getLogger(__name__)
+from dtd_runtime.backends.capabilities import CPU_CLASSES
+from dtd_runtime.errors import UsageError
+from dtd_runtime.model.contract import PRECISIONS
+from dtd_runtime.model.siblings import MODEL_FILES
 
 #: the contract table shipped with the package (measured on the stand-in model)
 DEFAULT_CONTRACT = Path(__file__).with_name("fast_contract.json")
@@ -57,9 +41,6 @@ DEFAULT_LIMITS = {"epe_relative_max": 0.02, "bad3_points_max": 0.5}
 #: what a mode may need beyond its backend -> words for a skip reason
 NEEDS = {"native_bf16": "native bf16 on this CPU", "encoder_outputs": "a model that names the encoder outputs"}
 #: which model file a mode runs -> the suffix of its name beside the model ("": the model given);
-#: an int8 kind is the ``dtd-export --quantize`` value that writes it: ``int8`` (onnxruntime dynamic
-#: or static QDQ), ``nncf-int8`` (NNCF post-training QDQ, OpenVINO's int8 kernels)
-MODEL_FILES = {"fp32": "", "int8": ".int8", "nncf-int8": ".nncf_int8"}
 #: largest contract file read, bytes
 MAX_CONTRACT_BYTES = 4_000_000
 
@@ -68,31 +49,13 @@ class FastContractError(UsageError):
     """A fast-mode contract table that is missing, not JSON, or not a valid table (names the file and the field)."""
 
 
-def int8_path(model: str | os.PathLike, kind: str = "int8") -> Path:
-    """The int8 version of ``model`` beside it: ``<stem>.int8<suffix>`` (what ``dtd-export --quantize int8``
-    writes) or, for ``kind="nncf-int8"``, ``<stem>.nncf_int8<suffix>``."""
-    p = Path(model)
-    return p.with_name(p.stem + MODEL_FILES[kind] + (p.suffix or ".onnx"))
-
-
-def quantization_matches(have: Mapping[str, Any], want: Mapping[str, str]) -> bool:
-    """Whether an int8 file's ``dtd.quantization_deviation`` is what ``want`` asks: each value of ``want``
-    is the field's value or its first word ("dynamic" matches "dynamic: encoder weight MatMuls ...",
-    "nncf" matches "nncf 3.4.0 post-training ...")."""
-    for key, value in want.items():
-        field = str(have.get(key, ""))
-        if field != value and field.replace(":", " ").split(" ")[0] != value:
-            return False
-    return True
-
-
 @dataclass(frozen=True)
 class FastMode:
     """One configuration of the contract table and its measured figures."""
 
     name: str
     backend: str  # "onnx" or "openvino"
-    precision: str  # one of dtd_runtime.contract.PRECISIONS
+    precision: str  # one of dtd_runtime.model.contract.PRECISIONS
     model_file: str  # one of MODEL_FILES
     needs: tuple[str, ...] = ()
     #: for an int8 model_file: what its ``dtd.quantization_deviation`` must say (:func:`quantization_matches`),
@@ -245,7 +208,7 @@ def parse_contract_table(table: Any, path: str = "<table>") -> FastContract:
     if table.get("format") != CONTRACT_FORMAT or table.get("version") != CONTRACT_FORMAT_VERSION:
         raise _err(path, f"format {table.get('format')!r} version {table.get('version')!r}, expected "
                          f"{CONTRACT_FORMAT!r} version {CONTRACT_FORMAT_VERSION} (write it with "
-                         f"python -m benchmarks.int8_deviation --write-contract)")
+                         f"dtd-bench --contract)")
     limits = _obj(table.get("limits", DEFAULT_LIMITS), path, "limits")
     limits = {k: _number(limits.get(k), path, f"limits.{k}") for k in DEFAULT_LIMITS}
     task_sets = _obj(table.get("task_sets"), path, "task_sets")
@@ -291,152 +254,3 @@ def load_contract(path: str | os.PathLike | None = None) -> FastContract:
     return parse_contract_table(table, str(p))
 
 
-@dataclass(frozen=True)
-class FastChoice:
-    """What ``precision="fast"`` resolved to on this machine, why, and the contract figures behind it."""
-
-    mode: str
-    backend: str
-    precision: str  # one of PRECISIONS, what new_backend gets
-    model: str  # the file that runs (the model given, or its int8 version)
-    model_precision: str  # what runs: the precision, or "int8" for an int8 file ("int8+bf16" with the bf16 hint)
-    requested_model: str
-    cpu_class: str
-    cpu: str  # CpuCapabilities.describe()
-    order_class: str  # the speed order used (the CPU class or "default")
-    order_basis: str  # "measured" / "assumed", and the source
-    figures: str  # FastMode.figures()
-    task: Mapping[str, Mapping[str, float]]
-    deviation_px: float | None
-    limits: Mapping[str, float]
-    measurement: Mapping[str, Any]
-    contract: str  # path of the contract table
-    #: (mode, why not) for each faster mode of the order that was not chosen
-    skipped: tuple[tuple[str, str], ...] = ()
-
-    @property
-    def label(self) -> str:
-        """``'onnx int8'``, ``'openvino bf16-encoder'``: the backend and what runs (int8 for an int8 file)."""
-        return f"{self.backend} {self.model_precision}"
-
-    def summary(self) -> str:
-        """One line: the configuration, the CPU, the faster modes skipped and why, the contract figures."""
-        line = (f"fast = {self.label} on {Path(self.model).name} (mode {self.mode}; CPU {self.cpu}; "
-                f"speed order {self.order_class}, {self.order_basis.split(' ')[0]}")
-        if self.skipped:
-            line += "; faster modes skipped: " + ", ".join(f"{m}: {why}" for m, why in self.skipped)
-        src = self.measurement
-        where = ", ".join(str(src[k]).split(" ")[0] if k == "weights" else str(src[k])[:10] if k == "date" else str(src[k])
-                          for k in ("weights", "input", "machine", "date") if src.get(k))
-        return line + f"); contract: {self.figures}" + (f" (measured: {where})" if where else "")
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["skipped"] = [list(s) for s in self.skipped]
-        return d
-
-
-def _model_contract(path: Path) -> ModelContract:
-    from dtd_runtime.backends.model_file import read_model_file
-
-    p, meta = read_model_file(path, 1)
-    return parse_contract(meta, source=str(p))
-
-
-def _int8_file(mode: FastMode, model: Path, own: ModelContract) -> tuple[Path | None, str]:
-    """(the int8 file to run, "") or (None, why not): the model itself if int8, else the file beside it."""
-    path = model if own.precision == "int8" else int8_path(model, mode.model_file)
-    if own.precision != "int8":
-        if not path.is_file():
-            return None, f"no {path.name} beside the model (dtd-export --quantize {mode.model_file})"
-        try:
-            q = _model_contract(path)
-        except DTDError as exc:
-            return None, f"{path.name} unusable: {exc}"
-        if q.precision != "int8":
-            return None, f"{path.name} is {q.precision}, not int8"
-        if (q.input_height, q.input_width) != (own.input_height, own.input_width):
-            return None, f"{path.name} is {q.input_height}x{q.input_width}, the model {own.input_height}x{own.input_width}"
-        if q.source_sha256 and own.source_sha256 and q.source_sha256 != own.source_sha256:
-            return None, f"{path.name} comes from other weights (source_sha256 differs)"
-    else:
-        q = own
-    want = mode.quantization or {}
-    if not quantization_matches(q.quantization_deviation, want):
-        def shown(key: str) -> str:  # the file's field, as much of it as the contract's value names
-            field = str(q.quantization_deviation.get(key, "")) or "?"
-            return field if " " in want[key] else field.replace(":", " ").split(" ")[0] or "?"
-        have = "/".join(shown(k) for k in want)
-        return None, f"{path.name} is quantized {have}, the contract measured {'/'.join(want.values())}"
-    return path, ""
-
-
-def _runnable(mode: FastMode, model: Path, own: ModelContract, caps: CpuCapabilities) -> tuple[Path | None, str]:
-    """(file to run, "") when ``mode`` runs here, else (None, why not)."""
-    from dtd_runtime.backends import available_backends
-    from dtd_runtime.backends.model_file import model_has_tensors
-
-    if mode.backend not in available_backends():
-        return None, f"backend {mode.backend} not installed"
-    if "native_bf16" in mode.needs and not caps.native_bf16:
-        return None, "no native bf16 on this CPU"
-    if mode.model_file != "fp32":
-        path, why = _int8_file(mode, model, own)
-        if path is None:
-            return None, why
-    elif own.precision != "fp32":
-        return None, f"needs the fp32 model ({model.name} is {own.precision})"
-    else:
-        path = model
-    if "encoder_outputs" in mode.needs and not model_has_tensors(path, ENCODER_OUTPUTS):
-        return None, f"{path.name} does not name the encoder outputs ({', '.join(ENCODER_OUTPUTS)})"
-    return path, ""
-
-
-def resolve_fast(model: str | os.PathLike, *, backend: str | None = None,
-                 contract: FastContract | str | os.PathLike | None = None,
-                 capabilities: CpuCapabilities | None = None) -> FastChoice:
-    """The configuration ``precision="fast"`` runs for ``model`` on this CPU (see the module docstring).
-
-    ``backend``: keep to that backend's modes (None: any); ``contract``: a parsed table or a
-    contract file (default :data:`DEFAULT_CONTRACT`); ``capabilities``: default
-    :func:`dtd_runtime.backends.capabilities.cpu_capabilities`. Loads no model; reads the
-    model's metadata (and an int8 file's beside it). Logs one INFO line. Raises
-    FastContractError for a bad table, ModelError for a bad model, UsageError when no mode of
-    the order both passes the contract and runs here.
-    """
-    if backend is not None and backend not in _BACKENDS:
-        raise UsageError(f"precision='fast' runs a model on {' or '.join(map(repr, _BACKENDS))}, not backend={backend!r}")
-    table = contract if isinstance(contract, FastContract) else load_contract(contract)
-    caps = capabilities if capabilities is not None else cpu.cpu_capabilities()
-    if model is None or not isinstance(model, (str, os.PathLike)):
-        raise UsageError(f"precision='fast' needs a model path (an exported DTD .onnx), got {type(model).__name__}")
-    model = Path(model)
-    own = _model_contract(model)
-    order_class, order = table.order_for(caps.cpu_class)
-    skipped: list[tuple[str, str]] = []
-    for name in order.modes:
-        mode = table.modes[name]
-        if backend is not None and mode.backend != backend:
-            skipped.append((name, f"not backend {backend}"))
-            continue
-        if not mode.passes:
-            skipped.append((name, f"fails the contract: {mode.verdict}"))
-            continue
-        path, why = _runnable(mode, model, own, caps)
-        if path is None:
-            skipped.append((name, why))
-            continue
-        basis = order.basis + (f" ({order.source})" if order.source else "")
-        choice = FastChoice(mode=name, backend=mode.backend, precision=mode.precision, model=str(path),
-                            model_precision=mode.precision if mode.model_file == "fp32" else
-                            "int8" if mode.precision == "fp32" else f"int8+{mode.precision}",
-                            requested_model=str(model), cpu_class=caps.cpu_class, cpu=caps.describe(),
-                            order_class=order_class, order_basis=basis, figures=mode.figures(), task=mode.task,
-                            deviation_px=mode.deviation_px, limits=table.limits,
-                            measurement=dict(table.measurements.get(mode.measurement, {})), contract=table.path,
-                            skipped=tuple(skipped))
-        log.info("precision=fast: %s", choice.summary())
-        return choice
-    raise UsageError(f"precision='fast': no mode of the {order_class} speed order of {table.path} passes the contract "
-                     f"and runs here: " + "; ".join(f"{m}: {why}" for m, why in skipped))

@@ -9,7 +9,7 @@ Encodings:
 - ``npy_depth``: a float ``.npy`` depth map in metres, 0/NaN/inf invalid.
 
 Sizes are checked against :data:`dtd_runtime.limits.MAX_GT_PIXELS` from the file header before
-decoding where possible. Finding the GT of an evaluation dataset: :mod:`dtd_runtime.datasets`.
+decoding where possible. Finding the GT of an evaluation dataset: :mod:`dtd_runtime.evaluation.datasets`.
 """
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from dtd_runtime.errors import InputError
-from dtd_runtime.image import decode_image
-from dtd_runtime.io import checked_path, decode_pfm
+from dtd_runtime.io.image import decode_image
+from dtd_runtime.io.files import checked_path, decode_pfm
 from dtd_runtime.limits import MAX_GT_FILE_BYTES, MAX_GT_PIXELS
 
 #: the encodings :func:`decode_gt` understands (``png_u8_div<N>`` for any integer N >= 1)

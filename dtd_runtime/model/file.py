@@ -14,7 +14,7 @@ import os
 from pathlib import Path, PurePosixPath, PureWindowsPath
 
 from dtd_runtime.errors import ModelError, UsageError
-from dtd_runtime.io import checked_path
+from dtd_runtime.io.files import checked_path
 
 # ---- minimal protobuf walker (ModelProto -> graph -> tensors' external_data) --
 _MODEL_GRAPH, _MODEL_METADATA_PROPS = 7, 14
@@ -127,7 +127,7 @@ def node_output_names(model_bytes: bytes) -> set[str]:
 
 def model_has_tensors(path: str | os.PathLike, names: tuple[str, ...] | list[str]) -> bool:
     """Whether the model file at ``path`` has nodes producing every tensor of ``names`` (e.g.
-    :data:`dtd_runtime.contract.ENCODER_OUTPUTS`, which OpenVINO's ``bf16-encoder`` cuts at); False
+    :data:`dtd_runtime.model.contract.ENCODER_OUTPUTS`, which OpenVINO's ``bf16-encoder`` cuts at); False
     when the file cannot be read or parsed."""
     try:
         return set(names) <= node_output_names(Path(path).read_bytes())

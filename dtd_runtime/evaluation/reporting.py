@@ -21,11 +21,11 @@ from typing import TYPE_CHECKING, Mapping, Sequence
 import numpy as np
 
 from dtd_runtime.errors import UsageError, require_extra
-from dtd_runtime.io import write_bytes_atomic
-from dtd_runtime.metrics import DISPARITY_METRIC_NAMES, METRIC_NAMES, EvalSettings, EvaluationReport, MethodResult
+from dtd_runtime.io.files import write_bytes_atomic
+from dtd_runtime.evaluation.metrics import DISPARITY_METRIC_NAMES, METRIC_NAMES, EvalSettings, EvaluationReport, MethodResult
 
 if TYPE_CHECKING:
-    from dtd_runtime.evaluation import EvaluationResult
+    from dtd_runtime.evaluation.evaluate import EvaluationResult
 
 METRIC_LABELS = ("AbsRel", "SqRel", "RMSE", "RMSElog", "d<1.25", "d<1.25^2", "d<1.25^3")
 DISPARITY_LABELS = ("EPE", "bad-1", "bad-3")

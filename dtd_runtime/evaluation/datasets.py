@@ -2,7 +2,7 @@
 
 Depth from a disparity GT: ``Z = fx * baseline / (d + doffs)`` in float64, cast to float32 (doffs
 is 0 except Middlebury 2014), by :func:`dtd_runtime.geometry.disparity_to_depth`; GT files are
-decoded by :mod:`dtd_runtime.gt`.
+decoded by :mod:`dtd_runtime.io.gt`.
 
 Dataset layouts found by :func:`discover`:
 
@@ -17,7 +17,7 @@ Dataset layouts found by :func:`discover`:
 - the RobotCar test split of the authors: ``left/<timestamp>.png``, ``right/<timestamp>.png``, a
   split file ``*_test.txt`` (rows ``timestamp chunk``) and the authors' GT depth file, an ``.npy``
   of depths [N, H, W] in split order. Images keep their top 4/5 (the car bonnet fills the rest;
-  :func:`dtd_runtime.robotcar.keep_top_rows`).
+  :func:`dtd_runtime.evaluation.robotcar.keep_top_rows`).
 
 A case that cannot be used (no GT, no calibration for a disparity GT, unreadable manifest) is
 skipped with a logged warning naming it, and listed in :attr:`Dataset.skipped`.
@@ -33,11 +33,11 @@ from pathlib import Path
 
 import numpy as np
 
-from dtd_runtime import robotcar
+from dtd_runtime.evaluation import robotcar
 from dtd_runtime.errors import CalibrationError, InputError
 from dtd_runtime.geometry import disparity_to_depth
-from dtd_runtime.gt import as_map, open_depth_stack, read_gt
-from dtd_runtime.io import checked_path
+from dtd_runtime.io.gt import as_map, open_depth_stack, read_gt
+from dtd_runtime.io.files import checked_path
 
 LOG = logging.getLogger(__name__)
 

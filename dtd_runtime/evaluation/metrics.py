@@ -49,15 +49,13 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from dtd_runtime.errors import InputError, UsageError
-from dtd_runtime.image import resize_bilinear
-from dtd_runtime.robotcar import AUTHORS_SCALE_FACTOR  # the authors' depth = 23.998 / (disp + 1e-6)
+from dtd_runtime.io.image import resize_bilinear
+from dtd_runtime.evaluation.robotcar import AUTHORS_SCALE_FACTOR  # the authors' depth = 23.998 / (disp + 1e-6)
 
 #: order of the metrics in every array this module returns
 METRIC_NAMES = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 #: disparity metrics (px, %, %), see the module docstring; all lower is better
 DISPARITY_METRIC_NAMES = ("epe", "bad1", "bad3")
-#: metrics where lower is better (the others, a1..a3, are better when higher)
-LOWER_IS_BETTER = frozenset({"abs_rel", "sq_rel", "rmse", "rmse_log"})
 #: weighted aggregations, see the module docstring
 AGGREGATIONS = ("dataset-bins", "per-image")
 #: the epsilon the authors add to the disparity before inverting it

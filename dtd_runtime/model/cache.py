@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from dtd_runtime.errors import UsageError
-from dtd_runtime.io import checked_path
+from dtd_runtime.io.files import checked_path
 
 log = logging.getLogger(__name__)
 

@@ -1,14 +1,11 @@
-"""ROS CameraInfo records, ROS ``camera_calibration`` YAML and Kalibr ``camchain.yaml`` -> StereoCalibration.
+"""ROS CameraInfo records and ROS ``camera_calibration`` YAML -> StereoCalibration fields.
 
-* :func:`from_camera_info`: a left/right pair of ``sensor_msgs/CameraInfo``-like records (ROS 2
+* :func:`camera_info_fields`: a left/right pair of ``sensor_msgs/CameraInfo``-like records (ROS 2
   field names ``k, d, r, p``, ROS 1 ``K, D, R, P``, plus ``distortion_model``, ``width``,
   ``height``), as objects (a live ``rclpy``/``rospy`` message, a ``rosbags`` message) or dicts
   (a parsed ROS YAML file). Raw images are rectified as image_proc does:
   ``initUndistortRectifyMap(K, D, R, P)`` per camera (the fisheye variant for ``equidistant``).
-* :func:`from_ros_yaml`: two ``camera_calibration`` / ``camera_info_manager`` files.
-* :func:`from_kalibr`: a Kalibr ``camchain.yaml`` (``cam0`` left, ``cam1`` right, ``T_cn_cnm1``
-  = cam1 from cam0), rectified with ``cv2.stereoRectify`` (``cv2.fisheye.stereoRectify`` for
-  ``equidistant``).
+* :func:`ros_yaml_fields`: two ``camera_calibration`` / ``camera_info_manager`` files.
 
 YAML is read with ``yaml.safe_load`` only, from files of at most ``MAX_CALIB_BYTES``; every
 list is checked to be short and numeric before it becomes an array. Errors name the file and key.
@@ -21,10 +18,9 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
-import yaml
 
-from dtd_runtime.calibration import (StereoCalibration, _distortion, _finite_matrix, _image_size, _positive,
-                                     _rotation, read_calibration_text)
+from dtd_runtime.calibration._checks import _distortion, _image_size, _positive, _rotation, read_calibration_text
+from dtd_runtime.calibration.formats._yaml import is_number, numbers, safe_yaml
 from dtd_runtime.errors import CalibrationError
 
 #: CameraInfo field -> the names it goes by (ROS 2 message, ROS 1 message, camera_calibration YAML)
@@ -33,10 +29,6 @@ _FIELDS = {"K": ("k", "K", "camera_matrix"), "D": ("d", "D", "distortion_coeffic
            "model": ("distortion_model",), "width": ("width", "image_width"), "height": ("height", "image_height")}
 #: ROS distortion model -> lens model of StereoCalibration
 ROS_DISTORTION_MODELS = {"plumb_bob": "pinhole", "rational_polynomial": "pinhole", "equidistant": "fisheye"}
-#: Kalibr distortion model -> lens model of StereoCalibration
-KALIBR_DISTORTION_MODELS = {"radtan": "pinhole", "equidistant": "fisheye", "none": "pinhole"}
-#: most numbers one calibration value may hold (matrices here are at most 4x4)
-_MAX_VALUES = 64
 
 
 class _Camera(NamedTuple):
@@ -60,43 +52,6 @@ def _get(info: Any, field: str, source: str) -> tuple[str, Any]:
     raise CalibrationError(f"{source}: camera info lacks {' / '.join(_FIELDS[field])}")
 
 
-def _is_number(v: Any) -> bool:
-    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
-
-
-def _is_int(v: Any) -> bool:
-    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
-
-
-def numbers(key: str, value: Any, shape: tuple[int, ...] | None, source: str) -> np.ndarray:
-    """A short numeric list, array or ``{rows, cols, data}`` map as float64 of ``shape``; nested lists one level."""
-    if isinstance(value, Mapping):  # camera_calibration YAML: {rows, cols, data}
-        rows, cols, data = value.get("rows"), value.get("cols"), value.get("data")
-        if not (_is_int(rows) and _is_int(cols) and isinstance(data, list)):
-            raise CalibrationError(f"{source}: {key} needs integer rows, cols and a data list")
-        if rows * cols != len(data):
-            raise CalibrationError(f"{source}: {key} is {rows}x{cols} but its data holds {len(data)} values")
-        value = data
-    if value is None:
-        raise CalibrationError(f"{source}: {key} is missing")
-    if isinstance(value, (list, tuple)):
-        flat = value
-        if value and len(value) <= _MAX_VALUES and all(isinstance(r, (list, tuple)) for r in value):
-            # rows of a matrix (Kalibr T_cn_cnm1); YAML aliases may repeat a long row: count before copying
-            flat = [x for row in value for x in row] if sum(map(len, value)) <= _MAX_VALUES else value
-        if len(flat) > _MAX_VALUES or not all(_is_number(x) for x in flat):
-            raise CalibrationError(f"{source}: {key} is not a list of at most {_MAX_VALUES} numbers")
-        value = flat
-    else:  # a message field: numpy array, array.array, tuple
-        try:
-            ok = not isinstance(value, (str, bytes, Mapping)) and np.size(value) <= _MAX_VALUES
-        except (TypeError, ValueError):
-            ok = False
-        if not ok:
-            raise CalibrationError(f"{source}: {key} is not a list of at most {_MAX_VALUES} numbers")
-    return _finite_matrix(key, value, shape, source)
-
-
 def _camera(info: Any, source: str) -> _Camera:
     """One CameraInfo record, validated: positive focal lengths, a rotation R, a known distortion model."""
     kk, K = _get(info, "K", source)
@@ -114,7 +69,7 @@ def _camera(info: Any, source: str) -> _Camera:
     lens = ROS_DISTORTION_MODELS[model]
     D = _distortion(kd, D if D.any() else None, lens, source)
     (kw, w), (kh, h) = _get(info, "width", source), _get(info, "height", source)
-    if not (_is_number(w) and _is_number(h)):
+    if not (is_number(w) and is_number(h)):
         raise CalibrationError(f"{source}: {kw}={w!r}, {kh}={h!r} are not whole numbers")
     size = _image_size((w, h), f"{source}: {kw}/{kh}")
     for key, value in ((f"{kk}[0,0] (fx)", K[0, 0]), (f"{kk}[1,1] (fy)", K[1, 1]),
@@ -183,9 +138,9 @@ def _pair_baseline(L: _Camera, R: _Camera, source: str, right_source: str) -> fl
     return baseline
 
 
-def from_camera_info(left: Any, right: Any, *, rectified: bool | None = None,
-                     source: str | tuple[str, str] = ("left camera_info", "right camera_info")) -> StereoCalibration:
-    """See :meth:`StereoCalibration.from_camera_info`."""
+def camera_info_fields(left: Any, right: Any, *, rectified: bool | None = None,
+                       source: str | tuple[str, str] = ("left camera_info", "right camera_info")) -> dict[str, Any]:
+    """StereoCalibration fields of a CameraInfo pair: see :meth:`StereoCalibration.from_camera_info`."""
     src_l, src_r = (source, source) if isinstance(source, str) else source
     L, R = _camera(left, src_l), _camera(right, src_r)
     name = src_l if src_l == src_r else f"{src_l} + {src_r}"
@@ -194,43 +149,32 @@ def from_camera_info(left: Any, right: Any, *, rectified: bool | None = None,
                   cx=float(L.P[0, 2]), cy=float(L.P[1, 2]),
                   image_size=L.size, source=name)
     if rectified if rectified is not None else (_is_rectified(L) and _is_rectified(R)):
-        return StereoCalibration(**common)
+        return common
     # rectified frames: Y_l = R_l X_l, Y_r = R_r X_r = Y_l - (B, 0, 0), so X_r = R_r^T R_l X_l - R_r^T (B, 0, 0)
     R_rel = R.R.T @ L.R  # [3, 3]
     T_rel = -R.R.T @ np.array([baseline, 0.0, 0.0])  # [3]
-    return StereoCalibration(**common, K1=L.K, D1=L.D, K2=R.K, D2=R.D, R=R_rel, T=T_rel, distortion_model=L.lens,
-                             rectification=(L.R, R.R, L.P, R.P))
-
-
-def safe_yaml(text: str, source: str) -> Any:
-    """``yaml.safe_load`` with every parser failure as one-line CalibrationError."""
-    try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        first = str(exc).strip().splitlines()
-        raise CalibrationError(f"{source}: malformed YAML ({first[0] if first else 'parse error'})") from None
-    except (RecursionError, ValueError, TypeError, OverflowError) as exc:  # deep nesting, bad timestamps
-        raise CalibrationError(f"{source}: malformed YAML ({type(exc).__name__})") from None
+    return dict(**common, K1=L.K, D1=L.D, K2=R.K, D2=R.D, R=R_rel, T=T_rel, distortion_model=L.lens,
+                rectification=(L.R, R.R, L.P, R.P))
 
 
 def ros_yaml_camera(text: str, source: str) -> Mapping:
-    """One parsed camera_calibration file (a dict :func:`from_camera_info` takes)."""
+    """One parsed camera_calibration file (a dict :func:`camera_info_fields` takes)."""
     data = safe_yaml(text, source)
     if not isinstance(data, Mapping) or "camera_matrix" not in data:
         raise CalibrationError(f"{source}: not a ROS camera calibration YAML (lacks camera_matrix)")
     return data
 
 
-def from_ros_yaml(left: Any, right: Any) -> StereoCalibration:
-    """See :meth:`StereoCalibration.from_ros_yaml`."""
+def ros_yaml_fields(left: Any, right: Any) -> dict[str, Any]:
+    """StereoCalibration fields of a camera_calibration YAML pair: see :meth:`StereoCalibration.from_ros_yaml`."""
     cams = []
     for path in (left, right):
         _, text = read_calibration_text(path)
         cams.append(ros_yaml_camera(text, str(path)))
-    return from_camera_info(*cams, source=(str(left), str(right)))
+    return camera_info_fields(*cams, source=(str(left), str(right)))
 
 
-def ros_yaml_with_sibling(path: Path, text: str, source: str) -> StereoCalibration:
+def ros_yaml_with_sibling(path: Path, text: str, source: str) -> dict[str, Any]:
     """``--calib left.yaml`` alone: the pair's other file is its sibling named with right/left swapped."""
     name = path.name
     if "left" not in name and "right" not in name:
@@ -240,57 +184,4 @@ def ros_yaml_with_sibling(path: Path, text: str, source: str) -> StereoCalibrati
     if not other.is_file():
         raise CalibrationError(f"{source}: a ROS camera calibration file describes one camera and its pair "
                                f"{str(other)!r} does not exist; give it with --calib-right")
-    return from_ros_yaml(path, other) if "left" in name else from_ros_yaml(other, path)
-
-
-def _kalibr_camera(data: Mapping, name: str, source: str) -> tuple[np.ndarray, np.ndarray, str, tuple[int, int]]:
-    """(K [3, 3], D, lens model, (width, height)) of Kalibr camera ``name``."""
-    cam = data.get(name)
-    if not isinstance(cam, Mapping):
-        raise CalibrationError(f"{source}: Kalibr camchain lacks {name} (a stereo pair needs cam0 and cam1)")
-    model = cam.get("camera_model", "pinhole")
-    if model != "pinhole":
-        raise CalibrationError(f"{source}: {name}.camera_model={model!r} is not supported (expected pinhole)")
-    dist = cam.get("distortion_model", "none")
-    if not isinstance(dist, str) or dist not in KALIBR_DISTORTION_MODELS:
-        raise CalibrationError(f"{source}: {name}.distortion_model={dist!r} is not supported (expected one of "
-                               f"{', '.join(KALIBR_DISTORTION_MODELS)})")
-    lens = KALIBR_DISTORTION_MODELS[dist]
-    fu, fv, pu, pv = numbers(f"{name}.intrinsics", cam.get("intrinsics"), (4,), source)
-    _positive(f"{name}.intrinsics fu", fu, source)
-    _positive(f"{name}.intrinsics fv", fv, source)
-    coeffs = cam.get("distortion_coeffs") or None
-    D = _distortion(f"{name}.distortion_coeffs", None if coeffs is None or dist == "none" else
-                    numbers(f"{name}.distortion_coeffs", coeffs, None, source), lens, source)
-    res = numbers(f"{name}.resolution", cam.get("resolution"), (2,), source)
-    K = np.array([[fu, 0, pu], [0, fv, pv], [0, 0, 1]])
-    return K, D, lens, _image_size(res, f"{source}: {name}.resolution")
-
-
-def from_kalibr(text: str, source: str) -> StereoCalibration:
-    """A Kalibr ``camchain.yaml``: cam0 left, cam1 right, ``cam1.T_cn_cnm1`` = cam1 from cam0 (metres)."""
-    data = safe_yaml(text, source)
-    if not isinstance(data, Mapping):
-        raise CalibrationError(f"{source}: not a Kalibr camchain (expected cam0 and cam1 entries)")
-    K0, D0, lens0, size0 = _kalibr_camera(data, "cam0", source)
-    K1, D1, lens1, size1 = _kalibr_camera(data, "cam1", source)
-    if size0 != size1:
-        raise CalibrationError(f"{source}: cam0.resolution {list(size0)} and cam1.resolution {list(size1)} differ")
-    if lens0 != lens1:
-        raise CalibrationError(f"{source}: cam0 and cam1 distortion models differ ({lens0} vs {lens1})")
-    key = "cam1.T_cn_cnm1"
-    T = numbers(key, data["cam1"].get("T_cn_cnm1"), (4, 4), source)  # [4, 4] X_cam1 = T X_cam0
-    if not np.allclose(T[3], [0, 0, 0, 1]):
-        raise CalibrationError(f"{source}: {key} last row is {T[3].tolist()}, expected [0, 0, 0, 1]")
-    _rotation(f"{key} rotation", T[:3, :3], source)
-    t = T[:3, 3]  # cam0's origin in cam1 coordinates: x < 0 when cam1 is right of cam0
-    with np.errstate(over="ignore"):
-        _positive(f"{key} translation |t| (baseline)", float(np.linalg.norm(t)), source)
-    if abs(t[1]) > abs(t[0]):
-        raise CalibrationError(f"{source}: {key} translation {t.tolist()} is mostly vertical; only horizontal "
-                               "rigs are supported")
-    if t[0] >= 0:
-        raise CalibrationError(f"{source}: {key} translation x={t[0]:g} >= 0: cam1 is left of cam0; cam0 must be "
-                               "the left camera (swap cam0 and cam1)")
-    return StereoCalibration.from_rig(K0, D0, K1, D1, T[:3, :3], T[:3, 3], size0, source=source,
-                                      distortion_model=lens0)
+    return ros_yaml_fields(path, other) if "left" in name else ros_yaml_fields(other, path)

@@ -196,7 +196,7 @@ def parse_contract(meta: Mapping[str, str], *, source: str = "model",
     a different major version is refused with both versions named.
     """
     if runtime_version is None:
-        from dtd_runtime import __version__ as runtime_version
+        from dtd_runtime._version import __version__ as runtime_version
     if not isinstance(meta, Mapping):
         raise ModelError(f"{source}: metadata must be a mapping, got {type(meta).__name__}")
     missing = [k for k in REQUIRED_KEYS if k not in meta]
@@ -265,3 +265,14 @@ def parse_contract(meta: Mapping[str, str], *, source: str = "model",
         quantization_deviation=_json(KEY_QUANT_DEVIATION, {}),
         sources=_json(KEY_SOURCES, {}),
     )
+
+
+def quantization_matches(have: Mapping[str, Any], want: Mapping[str, str]) -> bool:
+    """Whether an int8 file's ``dtd.quantization_deviation`` is what ``want`` asks: each value of ``want``
+    is the field's value or its first word ("dynamic" matches "dynamic: encoder weight MatMuls ...",
+    "nncf" matches "nncf 3.4.0 post-training ...")."""
+    for key, value in want.items():
+        field = str(have.get(key, ""))
+        if field != value and field.replace(":", " ").split(" ")[0] != value:
+            return False
+    return True

@@ -1,6 +1,6 @@
 """Scoring stereo methods over an evaluation dataset: the library behind ``dtd-eval`` (no argparse).
 
-    from dtd_runtime.evaluation import Method, evaluate
+    from dtd_runtime.evaluation.evaluate import Method, evaluate
     result = evaluate([Method.sgm(), Method.from_predictions("out/")], "data/", max_depth=50.0)
     result.report.methods[0].unweighted["abs_rel"], result.report.methods[0].disparity
 
@@ -15,8 +15,8 @@ Methods (:class:`Method`), all scored in one pass on identical GT pixels:
 :func:`evaluate_authors_files` scores the authors' format instead: disparities [N, h, w] in their
 units (depth = ``scale_factor`` / (disp + 1e-6)) against GT depths [N, H, W].
 
-Depth metrics, disparity metrics and their conventions: :mod:`dtd_runtime.metrics`. Datasets:
-:mod:`dtd_runtime.datasets`. Tables, CSV, JSON and the plot: :mod:`dtd_runtime.reporting`.
+Depth metrics, disparity metrics and their conventions: :mod:`dtd_runtime.evaluation.metrics`. Datasets:
+:mod:`dtd_runtime.evaluation.datasets`. Tables, CSV, JSON and the plot: :mod:`dtd_runtime.evaluation.reporting`.
 A case that cannot be scored (bad file, no prediction, failed prediction) is skipped with a logged
 warning and listed in the report; a :class:`UsageError` or :class:`ModelError` stops everything.
 """
@@ -31,15 +31,15 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from dtd_runtime.datasets import Case, Dataset, case_focal_baseline, discover, load_gt_maps
+from dtd_runtime.evaluation.datasets import Case, Dataset, case_focal_baseline, discover, load_gt_maps
 from dtd_runtime.errors import DTDError, InputError, ModelError, UsageError
 from dtd_runtime.geometry import depth_to_disparity, disparity_to_depth
-from dtd_runtime.gt import check_npy_header
-from dtd_runtime.image import read_image, resize_bilinear
-from dtd_runtime.metrics import (AGGREGATIONS, AUTHORS_SCALE_FACTOR, DepthEvaluator, EvalSettings, EvaluationReport,
+from dtd_runtime.io.gt import check_npy_header
+from dtd_runtime.io.image import read_image, resize_bilinear
+from dtd_runtime.evaluation.metrics import (AGGREGATIONS, AUTHORS_SCALE_FACTOR, DepthEvaluator, EvalSettings, EvaluationReport,
                                  authors_disparity_to_depth, disparity_at)
-from dtd_runtime.progress import progress_bar
-from dtd_runtime.robotcar import KEEP_FRACTION, keep_top_rows
+from dtd_runtime.io.progress import progress_bar
+from dtd_runtime.evaluation.robotcar import KEEP_FRACTION, keep_top_rows
 
 LOG = logging.getLogger(__name__)
 #: label of the progress bar
@@ -59,7 +59,7 @@ class Method:
     threads: int = 2  # CPU threads of a model / backend
     #: onnxruntime execution providers of a model (StereoDepth's ``providers``); None: the CPU provider
     providers: tuple | None = None
-    #: StereoDepth's ``precision`` (one of dtd_runtime.contract.PRECISIONS; dtd-eval resolves "fast" first)
+    #: StereoDepth's ``precision`` (one of dtd_runtime.model.contract.PRECISIONS; dtd-eval resolves "fast" first)
     precision: str = "fp32"
     #: StereoDepth's ``cache_dir``: the runtime's compiled-model cache folder
     cache_dir: str | os.PathLike | None = None

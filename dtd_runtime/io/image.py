@@ -21,7 +21,7 @@ channels.
 
 Resizing: :func:`resize_bilinear` (OpenCV's bilinear sampling in numpy, float maps).
 
-Output encoders (PNG16, preview, PLY, PFM, ...): :mod:`dtd_runtime.outputs`.
+Output encoders (PNG16, preview, PLY, PFM, ...): :mod:`dtd_runtime.io.outputs`.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 
 from dtd_runtime.errors import InputError
-from dtd_runtime.io import checked_path
+from dtd_runtime.io.files import checked_path
 from dtd_runtime.limits import DEFAULT_MAX_PIXELS, MAX_IMAGE_FILE_BYTES
 
 _BIT_DEPTHS = (8, 10, 12, 14, 16)

@@ -1,0 +1,17 @@
+"""Evaluation: the paper's weighted depth metrics over a dataset folder (``dtd-eval``).
+
+:func:`evaluate` scores one or more :class:`Method` s on the same pixels of a :class:`Dataset`
+(:func:`discover` finds case folders, KITTI and RobotCar layouts); :mod:`.metrics` holds the
+metrics themselves, exact against the authors' code; :mod:`.reporting` writes tables, JSON, CSV
+and plots; :mod:`.robotcar` the authors' RobotCar conventions.
+"""
+
+from dtd_runtime.evaluation.datasets import Case, Dataset, discover
+from dtd_runtime.evaluation.evaluate import EvaluationResult, Method, evaluate, evaluate_authors_files
+from dtd_runtime.evaluation.metrics import (AGGREGATIONS, METRIC_NAMES, DepthEvaluator, EvalSettings,
+                                            EvaluationReport, ImageScores, MethodResult, aggregate, compute_errors,
+                                            evaluate_authors, score_image)
+
+__all__ = ["AGGREGATIONS", "METRIC_NAMES", "Case", "Dataset", "DepthEvaluator", "EvalSettings", "EvaluationReport",
+           "EvaluationResult", "ImageScores", "Method", "MethodResult", "aggregate", "compute_errors", "discover",
+           "evaluate", "evaluate_authors", "evaluate_authors_files", "score_image"]
