@@ -3,8 +3,8 @@
     python benchmarks/soak.py [--calls 500] [--warmup 20] [--out benchmarks/results/soak_<machine>_<date>.json]
 
 Backends: SGM, and a small ONNX model: a real random-weight DTD export from
-``tests/export/onnx_tiny.py`` (exported in a subprocess, so this process never imports torch),
-else the contract-obeying toy model of ``tests/runtime/onnx_fixtures.py``. Per backend: ``--warmup``
+``dtd_testing/onnx_tiny.py`` (exported in a subprocess, so this process never imports torch),
+else the contract-obeying toy model of ``dtd_testing/onnx_models.py``. Per backend: ``--warmup``
 untimed calls, then RSS (current, ``/proc/self/statm``, :func:`dtd_runtime.bench.current_rss_mb`)
 is read at the start, every 50 calls, and at the end of ``--calls`` calls on a fixed synthetic pair
 (plus a few varied frames, so the allocator sees different contents); then SGM again with every other
@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import gc
-import importlib.util
 import json
 import os
 import platform
@@ -35,8 +34,7 @@ from dtd_runtime.errors import DTDError
 from dtd_runtime.stereo import StereoDepth
 
 REPO = Path(__file__).resolve().parents[1]
-ONNX_TINY = REPO / "tests" / "export" / "onnx_tiny.py"
-ONNX_FIXTURES = REPO / "tests" / "runtime" / "onnx_fixtures.py"
+ONNX_TINY = REPO / "dtd_testing" / "onnx_tiny.py"
 MAX_GROWTH = 0.05
 
 _EXPORT = """
@@ -54,12 +52,11 @@ def small_model(folder: Path) -> tuple[Path, str]:
         proc = subprocess.run([sys.executable, "-c", _EXPORT, str(ONNX_TINY), str(folder)], capture_output=True,
                               text=True, cwd=REPO, timeout=600)
         if proc.returncode == 0:
-            return Path(proc.stdout.strip().splitlines()[-1]), "tiny random-weight DTD export (tests/export/onnx_tiny.py)"
+            return Path(proc.stdout.strip().splitlines()[-1]), "tiny random-weight DTD export (dtd_testing/onnx_tiny.py)"
         print(f"soak: tiny DTD export failed, using the fixture model ({proc.stderr.strip()[-300:]})", file=sys.stderr)
-    spec = importlib.util.spec_from_file_location("onnx_fixtures", ONNX_FIXTURES)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.write_model(folder / "absdiff.onnx", 48, 96, kind="absdiff"), "absdiff fixture (tests/runtime/onnx_fixtures.py)"
+    from dtd_testing.onnx_models import write_model
+
+    return write_model(folder / "absdiff.onnx", 48, 96, kind="absdiff"), "absdiff fixture (dtd_testing/onnx_models.py)"
 
 
 def _predict(engine: StereoDepth, left: np.ndarray, right: np.ndarray):

@@ -10,7 +10,7 @@ import onnxruntime as ort
 import pytest
 
 from benchmarks.attention_forms import FORMS, block_flops, block_model, measure, render
-from tests.export.onnx_tiny import export_tiny_model
+from dtd_testing.onnx_tiny import export_tiny_model
 
 
 def _attention(q, k, v, heads: int = 6):

@@ -15,7 +15,7 @@ from benchmarks.ceiling import (ceiling, graph_constants, one_node_model, signat
                                 time_openvino, timers)
 from benchmarks.stages import GROUPS, graph_shapes, graph_stages, node_flops
 from dtd_runtime.backends.openvino import openvino_version
-from tests.export.onnx_tiny import export_tiny_model
+from dtd_testing.onnx_tiny import export_tiny_model
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tests.export.onnx_tiny import export_tiny_model
+from dtd_testing.onnx_tiny import export_tiny_model
 
 
 @pytest.fixture(scope="module")

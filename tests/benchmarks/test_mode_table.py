@@ -11,7 +11,7 @@ import pytest
 
 from dtd_runtime.backends import available_backends
 from dtd_runtime.backends.capabilities import CpuCapabilities
-from tests.export.onnx_tiny import export_tiny_model
+from dtd_testing.onnx_tiny import export_tiny_model
 
 REPO = Path(__file__).resolve().parents[2]
 AVX2 = CpuCapabilities(model="simulated AVX2 CPU", flags=frozenset({"avx2"}), openvino=("FP32", "INT8"))

@@ -35,7 +35,7 @@ def test_the_matmul_form_lets_nncf_quantize_q_k(tmp_path, attention, products):
     MatMul-Softmax-MatMul, q.k^T of each block is quantized too, and the file runs on OpenVINO."""
     pytest.importorskip("nncf")
     ov = pytest.importorskip("openvino")
-    from tests.export.onnx_tiny import export_tiny_model
+    from dtd_testing.onnx_tiny import export_tiny_model
 
     fp32 = export_tiny_model(tmp_path)
     out = tmp_path / f"{attention}.nncf_int8.onnx"
@@ -60,7 +60,7 @@ def test_the_matmul_form_lets_nncf_quantize_q_k(tmp_path, attention, products):
 def test_scope_picks_the_name_scopes_nncf_may_quantize(tmp_path, scope, transformer_quantized):
     pytest.importorskip("nncf")
     from benchmarks.nncf_int8 import main
-    from tests.export.onnx_tiny import export_tiny_model
+    from dtd_testing.onnx_tiny import export_tiny_model
 
     fp32 = export_tiny_model(tmp_path)
     out = tmp_path / "q.onnx"
@@ -81,7 +81,7 @@ def test_scope_picks_the_name_scopes_nncf_may_quantize(tmp_path, scope, transfor
 def test_softmax_v_probe_quantizes_both_products_of_each_block(tmp_path):
     pytest.importorskip("nncf")
     from benchmarks.nncf_int8 import main, quantized_ops
-    from tests.export.onnx_tiny import export_tiny_model
+    from dtd_testing.onnx_tiny import export_tiny_model
 
     fp32 = export_tiny_model(tmp_path)
     with pytest.raises(SystemExit, match="needs --attention matmul"):

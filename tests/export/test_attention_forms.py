@@ -11,7 +11,7 @@ import pytest
 
 from dtd_runtime.errors import ModelError, UsageError
 from export.attention_forms import rewrite
-from tests.export.onnx_tiny import export_tiny_model
+from dtd_testing.onnx_tiny import export_tiny_model
 
 
 @pytest.fixture(scope="module")

@@ -17,7 +17,7 @@ from export.checkpoints import save_checkpoint, sha256_file
 from export.cli import main as cli_main
 from export.config import DTDConfig
 from export.onnx_export import export_onnx, read_metadata
-from tests.export.onnx_tiny import save_tiny_checkpoint, tiny_model
+from dtd_testing.onnx_tiny import save_tiny_checkpoint, tiny_model
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ from dtd_runtime.errors import ModelError, UsageError
 from dtd_runtime.fast import DEFAULT_CONTRACT, load_contract, quantization_matches
 from export.nncf_quantize import RECIPE, calibration_feeds, quantize_nncf, recipe
 from export.onnx_export import read_metadata
-from tests.export.onnx_tiny import export_tiny_model
+from dtd_testing.onnx_tiny import export_tiny_model
 
 nncf = pytest.importorskip("nncf")
 

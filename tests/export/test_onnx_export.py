@@ -29,7 +29,7 @@ from export.cli import main as cli_main
 from export.config import DTDConfig
 from export.onnx_export import compare_with_torch, export_onnx, ort_session, read_metadata, run_session
 from export.quantize import measure_deviation, quantize_int8, quantized_ops, synthetic_pairs
-from tests.export.onnx_tiny import export_tiny_model, save_tiny_checkpoint, tiny_model
+from dtd_testing.onnx_tiny import export_tiny_model, save_tiny_checkpoint, tiny_model
 
 PAIRS = (0, 1)
 DINO = "dino_vits8_random_fp16.pth"

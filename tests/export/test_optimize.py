@@ -10,7 +10,7 @@ import onnxruntime as ort
 import pytest
 
 from export.optimize import MS_DOMAIN, fuse_encoder_attention, fuse_gelu
-from tests.export.onnx_tiny import export_tiny_model
+from dtd_testing.onnx_tiny import export_tiny_model
 
 
 @pytest.fixture(scope="module")

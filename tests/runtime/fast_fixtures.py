@@ -11,7 +11,7 @@ from typing import Any
 
 from dtd_runtime.backends.capabilities import CpuCapabilities
 from dtd_runtime.model.contract import ENCODER_OUTPUTS, KEY_PRECISION, KEY_QUANT_DEVIATION
-from tests.runtime.onnx_fixtures import build_model, contract_metadata, onnx, write_model
+from dtd_testing.onnx_models import build_model, contract_metadata, onnx, write_model
 
 #: an Intel Xeon with AMX as last session's machine reported it
 AMX = CpuCapabilities("Intel Xeon (simulated)", frozenset({"amx_bf16", "amx_int8", "avx512_bf16", "avx512_vnni",

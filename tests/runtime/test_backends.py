@@ -7,7 +7,7 @@ import importlib.util
 import numpy as np
 import pytest
 
-from tests.runtime.onnx_fixtures import write_model
+from dtd_testing.onnx_models import write_model
 from dtd_runtime.backends import (BACKENDS, NETWORK_BACKENDS, available_backends, new_backend,
                                   resolve_precision)
 from dtd_runtime.backends.base import NetworkBackend, Port

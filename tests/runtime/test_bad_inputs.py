@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 import pytest
 
-from tests.runtime.onnx_fixtures import contract_metadata, with_external_data, write_model
+from dtd_testing.onnx_models import contract_metadata, with_external_data, write_model
 from dtd_runtime import __version__
 from dtd_runtime.bench.latency import synthetic_pair
 from dtd_runtime.calibration import StereoCalibration

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from tests.runtime import synthetic
+from dtd_testing import synthetic
 from dtd_runtime.calibration import StereoCalibration
 from dtd_runtime.errors import CalibrationError, InputError
 from dtd_runtime.stereo import StereoDepth

@@ -7,7 +7,7 @@ import threading
 import numpy as np
 import pytest
 
-from tests.runtime.onnx_fixtures import write_model
+from dtd_testing.onnx_models import write_model
 from dtd_runtime.calibration import StereoCalibration
 from dtd_runtime.sgm import SGMParams
 from dtd_runtime.stereo import StereoDepth
@@ -74,8 +74,8 @@ def test_onnx_shared_by_8_threads(tmp_path, backend):
 
 @pytest.mark.slow
 def test_real_tiny_dtd_export_shared_by_8_threads(tmp_path):
-    """The same with a real (random-weight) DTD export from tests/export/onnx_tiny.py."""
-    from tests.export.onnx_tiny import export_tiny_model  # needs torch: imported only here
+    """The same with a real (random-weight) DTD export from dtd_testing/onnx_tiny.py."""
+    from dtd_testing.onnx_tiny import export_tiny_model  # needs torch: imported only here
 
     model = export_tiny_model(tmp_path)
     engine = StereoDepth(model=model, calibration=CALIB, threads=2)

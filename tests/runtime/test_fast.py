@@ -240,7 +240,7 @@ def test_the_shipped_table_on_a_native_bf16_cpu_takes_the_nncf_file_with_bf16(tm
     ({"sha": "abc"}, "m.int8.onnx comes from other weights (source_sha256 differs)"),
 ])
 def test_an_int8_file_that_is_not_what_the_contract_measured_is_skipped(tmp_path, contract, int8_kwargs, reason):
-    from tests.runtime.onnx_fixtures import contract_metadata, write_model
+    from dtd_testing.onnx_models import contract_metadata, write_model
 
     model = write_model(tmp_path / "m.onnx", H, W, metadata=contract_metadata(
         H, W, **{"dtd.source_sha256": json.dumps({"head": "123"})}))

@@ -129,7 +129,7 @@ def test_bench_json_and_saved_choice(setup, tmp_path, capsys):
     assert bench.main([*argv[:-1], "--save-choice", str(tmp_path / "nope" / "x.json")]) == EXIT_CODES["output"]
 
 
-# ------------------------------------------------------------------ the generator (benchmarks/int8_deviation.py)
+# ------------------------------------------------------------------ the generator (dtd_runtime.bench.contract)
 
 def _result(machine: str, bf16_epe: float, keys=("fp32", "int8_dynamic_encoder", "openvino_fp32", "openvino_bf16")):
     def task(epe_rel, bad3):
@@ -180,7 +180,7 @@ def _latency_runs(tmp_path, runs: list[dict]) -> list[str]:
     ([{"ort-fp32": 1.0, "ov-fp32": 0.70, "ort-int8-mha": 0.66}], ("onnx-int8", "openvino-fp32", "onnx-fp32")),
 ])
 def test_generator_orders_per_run_latency_files_by_their_ratios(tmp_path, runs, order):
-    from benchmarks.int8_deviation import build_contract
+    from dtd_runtime.bench.contract import build_contract
 
     t = build_contract([("r.json", _result("amd", 0.0))], {"avx2": _latency_runs(tmp_path, runs)})
     avx2 = fast.parse_contract_table(json.loads(json.dumps(t))).speed_orders["avx2"]
@@ -189,7 +189,7 @@ def test_generator_orders_per_run_latency_files_by_their_ratios(tmp_path, runs, 
 
 @pytest.mark.parametrize("bf16_epe,bf16_passes", [(0.021, False), (0.019, True)])
 def test_generator_writes_a_table_the_resolver_reads(tmp_path, bf16_epe, bf16_passes):
-    from benchmarks.int8_deviation import build_contract
+    from dtd_runtime.bench.contract import build_contract
 
     new = _result("amd-epyc-2c", 0.0, keys=("fp32", "int8_dynamic_encoder", "openvino_fp32"))
     old = _result("intel-xeon-2c", bf16_epe)
@@ -213,7 +213,7 @@ def test_generator_writes_a_table_the_resolver_reads(tmp_path, bf16_epe, bf16_pa
 def test_generator_knows_nncf_int8_with_bf16(tmp_path):
     """Variant nncf:openvino-bf16 becomes mode openvino-nncf-int8-bf16 (the NNCF file, bf16 hint, native bf16
     needed), and latency.py's ov-int8-bf16 places it in the speed order."""
-    from benchmarks.int8_deviation import build_contract
+    from dtd_runtime.bench.contract import build_contract
 
     r = _result("amd-epyc-2c", 0.0, keys=("fp32", "openvino_fp32"))
     r["models"]["nncf_openvino-bf16"] = {**r["models"]["openvino_fp32"],
@@ -227,12 +227,13 @@ def test_generator_knows_nncf_int8_with_bf16(tmp_path):
 
 
 def test_shipped_table_is_what_the_generator_makes_of_its_sources():
-    """dtd_runtime/fast_contract.json is not hand-edited: regenerated from the files it names, it is the same."""
-    from benchmarks.int8_deviation import build_contract
+    """dtd_runtime/fast/fast_contract.json is not hand-edited: regenerated from the files it names, it is the same."""
+    from benchmarks.int8_deviation import STANDIN_NOTE
+    from dtd_runtime.bench.contract import build_contract
 
     shipped = json.loads(fast.DEFAULT_CONTRACT.read_text())
     results = [(shipped["measurements"][m]["file"], json.loads((REPO / shipped["measurements"][m]["file"]).read_text()))
                for m in shipped["precedence"]]
     latency = {cls: [str(REPO / f) for f in o["files"]] for cls, o in shipped["speed_order"].items() if "files" in o}
-    regenerated = json.loads(json.dumps(build_contract(results, latency), sort_keys=True))
+    regenerated = json.loads(json.dumps(build_contract(results, latency, note=STANDIN_NOTE), sort_keys=True))
     assert regenerated == shipped

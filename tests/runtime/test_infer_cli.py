@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from tests.runtime.onnx_fixtures import write_model
+from dtd_testing.onnx_models import write_model
 from dtd_runtime.cli.infer import main
 from dtd_runtime.errors import EXIT_CODES
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tests.runtime.onnx_fixtures import contract_metadata, write_model
+from dtd_testing.onnx_models import contract_metadata, write_model
 from dtd_runtime.model import cache as model_cache
 from dtd_runtime.backends.onnxruntime import OnnxBackend
 from dtd_runtime.errors import UsageError

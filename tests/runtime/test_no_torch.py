@@ -8,7 +8,7 @@ import textwrap
 
 import pytest
 
-from tests.runtime.onnx_fixtures import write_model
+from dtd_testing.onnx_models import write_model
 
 SCRIPT = textwrap.dedent("""
     import sys

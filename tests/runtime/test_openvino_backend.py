@@ -11,7 +11,7 @@ import threading
 import numpy as np
 import pytest
 
-from tests.runtime.onnx_fixtures import build_model, contract_metadata, write_model
+from dtd_testing.onnx_models import build_model, contract_metadata, write_model
 from dtd_runtime.backends import openvino as openvino_backend
 from dtd_runtime.calibration import StereoCalibration
 from dtd_runtime.errors import ModelError, UsageError

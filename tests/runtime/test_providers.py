@@ -15,7 +15,7 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 
-from tests.runtime.onnx_fixtures import write_model
+from dtd_testing.onnx_models import write_model
 from dtd_runtime.backends import backend_label
 from dtd_runtime.backends.providers import (PROVIDER_NAMES, active_provider, provider_name, providers_from_cli,
                                             resolve_providers)

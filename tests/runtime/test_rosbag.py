@@ -1,7 +1,7 @@
 """ROS bags in and out (dtd_runtime.ros, dtd_runtime.ros, dtd-infer --bag) on a small synthetic raw rig.
 
 Bags are written with rosbags (ROS 2 MCAP and sqlite3, ROS 1) holding distorted raw images of
-the synthetic rig of tests/runtime/synthetic.py (scaled to 320x240) and the CameraInfo pair
+the synthetic rig of dtd_testing/synthetic.py (scaled to 320x240) and the CameraInfo pair
 ROS's camera_calibration would publish; dtd-infer --bag runs SGM over them and the output bag
 is read back: the known depths must be found at the known pixels within the tolerance of the
 rig test in test_calibration.py (median relative error < 3 %, 90 % of pixels within 3 %).
@@ -27,8 +27,8 @@ from dtd_runtime.errors import InputError  # noqa: E402
 from dtd_runtime.ros import bag_kind, match_stamps, process_bag  # noqa: E402
 from dtd_runtime.sgm import SGMParams  # noqa: E402
 from dtd_runtime.stereo import StereoDepth  # noqa: E402
-from tests.runtime import synthetic  # noqa: E402
-from tests.runtime.rosbag_fixtures import (LEFT, LEFT_INFO, MS, RIGHT, RIGHT_INFO, camera_infos, compressed_msg,  # noqa: E402
+from dtd_testing import synthetic  # noqa: E402
+from dtd_testing.bags import (LEFT, LEFT_INFO, MS, RIGHT, RIGHT_INFO, camera_infos, compressed_msg,  # noqa: E402
                                            image_msg, read_bag, scaled_rig, stereo_messages, write_bag)
 
 KINDS = ("mcap", "sqlite3", "ros1")

@@ -22,10 +22,10 @@ from dtd_runtime.cli.infer import main as infer_main  # noqa: E402
 from dtd_runtime.ros import process_bag  # noqa: E402
 from dtd_runtime.sgm import SGMParams  # noqa: E402
 from dtd_runtime.stereo import StereoDepth  # noqa: E402
-from tests.runtime.onnx_fixtures import write_model  # noqa: E402
-from tests.runtime.rosbag_fixtures import (LEFT, MS, RIGHT, camera_infos, scaled_rig, stereo_messages,  # noqa: E402
+from dtd_testing.onnx_models import write_model  # noqa: E402
+from dtd_testing.bags import (LEFT, MS, RIGHT, camera_infos, scaled_rig, stereo_messages,  # noqa: E402
                                            write_bag)
-from tests.runtime import synthetic  # noqa: E402
+from dtd_testing import synthetic  # noqa: E402
 
 T0 = 1_700_000_000 * 1_000_000_000
 ROOT = Path(__file__).resolve().parents[2]

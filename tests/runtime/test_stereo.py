@@ -7,7 +7,7 @@ import threading
 import numpy as np
 import pytest
 
-from tests.runtime.onnx_fixtures import build_model, contract_metadata, with_external_data, write_model
+from dtd_testing.onnx_models import build_model, contract_metadata, with_external_data, write_model
 from dtd_runtime.calibration import StereoCalibration
 from dtd_runtime.errors import InputError, ModelError, UsageError
 from dtd_runtime.backends import find_model, user_cache_model_path
@@ -241,7 +241,7 @@ def test_four_threads_match_serial(model_dir, textured_pair, backend):
 
 def test_feature_mask_does_not_invalidate_the_dense_disparity(tmp_path):
     """DTD's disparity is dense (propagation fills masked features): mask = valid, feature_mask = the network's."""
-    from tests.runtime.onnx_fixtures import write_model
+    from dtd_testing.onnx_models import write_model
 
     path = write_model(tmp_path / "m.onnx", 48, 96, kind="constant", scale=6.0, mask_above=0.01)
     rng = np.random.default_rng(0)

@@ -23,7 +23,7 @@ from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
 from rosbags.typesys import Stores, get_typestore
 
-from tests.runtime import synthetic
+from dtd_testing import synthetic
 
 LEFT, RIGHT = "/stereo/left/image_raw", "/stereo/right/image_raw"
 LEFT_INFO, RIGHT_INFO = "/stereo/left/camera_info", "/stereo/right/camera_info"
