@@ -23,10 +23,11 @@ figures are what the runtime gives (a test holds them equal to :func:`dtd_runtim
 
 Results: benchmarks/results/int8_deviation_<machine>_<date>.json.
 
-The fast mode's contract table (:mod:`dtd_runtime.fast`, ``dtd_runtime/fast_contract.json``)
-is written from such results and from latency files (speed order per CPU class):
+The package's fast-mode contract table (:mod:`dtd_runtime.fast`, ``dtd_runtime/fast/fast_contract.json``,
+measured on the stand-in) is written from such results and from latency files (speed order per CPU
+class) with :mod:`dtd_runtime.bench.contract`, which ``dtd-bench --contract`` uses for your model:
 
-    python -m benchmarks.int8_deviation ... --task-data ... --write-contract dtd_runtime/fast_contract.json \
+    python -m benchmarks.int8_deviation ... --task-data ... --write-contract dtd_runtime/fast/fast_contract.json \
         --contract-from OLDER.json --latency "amx=benchmarks/results/latency_intel-*_2026-12-14.json"
     python -m benchmarks.int8_deviation --contract-only --contract-from A.json [--contract-from B.json] \
         --latency CLASS=GLOB --write-contract OUT.json
@@ -50,6 +51,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dtd_runtime.bench.contract import (build_contract, contract_markdown, file_quantization, latency_files,
+                                        write_contract as write_table)
 from dtd_runtime.bench.latency import machine_slug
 
 REPO = Path(__file__).resolve().parents[1]
@@ -162,208 +165,21 @@ def _task_rows(result: dict, sessions: dict, task_sets: dict) -> None:
 
 
 # ---------------------------------------------------------------- the fast mode's contract table
-
-#: benchmarks/latency.py backend -> fast mode (the default export is the fused one: "-mha")
-LATENCY_MODES = {"ov-bf16": "openvino-bf16", "ov-bf16-encoder": "openvino-bf16-encoder", "ort-int8-mha": "onnx-int8",
-                 "ov-fp32": "openvino-fp32", "ort-fp32-mha": "onnx-fp32", "ov-int8": "openvino-nncf-int8",
-                 "ov-int8-bf16": "openvino-nncf-int8-bf16"}
-#: result key -> (mode, backend, precision, model_file, needs); int8 keys are handled by :func:`mode_of_key`
-RESULT_MODES = {
-    "fp32": ("onnx-fp32", "onnx", "fp32", "fp32", []),
-    "openvino_fp32": ("openvino-fp32", "openvino", "fp32", "fp32", []),
-    "openvino_bf16-encoder": ("openvino-bf16-encoder", "openvino", "bf16-encoder", "fp32", ["native_bf16", "encoder_outputs"]),
-    "openvino_bf16": ("openvino-bf16", "openvino", "bf16", "fp32", ["native_bf16"]),
-    "nncf_openvino": ("openvino-nncf-int8", "openvino", "fp32", "nncf-int8", []),
-    "nncf_openvino-bf16": ("openvino-nncf-int8-bf16", "openvino", "bf16", "nncf-int8", ["native_bf16"]),
-    "nncf_onnx": ("onnx-nncf-int8", "onnx", "fp32", "nncf-int8", []),
-}
+#: the note of the package's table (dtd_runtime/fast/fast_contract.json), measured on the stand-in
+STANDIN_NOTE = ("Figures: the stand-in model (a measuring instrument, not a model for users). Measure your own model "
+                "with dtd-bench --contract OUT.json --model M.onnx --data HELD_BACK and pass the file "
+                "(StereoDepth(fast_contract=...), --fast-contract).")
 
 
 def nncf_quantization(path: Path) -> dict:
-    """What the fast mode requires of a ``.nncf_int8.onnx`` file: its ``dtd.quantization_deviation``
-    mode's first word ("static") and the whole tool line (NNCF version, preset, scope: another preset or
-    scope is another configuration, with figures of its own)."""
-    from dtd_runtime.model.file import read_model_file
-    from dtd_runtime.model.contract import parse_contract
-
-    q = parse_contract(read_model_file(path, 1)[1], source=str(path)).quantization_deviation
-    return {"mode": str(q.get("mode", "")).replace(":", " ").split(" ")[0], "tool": str(q.get("tool", ""))}
-
-
-def task_label(folder: str) -> str:
-    """Contract name of a task set: "real" for the shared real pairs (``.../stereo``), "held-back" for a held-back set."""
-    name = Path(folder).name
-    if name == "stereo":
-        return "real"
-    return "held-back" if name.startswith("heldback") else name
-
-
-def mode_of_key(key: str) -> dict | None:
-    """The contract entry skeleton of one results key (None for the noise floor and unknown keys)."""
-    if key in RESULT_MODES:
-        name, backend, precision, model_file, needs = RESULT_MODES[key]
-        entry = {"name": name, "backend": backend, "precision": precision, "model_file": model_file, "needs": needs}
-        if key == "fp32":
-            entry["reference"] = True
-        return entry
-    if key.startswith("int8_"):
-        _, mode, scope = key.split("_", 2)
-        name = "onnx-int8" if (mode, scope) == ("dynamic", "encoder") else f"onnx-int8-{mode}-{scope}"
-        return {"name": name, "backend": "onnx", "precision": "fp32", "model_file": "int8", "needs": [],
-                "quantization": {"mode": mode, "scope": scope}}
-    return None
-
-
-def _measurement(file: str, result: dict) -> tuple[str, dict]:
-    mid = f"{result.get('machine', 'unknown')}_{str(result.get('date', ''))[:10]}"
-    rec = {"file": file, "machine": result.get("machine", ""), "date": result.get("date", ""),
-           "weights": result.get("weights", ""), "input": result.get("input", ""),
-           "command": result.get("command", "(not recorded in the results file)"), "onnxruntime": result.get("onnxruntime", ""),
-           "task_sets": {task_label(k): k for k in result["models"]["fp32"].get("task", {})}}
-    for key, m in result["models"].items():
-        if key.startswith("noise_"):
-            rec["noise_floor"] = {"input_noise": f"+-{key.split('_', 1)[1]}/255",
-                                  "deviation_px": m.get("deviation", {}).get("mean_abs_px"),
-                                  "task": {task_label(k): t.get("change_vs_fp32") for k, t in m.get("task", {}).items()}}
-    return mid, rec
-
-
-def contract_modes(file: str, result: dict) -> tuple[str, dict, dict]:
-    """(measurement id, its record, {mode name: contract entry}) of one int8_deviation results JSON."""
-    mid, rec = _measurement(file, result)
-    modes = {}
-    for key, m in result["models"].items():
-        entry = mode_of_key(key)
-        if entry is None:
-            continue
-        name = entry.pop("name")
-        if "quantization" in m:  # a given int8 file: what its metadata said
-            entry["quantization"] = m["quantization"]
-        task = {}
-        for folder, t in m.get("task", {}).items():
-            f = {"epe_px": t["mean"]["epe_px"], "bad3_pct": t["mean"]["bad3_pct"]}
-            if "change_vs_fp32" in t:
-                f.update(epe_relative=t["change_vs_fp32"]["epe_relative"], bad3_points=t["change_vs_fp32"]["bad3_points"])
-            task[task_label(folder)] = f
-        entry.update(task=task, measurement=mid)
-        if "deviation" in m:
-            entry["deviation_px"] = m["deviation"]["mean_abs_px"]
-        modes[name] = entry
-    return mid, rec, modes
-
-
-def _latency_records(d: dict) -> dict[str, dict]:
-    """{latency.py mode: record with p50 (and ratio_to_ort_fp32)} of one latency file: the per-run format
-    (``modes``) or the older one-backend-per-file format (top-level ``backend``/``p50``)."""
-    if "modes" in d:
-        return {name: rec for name, rec in d["modes"].items() if isinstance(rec, dict) and "p50" in rec}
-    return {d["backend"]: d} if "backend" in d and "p50" in d else {}
-
-
-def speed_order_from_latency(files: list[str], modes: dict) -> dict:
-    """The modes of ``modes`` ordered fastest first by benchmarks/latency.py files of one CPU class.
-
-    Per-run files (``modes``): by the median over the runs of each mode's p50 ratio to onnxruntime fp32
-    measured in the same run (runs on a shared machine drift; ratios within a run do not); one run of
-    per-backend files: by p50. The fp32 reference goes last if the files lack it."""
-    import statistics
-
-    p50: dict[str, list[float]] = {}
-    ratio: dict[str, list[float]] = {}
-    machines, inputs = set(), set()
-    for f in files:
-        d = json.loads(Path(f).read_text())
-        machine = d.get("machine", "")
-        machines.add(f"{machine.get('cpu', '')} ({machine.get('date', '')[:10]})" if isinstance(machine, dict)
-                     else str(machine))
-        inputs.add(str(d.get("input", "")))
-        for backend, rec in _latency_records(d).items():
-            name = LATENCY_MODES.get(backend)
-            if name in modes:
-                p50.setdefault(name, []).append(float(rec["p50"]))
-                if "modes" in d and "ratio_to_ort_fp32" in rec:
-                    ratio.setdefault(name, []).append(float(rec["ratio_to_ort_fp32"]))
-    key = ratio if ratio and set(ratio) == set(p50) else p50
-    order = sorted(p50, key=lambda n: statistics.median(key[n]))
-    ref = next(n for n, m in modes.items() if m.get("reference"))
-    if ref not in order:
-        order.append(ref)
-    out = {"order": order, "basis": "measured", "p50_s": {n: statistics.median(v) for n, v in p50.items()},
-           "files": [_rel(Path(f)) for f in files],
-           "source": f"benchmarks/latency.py {'median p50 ratio to ORT fp32 per run' if key is ratio else 'p50'}, "
-                     f"{', '.join(sorted(machines))}, input {', '.join(sorted(inputs))}: "
-                     + (", ".join(sorted(Path(f).name for f in files)) if len(files) <= 3 else
-                        f"{len(files)} files, {min(Path(f).name for f in files)} ...")}
-    if key is ratio:
-        out["ratio_to_ort_fp32"] = {n: statistics.median(v) for n, v in ratio.items()}
-    return out
-
-
-def assumed_orders(orders: dict) -> dict:
-    """Orders for the CPU classes without a measurement, marked "assumed" and said why."""
-    out = dict(orders)
-    if "amx" in orders and "avx512-bf16" not in orders:
-        out["avx512-bf16"] = {"order": orders["amx"]["order"], "basis": "assumed",
-                              "source": "not measured: native bf16 without AMX assumed to keep the AMX order"}
-    cls = "avx2" if "avx2" in orders else "amx" if "amx" in orders else None
-    if cls is not None:
-        for missing in ("avx2", "vnni", "avx512", "baseline", "default"):
-            if missing not in out:  # the bf16 modes are never reached without native bf16 anyway
-                out[missing] = {"order": [m for m in orders[cls]["order"] if "bf16" not in m], "basis": "assumed",
-                                "source": f"not measured: the {cls} order without its bf16 modes"}
-    return out
-
-
-def build_contract(results: list[tuple[str, dict]], latency: dict[str, list[str]], *, note: str = "") -> dict:
-    """The contract table (dtd_runtime.fast's format) of int8_deviation results (earlier files win per mode)
-    and latency files per CPU class; verdicts computed with dtd_runtime.fast.judge."""
-    from dtd_runtime.fast import CONTRACT_FORMAT, CONTRACT_FORMAT_VERSION, DEFAULT_LIMITS, judge
-
-    measurements, modes, task_sets = {}, {}, {}
-    for file, result in results:
-        mid, rec, found = contract_modes(file, result)
-        if mid in measurements:
-            mid = f"{mid}_{len(measurements)}"
-            for entry in found.values():
-                entry["measurement"] = mid
-        measurements[mid] = rec
-        for label, folder in rec["task_sets"].items():
-            task_sets.setdefault(label, f"{folder} (first measured in {mid})")
-        for name, entry in found.items():
-            modes.setdefault(name, entry)
-    first = {"held-back": 0, "real": 1}  # the issue's two sets first, in this order
-    task_sets = dict(sorted(task_sets.items(), key=lambda kv: (first.get(kv[0], 2), kv[0])))
-    for entry in modes.values():
-        entry["task"] = {k: entry["task"][k] for k in task_sets if k in entry["task"]} | entry["task"]
-    for entry in modes.values():
-        entry["passes"], entry["verdict"] = judge(entry, list(task_sets), DEFAULT_LIMITS)
-    orders = {cls: speed_order_from_latency(files, modes) for cls, files in latency.items()}
-    return {"format": CONTRACT_FORMAT, "version": CONTRACT_FORMAT_VERSION,
-            "note": note or ("Figures: the stand-in model (a measuring instrument, not a model for users). Measure "
-                             "your own model with python -m benchmarks.int8_deviation --write-contract and pass the "
-                             "file (StereoDepth(fast_contract=...), --fast-contract)."),
-            "limits": dict(DEFAULT_LIMITS), "task_sets": task_sets, "measurements": measurements,
-            "precedence": list(measurements),
-            "modes": modes, "speed_order": assumed_orders(orders)}
+    """What the fast mode requires of a ``.nncf_int8.onnx`` file (:func:`dtd_runtime.bench.contract.file_quantization`)."""
+    return file_quantization(path)
 
 
 def write_contract(out: Path, results: list[tuple[str, dict]], latency_args: list[str]) -> dict:
-    """Build the table (:func:`build_contract`), check it parses (dtd_runtime.fast), write it; returns it."""
-    import glob
-
-    from dtd_runtime.fast import parse_contract_table
-    from dtd_runtime.io.files import write_bytes_atomic
-
-    latency: dict[str, list[str]] = {}
-    for arg in latency_args:
-        cls, _, pattern = arg.partition("=")
-        files = sorted(f for p in pattern.split(",") for f in glob.glob(p))
-        if not cls or not files:
-            raise SystemExit(f"--latency {arg!r}: expected CLASS=GLOB[,GLOB] matching benchmarks/latency.py files")
-        latency[cls] = files
-    table = build_contract(results, latency)
-    parse_contract_table(json.loads(json.dumps(table)), str(out))
-    write_bytes_atomic(out, (json.dumps(table, indent=2, sort_keys=True) + "\n").encode())
+    """Build the stand-in's table from results and latency files, check it parses, write it, print it."""
+    table = build_contract(results, latency_files(latency_args), note=STANDIN_NOTE)
+    write_table(out, table)
     for name, m in table["modes"].items():
         print(f"contract {name}: {'passes' if m['passes'] else 'FAILS'} ({m['verdict']}; {m['measurement']})")
     for cls, o in table["speed_order"].items():
@@ -371,33 +187,6 @@ def write_contract(out: Path, results: list[tuple[str, dict]], latency_args: lis
     print(f"wrote {out}")
     print(contract_markdown(table))
     return table
-
-
-def contract_markdown(table: dict) -> str:
-    """The contract table as markdown (README's fast-mode table): per mode its figures, verdict and source,
-    then the speed order per CPU class."""
-    sets = list(table["task_sets"])
-    head = "| mode | runs | " + " | ".join(f"{s} EPE change | {s} bad-3 change (points)" for s in sets) + \
-        " | mean deviation px | contract | measured on |"
-    lines = [head, "|" + "---|" * (head.count("|") - 1)]
-    for name, m in table["modes"].items():
-        src = table["measurements"].get(m.get("measurement", ""), {})
-        cells = []
-        for s in sets:
-            f = m.get("task", {}).get(s, {})
-            cells += (["-", "-"] if m.get("reference") or "epe_relative" not in f else
-                      [f"{100 * f['epe_relative']:+.2f}%", f"{f['bad3_points']:+.2f}"])
-        runs = f"{m['backend']} {m['precision'] if m['model_file'] == 'fp32' else m['model_file']}"
-        if m["model_file"] != "fp32" and m["precision"] != "fp32":  # an int8 file with a bf16 hint for the rest
-            runs += f" + {m['precision']}"
-        dev = "-" if m.get("deviation_px") is None else f"{m['deviation_px']:.4f}"
-        verdict = "reference" if m.get("reference") else ("passes" if m["passes"] else f"**fails** ({m['verdict']})")
-        lines.append(f"| {name} | {runs} | " + " | ".join(cells) +
-                     f" | {dev} | {verdict} | {src.get('machine', '')} {str(src.get('date', ''))[:10]} |")
-    lines += ["", "| CPU class | speed order (fastest first) | basis |", "|---|---|---|"]
-    for cls, o in table["speed_order"].items():
-        lines.append(f"| {cls} | {' > '.join(o['order'])} | {o['basis']}: {o.get('source', '')} |")
-    return "\n".join(lines)
 
 
 def _rel(path: Path) -> str:
