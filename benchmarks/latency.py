@@ -11,7 +11,7 @@ with the default export's fusions (attention in com.microsoft.MultiHeadAttention
 BiasGelu; export/optimize.py) on onnxruntime and on OpenVINO fp32; OpenVINO bf16 and
 bf16-encoder where the CPU has native bf16 (else listed as not run, with why); int8 (dynamic,
 the dtd-export kind) plain and fused; a static int8 file on OpenVINO (``--ov-int8``; also with the
-bf16 hint for its other ops, ``ov-int8-bf16``, where the CPU has native bf16); the same
+bf16 hint for its other ops, ``openvino-nncf-int8-bf16``, where the CPU has native bf16); the same
 weights in torch eager fp32 (and bf16 autocast with native bf16); OpenCV SGBM. The network
 modes run through the runtime's backends (dtd_runtime.backends). Cold start: constructing the
 backend to the first result, each process loading alone. Input: the recorded Oxford night pair
@@ -53,12 +53,12 @@ def _runner(kind: str, path: str, threads: int, left: np.ndarray, right: np.ndar
             checkpoint: str | None):
     """() -> disparity of shape (1, 1, H, W) for one mode, loaded (the load is part of the cold start)."""
     feeds = {"left": left, "right": right}
-    if kind.startswith("ort"):  # through the runtime's backend, as users run it
+    if kind.startswith("onnx"):  # through the runtime's backend, as users run it
         from dtd_runtime.backends.onnxruntime import OnnxBackend
 
         net = OnnxBackend(path, threads=threads)
         return lambda: net.run_graph(feeds)[0]
-    if kind.startswith("ov"):
+    if kind.startswith("openvino"):
         from dtd_runtime.backends.openvino import OpenVinoBackend
 
         net = OpenVinoBackend(path, threads=threads, precision=OV_PRECISION.get(kind, "fp32"))
@@ -144,16 +144,16 @@ class Worker:
 
 
 #: latency.py backend -> OpenVinoBackend precision
-OV_PRECISION = {"ov-fp32": "fp32", "ov-int8": "fp32", "ov-int8-bf16": "bf16", "ov-bf16": "bf16",
-                "ov-bf16-encoder": "bf16-encoder"}
-ORDER = ["ort-fp32", "ort-fp32-mha", "ov-fp32", "ort-int8", "ort-int8-mha", "ov-int8", "ov-int8-bf16", "ov-bf16-encoder",
-         "ov-bf16", "torch-fp32", "torch-bf16", "sgbm"]
-LABELS = {"ort-fp32": "onnxruntime fp32 (plain graph)", "ort-fp32-mha": "onnxruntime fp32, fused attention + GELU",
-          "ort-int8": "onnxruntime int8 (dynamic, encoder MatMuls)", "ort-int8-mha": "onnxruntime int8, fused attention + GELU",
-          "ov-fp32": "OpenVINO fp32, same fused file", "ov-bf16": "OpenVINO bf16 (AMX), same fused file",
-          "ov-bf16-encoder": "OpenVINO bf16 ViT + fp32 head, same fused file",
-          "ov-int8": "OpenVINO int8 (NNCF static QDQ of the fused file)",
-          "ov-int8-bf16": "OpenVINO int8 (NNCF) + bf16 for the rest",
+OV_PRECISION = {"openvino-fp32": "fp32", "openvino-nncf-int8": "fp32", "openvino-nncf-int8-bf16": "bf16", "openvino-bf16": "bf16",
+                "openvino-bf16-encoder": "bf16-encoder"}
+ORDER = ["onnx-fp32-plain", "onnx-fp32", "openvino-fp32", "onnx-int8-plain", "onnx-int8", "openvino-nncf-int8", "openvino-nncf-int8-bf16", "openvino-bf16-encoder",
+         "openvino-bf16", "torch-fp32", "torch-bf16", "sgbm"]
+LABELS = {"onnx-fp32-plain": "onnxruntime fp32 (plain graph)", "onnx-fp32": "onnxruntime fp32, fused attention + GELU",
+          "onnx-int8-plain": "onnxruntime int8 (dynamic, encoder MatMuls)", "onnx-int8": "onnxruntime int8, fused attention + GELU",
+          "openvino-fp32": "OpenVINO fp32, same fused file", "openvino-bf16": "OpenVINO bf16 (AMX), same fused file",
+          "openvino-bf16-encoder": "OpenVINO bf16 ViT + fp32 head, same fused file",
+          "openvino-nncf-int8": "OpenVINO int8 (NNCF static QDQ of the fused file)",
+          "openvino-nncf-int8-bf16": "OpenVINO int8 (NNCF) + bf16 for the rest",
           "torch-fp32": "torch eager fp32", "torch-bf16": "torch eager bf16 autocast", "sgbm": "OpenCV SGBM (8-path)"}
 
 
@@ -161,7 +161,20 @@ def _dev(r: dict) -> str:
     return f"{r['vs_ort_fp32_mean_px']:.2g} / {r['vs_ort_fp32_max_px']:.2g}" if "vs_ort_fp32_mean_px" in r else "n/a"
 
 
+#: mode names of files written before the modes had one name (those of dtd_runtime.bench.contract) -> today's
+RENAMED = {"ort-fp32": "onnx-fp32-plain", "ort-fp32-mha": "onnx-fp32", "ort-int8": "onnx-int8-plain",
+           "ort-int8-mha": "onnx-int8", "ov-fp32": "openvino-fp32", "ov-bf16": "openvino-bf16",
+           "ov-bf16-encoder": "openvino-bf16-encoder", "ov-int8": "openvino-nncf-int8",
+           "ov-int8-bf16": "openvino-nncf-int8-bf16"}
+
+
+def mode_key(kind: str) -> str:
+    """Today's name of a mode read from a results file of any age."""
+    return RENAMED.get(kind, kind)
+
+
 def _order(kind: str) -> int:
+    kind = mode_key(kind)
     return ORDER.index(kind) if kind in ORDER else 99
 
 
@@ -171,10 +184,10 @@ def _render_run(r: dict) -> str:
              "peak RSS (MB) | mean / max diff vs ORT fp32 (px) |", "|---|---|---|---|---|---|---|---|"]
     for kind in sorted(r["modes"], key=_order):
         m = r["modes"][kind]
-        lines.append(f"| {LABELS.get(kind, kind)} | {m['p50']:.3f} | {m['p90']:.3f} | {m['min']:.3f} | "
+        lines.append(f"| {LABELS.get(mode_key(kind), kind)} | {m['p50']:.3f} | {m['p90']:.3f} | {m['min']:.3f} | "
                      f"{m['ratio_to_ort_fp32']:.2f} | {m['cold_start_s']:.1f} | {m['peak_rss_mb']:.0f} | {_dev(m)} |")
     for kind, why in sorted(r.get("not_run", {}).items(), key=lambda kv: _order(kv[0])):
-        lines.append(f"| {LABELS.get(kind, kind)} | not run | | | | | | {why} |")
+        lines.append(f"| {LABELS.get(mode_key(kind), kind)} | not run | | | | | | {why} |")
     mach = r["machine"]
     lines.append(f"\nRun {r['label']!r}: {r['threads']} threads, input {r['input']}, {r['pair']}, p50/p90 of "
                  f"{r['runs']} interleaved rounds (mode order rotated each round); {mach['cpu']}, onnxruntime "
@@ -199,7 +212,7 @@ def render_table(paths) -> str:
                  "|---|---|---|---|---|---|"]
         for kind in sorted(rows, key=_order):
             r = rows[kind]
-            lines.append(f"| {LABELS.get(kind, kind)} | {r['p50']:.3f} | {r['p90']:.3f} | "
+            lines.append(f"| {LABELS.get(mode_key(kind), kind)} | {r['p50']:.3f} | {r['p90']:.3f} | "
                          f"{r['ratio_to_ort_fp32']:.2f} | {_dev(r)} | {r['peak_rss_mb']:.0f} |")
         any_row = next(iter(rows.values()))
         m = any_row["machine"]
@@ -215,40 +228,40 @@ def _models(args, tmp: Path) -> tuple[dict[str, str], dict[str, str], int]:
 
     from export.optimize import fuse_contrib_ops
 
-    models, not_run = {"ort-fp32": args.model}, {}
+    models, not_run = {"onnx-fp32-plain": args.model}, {}
     fused, n = fuse_contrib_ops(onnx.load(args.model))
     onnx.save(fused, tmp / "fp32_mha.onnx")
-    models["ort-fp32-mha"] = str(tmp / "fp32_mha.onnx")
+    models["onnx-fp32"] = str(tmp / "fp32_mha.onnx")
     if args.int8:
-        models["ort-int8"] = args.int8
+        models["onnx-int8-plain"] = args.int8
         fused8, _ = fuse_contrib_ops(onnx.load(args.int8))
         onnx.save(fused8, tmp / "int8_mha.onnx")
-        models["ort-int8-mha"] = str(tmp / "int8_mha.onnx")
+        models["onnx-int8"] = str(tmp / "int8_mha.onnx")
     from dtd_runtime.backends.openvino import import_openvino, native_bf16, openvino_version
 
     if openvino_version():  # optional extra [openvino]
         from dtd_runtime.model.contract import ENCODER_OUTPUTS
 
-        models["ov-fp32"] = models["ort-fp32-mha"]
+        models["openvino-fp32"] = models["onnx-fp32"]
         if args.ov_int8:
-            models["ov-int8"] = args.ov_int8
+            models["openvino-nncf-int8"] = args.ov_int8
         core = import_openvino().Core()
         if not native_bf16(core):
             caps = list(core.get_property("CPU", "OPTIMIZATION_CAPABILITIES"))
             why = (f"no native bf16 on this CPU (OpenVINO capabilities {caps}): the bf16 hint compiles to f32, "
                    "the runtime refuses the mode")
-            not_run.update({"ov-bf16": why, "ov-bf16-encoder": why} | ({"ov-int8-bf16": why} if args.ov_int8 else {}))
+            not_run.update({"openvino-bf16": why, "openvino-bf16-encoder": why} | ({"openvino-nncf-int8-bf16": why} if args.ov_int8 else {}))
         else:
-            models["ov-bf16"] = models["ort-fp32-mha"]
+            models["openvino-bf16"] = models["onnx-fp32"]
             if args.ov_int8:
-                models["ov-int8-bf16"] = args.ov_int8
+                models["openvino-nncf-int8-bf16"] = args.ov_int8
             if set(ENCODER_OUTPUTS) <= {o for node in fused.graph.node for o in node.output}:
-                models["ov-bf16-encoder"] = models["ort-fp32-mha"]
+                models["openvino-bf16-encoder"] = models["onnx-fp32"]
             else:
-                not_run["ov-bf16-encoder"] = f"{args.model} does not name {ENCODER_OUTPUTS}"
+                not_run["openvino-bf16-encoder"] = f"{args.model} does not name {ENCODER_OUTPUTS}"
             models["torch-bf16"] = ""
     else:
-        not_run["ov-fp32"] = "openvino not installed"
+        not_run["openvino-fp32"] = "openvino not installed"
     if "torch-bf16" not in models:
         not_run["torch-bf16"] = "no native bf16 on this CPU (autocast would emulate it)"
     models.update({"torch-fp32": "", "sgbm": ""})
@@ -266,7 +279,7 @@ def main(argv=None) -> int:
     p.add_argument("--runs", type=int, default=5, help="timed rounds (every mode once per round)")
     p.add_argument("--warmup", type=int, default=1, help="untimed rounds after the first (cold-start) call")
     p.add_argument("--modes", default="", help="comma-separated modes to run (default: all this machine runs); "
-                                               "the baseline ort-fp32 always runs")
+                                               "the baseline onnx-fp32-plain always runs")
     p.add_argument("--skip", default="", help="comma-separated modes to skip")
     p.add_argument("--label", default="all", help="run name in the result file name")
     p.add_argument("--out", default=str(HERE / "results"))
@@ -287,7 +300,7 @@ def main(argv=None) -> int:
     models, not_run, n = _models(args, tmp)
     wanted = set(filter(None, args.modes.split(","))) or set(models)
     skip = set(filter(None, args.skip.split(",")))
-    kinds = [k for k in models if k == "ort-fp32" or (k in wanted and k not in skip)]
+    kinds = [k for k in models if k == "onnx-fp32-plain" or (k in wanted and k not in skip)]
     workers, info = {}, {}
     try:
         for kind in kinds:  # one at a time, so each cold start has the machine to itself
@@ -313,7 +326,7 @@ def main(argv=None) -> int:
     finally:
         for w in workers.values():
             w.close()
-    base = results["ort-fp32"]
+    base = results["onnx-fp32-plain"]
     ref_disp = base["_disp"]
     for kind, r in results.items():
         r["ratio_to_ort_fp32"] = r["p50"] / base["p50"]
@@ -326,7 +339,7 @@ def main(argv=None) -> int:
     record = {"machine": machine_info(), "label": args.label, "threads": args.threads, "input": "1x3x192x320",
               "pair": "recorded oxford_night_00094 (dtd_reference.npz)"
               if (REFERENCE / "dtd_reference.npz").is_file() else "synthetic",
-              "runs": args.runs, "warmup": args.warmup, "fused_ops": n, "baseline": "ort-fp32",
+              "runs": args.runs, "warmup": args.warmup, "fused_ops": n, "baseline": "onnx-fp32-plain",
               "baseline_p50": base["p50"], "command": "python benchmarks/latency.py " + " ".join(sys.argv[1:] if argv is None else argv),
               "modes": results, "not_run": not_run}
     out_dir = Path(args.out)

@@ -59,7 +59,7 @@ def latency_amd() -> str:
 
 def latency_summary() -> str:
     """README.md's short table: the reference AMD run's modes, p50, ratio, RSS (benchmarks/latency.py)."""
-    from benchmarks.latency import LABELS, _order
+    from benchmarks.latency import LABELS, _order, mode_key
 
     runs = [json.loads(f.read_text()) for f in newest(f"latency_{AMD}_run-all_*.json")]
     if not runs:
@@ -68,7 +68,7 @@ def latency_summary() -> str:
     lines = ["| mode | p50 (s) | ratio to the plain export | peak RSS (MB) |", "|---|---|---|---|"]
     for kind in sorted(r["modes"], key=_order):
         m = r["modes"][kind]
-        lines.append(f"| {LABELS.get(kind, kind)} | {m['p50']:.2f} | {m['ratio_to_ort_fp32']:.2f} | "
+        lines.append(f"| {LABELS.get(mode_key(kind), kind)} | {m['p50']:.2f} | {m['ratio_to_ort_fp32']:.2f} | "
                      f"{m['peak_rss_mb']:.0f} |")
     return "\n".join(lines)
 
