@@ -5,7 +5,7 @@
                                         [--out benchmarks/results/bag_throughput_<machine>_<date>.json]
 
 The pairs are raw (distorted) mono8 views (default 640x480) of the synthetic rig of
-tests/runtime/synthetic.py (the ``tests`` package is plain numpy/OpenCV and imports from the
+dtd_testing/synthetic.py (the ``tests`` package is plain numpy/OpenCV and imports from the
 repository root, like ``benchmarks``), with the CameraInfo pair camera_calibration would publish.
 For SGM and for every ``--model``, three paths over the same ``--pairs`` pairs, each timed
 ``--repeats`` times in one process, interleaved (the order rotates from repeat to repeat; the
@@ -52,8 +52,8 @@ from dtd_runtime.io.image import read_image
 from dtd_runtime.io.files import write_bytes_atomic, write_files_atomic
 from dtd_runtime.ros import process_bag
 from dtd_runtime.stereo import StereoDepth
-from tests.runtime import synthetic
-from tests.runtime.rosbag_fixtures import (LEFT, MS, RIGHT, camera_infos, scaled_rig, stereo_messages,
+from dtd_testing import synthetic
+from dtd_testing.bags import (LEFT, MS, RIGHT, camera_infos, scaled_rig, stereo_messages,
                                            write_bag)
 
 GOAL = 0.05

@@ -33,7 +33,7 @@ def main(argv=None) -> int:
 
     from dtd_runtime.calibration import StereoCalibration
     from dtd_runtime.stereo import StereoDepth
-    from tests.runtime.onnx_fixtures import write_model
+    from dtd_testing.onnx_models import write_model
 
     cv2.setNumThreads(args.threads)
     tmp = Path(tempfile.mkdtemp(prefix="dtd-prepost-"))
