@@ -1,4 +1,4 @@
-"""Rewrite the generated tables of benchmarks/README.md (and models/README.md) from the result JSON.
+"""Rewrite the generated tables of benchmarks/README.md, README.md and docs/ from the result JSON.
 
     python -m benchmarks.report [--check]
 
@@ -322,9 +322,9 @@ TABLES: dict[Path, dict[str, Callable[[], str]]] = {
                          "prepost-zen4": _or_missing(lambda: prepost_amd(ZEN4)),
                          "latency": latency, "stages": stages, "stages-openvino": stages_openvino,
                          "ceiling": ceiling, "eval-sgm": eval_sgm, "sgm-accuracy": sgm_accuracy},
-    HERE.parent / "models" / "README.md": {"parity": parity},
-    HERE.parent / "README.md": {"latency-summary": latency_summary, "mode-table": _or_missing(mode_table),
-                                "fast_contract": fast_contract},
+    HERE.parent / "README.md": {"latency-summary": latency_summary},
+    HERE.parent / "docs" / "model.md": {"parity": parity},
+    HERE.parent / "docs" / "fast-mode.md": {"fast_contract": fast_contract, "mode-table": _or_missing(mode_table)},
 }
 
 
