@@ -24,6 +24,7 @@ _LAZY = {
     "StereoDepth": "dtd_runtime.stereo",
     "StereoResult": "dtd_runtime.stereo",
     "StereoCalibration": "dtd_runtime.calibration",
+    "StereoStream": "dtd_runtime.stream",
 }
 
 
@@ -41,6 +42,7 @@ __all__ = [
     "StereoDepth",
     "StereoResult",
     "StereoCalibration",
+    "StereoStream",
     "DTDError",
     "UsageError",
     "InputError",
