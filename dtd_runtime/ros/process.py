@@ -92,13 +92,32 @@ class _Job:
     delta_d: float
 
 
-def _job(engine: StereoDepth, calibration: StereoCalibration, topics: Topics, types: ros.MessageTypes) -> _Job:
-    own = engine.calibration is None and calibration.needs_rectification
+def disparity_range(engine: StereoDepth) -> tuple[tuple[float, float] | None, float]:
+    """(search range px or None, disparity step px) of what ``engine`` computes, for DisparityImage:
+    SGM searches ``[min, min + num_disparities)`` in 1/16 px steps; the network any disparity, continuous."""
     if engine.backend == "sgm":
         lo = float(engine.sgm_params.min_disparity)
-        search, delta = (lo, lo + engine.sgm_params.num_disparities), 1.0 / 16
-    else:
-        search, delta = None, 0.0  # network: any disparity up to the image width, continuous
+        return (lo, lo + engine.sgm_params.num_disparities), 1.0 / 16
+    return None, 0.0
+
+
+def pair_depth(engine: StereoDepth, calibration: StereoCalibration, rectifier: Any, left: np.ndarray,
+               right: np.ndarray) -> tuple[Any, np.ndarray]:
+    """(StereoResult, depth m with 0 invalid) of one decoded pair: an engine built with a calibration rectifies
+    and converts itself; otherwise ``rectifier`` (or None for a rectified pair) and ``calibration`` do."""
+    if engine.calibration is not None:
+        result = engine.predict(left, right)
+        return result, result.depth
+    if rectifier is not None:
+        left, right = rectifier(left, right)
+    result = engine.predict(left, right)
+    c = calibration
+    return result, disparity_to_depth(result.disparity, c.fx, c.baseline, c.doffs, eps=DISPARITY_EPS)
+
+
+def _job(engine: StereoDepth, calibration: StereoCalibration, topics: Topics, types: ros.MessageTypes) -> _Job:
+    own = engine.calibration is None and calibration.needs_rectification
+    search, delta = disparity_range(engine)
     return _Job(engine, calibration, calibration.rectifier() if own else None, topics, types, search, delta)
 
 
@@ -115,14 +134,7 @@ def _run_pair(job: _Job, lmsg: Any, rmsg: Any) -> tuple[Any, np.ndarray, float]:
         raise _FatalPair(CalibrationError(f"{c.source}: calibration is for {c.image_size[0]}x{c.image_size[1]} images "
                                           f"but {names['left']} is {lw}x{lh}"))
     t0 = time.perf_counter()
-    if engine.calibration is None:
-        if job.rectifier is not None:
-            left, right = job.rectifier(left, right)
-        result = engine.predict(left, right)
-        depth = disparity_to_depth(result.disparity, c.fx, c.baseline, c.doffs, eps=DISPARITY_EPS)
-    else:
-        result = engine.predict(left, right)
-        depth = result.depth
+    result, depth = pair_depth(engine, c, job.rectifier, left, right)
     return result, depth, time.perf_counter() - t0
 
 
