@@ -253,6 +253,16 @@ def mode_table() -> str:
                               f"`benchmarks/results/{files[-1].name}`)"
 
 
+def ros_node() -> str:
+    """dtd-ros-node at 10 Hz (benchmarks/ros_node.py): the newest run of each engine on the reference AMD machine."""
+    from benchmarks.ros_node import render
+
+    files = newest(f"ros_node_{AMD}_*.json")
+    if not files:
+        raise FileNotFoundError(f"no ros_node_{AMD}_*.json")
+    return render(files)
+
+
 def _or_missing(render: Callable[[], str]) -> Callable[[], str]:
     """``render``, or a line saying that its results are not measured yet (no result file)."""
     def wrapped() -> str:
@@ -313,7 +323,7 @@ def fast_contract() -> str:
 
 
 TABLES: dict[Path, dict[str, Callable[[], str]]] = {
-    HERE / "README.md": {"latency-amd": latency_amd, "coldstart-amd": _or_missing(coldstart_amd),
+    HERE / "README.md": {"ros-node": _or_missing(ros_node), "latency-amd": latency_amd, "coldstart-amd": _or_missing(coldstart_amd),
                          "levers-amd": _or_missing(levers_amd), "ceiling-amd": ceiling_amd,
                          "stages-amd": _or_missing(stages_amd), "prepost-amd": _or_missing(prepost_amd),
                          "split-timing": _or_missing(split_timing), "latency-zen4": _or_missing(latency_zen4),
