@@ -108,11 +108,16 @@ def test_openvino_backend_needs_a_model():
         StereoDepth(backend="openvino")
 
 
-def test_bf16_encoder_needs_the_named_encoder_outputs(tmp_path):
+def test_bf16_encoder_needs_the_named_encoder_outputs(tmp_path, monkeypatch):
+    """Where the CPU has native bf16 the split finds no encoder tensors; elsewhere bf16-encoder is refused
+    first, and with native bf16 claimed the split check is the same."""
+    path = write_model(tmp_path / "m.onnx")
     if not openvino_backend.native_bf16(ov.Core()):
-        pytest.skip("this CPU has no native bf16")
+        with pytest.raises(UsageError, match="this CPU has no native bf16"):
+            OpenVinoBackend(path, precision="bf16-encoder")
+        monkeypatch.setattr(openvino_backend, "native_bf16", lambda core: True)  # the split comes before compiling
     with pytest.raises(ModelError, match="no tensor encoder_coarse, encoder_fine"):
-        OpenVinoBackend(write_model(tmp_path / "m.onnx"), precision="bf16-encoder")
+        OpenVinoBackend(path, precision="bf16-encoder")
 
 
 def _int8_file(path, mode):
@@ -151,9 +156,12 @@ def test_bf16_refused_without_native_bf16(tmp_path, monkeypatch, precision):
 
 
 def test_bf16_runs_where_the_cpu_has_it(tmp_path):
-    if not openvino_backend.native_bf16(ov.Core()):
-        pytest.skip("this CPU has no native bf16")
+    """bf16 runs where OpenVINO reports native bf16 and is refused, not emulated, elsewhere."""
     path = write_model(tmp_path / "m.onnx", kind="absdiff", scale=30.0)
+    if not openvino_backend.native_bf16(ov.Core()):
+        with pytest.raises(UsageError, match=r"precision='bf16': this CPU has no native bf16"):
+            StereoDepth(model=path, backend="openvino", precision="bf16")
+        return
     engine = StereoDepth(model=path, backend="openvino", precision="bf16")
     assert engine.precision == "bf16"
     assert engine.network.compiled.get_property("INFERENCE_PRECISION_HINT") == ov.Type.bf16
