@@ -24,10 +24,8 @@ import argparse
 import contextlib
 import logging
 import os
-import shlex
 import sys
 import traceback
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Sequence
 
@@ -42,8 +40,8 @@ from dtd_runtime.model.contract import FAST
 from dtd_runtime.errors import DTDError, InputError, OutputError, UsageError, require_extra
 from dtd_runtime.io.image import read_image
 from dtd_runtime.limits import DEFAULT_MAX_PIXELS
-from dtd_runtime.io.outputs import (encode_disparity_png16, encode_mask_png, encode_npy, encode_ply, encode_preview_png,
-                                 point_cloud)
+from dtd_runtime.io.outputs import DEFAULT_SAVE, SAVE_CHOICES, encode_outputs, parse_save  # noqa: F401 (re-exported)
+from dtd_runtime.io.pairs import Pair, check_stems, input_pairs
 from dtd_runtime.io.files import write_files_atomic
 from dtd_runtime.io.progress import progress_bar, progress_write
 from dtd_runtime.sgm import SGMParams
@@ -51,9 +49,6 @@ from dtd_runtime.stereo import StereoDepth, StereoResult
 
 log = logging.getLogger("dtd-infer")
 
-SAVE_CHOICES = ("npy", "depth", "png16", "preview", "mask", "ply")
-DEFAULT_SAVE = ("npy", "depth", "png16", "preview", "mask")
-IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".bmp", ".pgm", ".ppm", ".pnm", ".tif", ".tiff", ".webp"}
 #: calibration of skimage.data.stereo_motorcycle (from its docstring, scikit-image 0.26)
 DEMO_CALIB = dict(fx=994.978, baseline=0.193001, doffs=31.086, cx=311.193, cy=254.877)
 #: the motorcycle's disparities lie in 7-60 px
@@ -91,24 +86,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-@dataclass(frozen=True)
-class Pair:
-    left: Path
-    right: Path
-
-
-def _parse_save(text: str | None, calibrated: bool) -> tuple[str, ...]:
-    if text is None:
-        return DEFAULT_SAVE if calibrated else tuple(s for s in DEFAULT_SAVE if s != "depth")
-    items = tuple(s.strip() for s in text.split(",") if s.strip())
-    bad = [s for s in items if s not in SAVE_CHOICES]
-    if bad or not items:
-        raise UsageError(f"--save {text!r}: unknown output {', '.join(bad) or '(none)'}; choose among {','.join(SAVE_CHOICES)}")
-    if not calibrated and ("depth" in items or "ply" in items):
-        raise UsageError("--save depth/ply needs a calibration (--calib FILE or --focal F --baseline B)")
-    return items
-
-
 def _calibration(args: argparse.Namespace) -> StereoCalibration | None:
     if args.calib and (args.focal is not None or args.baseline is not None):
         raise UsageError("give --calib FILE or --focal/--baseline, not both")
@@ -125,48 +102,9 @@ def _calibration(args: argparse.Namespace) -> StereoCalibration | None:
     return None
 
 
-def _images_in(folder: Path) -> dict[str, Path]:
-    return {p.name: p for p in sorted(folder.iterdir()) if p.suffix.lower() in IMAGE_EXTS and p.is_file()}
-
-
 def _pairs(args: argparse.Namespace) -> tuple[list[Pair], list[tuple[str, str]]]:
     """Pairs to run and (name, reason) of unmatched inputs."""
-    if args.pairs:
-        if args.left or args.right:
-            raise UsageError("give LEFT RIGHT or --pairs LIST, not both")
-        lst = Path(args.pairs)
-        try:
-            lines = lst.read_text(encoding="utf-8").splitlines()
-        except (OSError, UnicodeDecodeError) as exc:
-            raise InputError(f"cannot read pair list {args.pairs!r}: {getattr(exc, 'strerror', None) or exc}") from None
-        pairs = []
-        for n, line in enumerate(lines, 1):
-            if not line.strip() or line.lstrip().startswith("#"):
-                continue
-            try:
-                parts = line.split("\t") if "\t" in line else shlex.split(line)
-            except ValueError as exc:
-                raise InputError(f"{args.pairs}:{n}: {exc}") from None
-            if len(parts) != 2:
-                raise InputError(f"{args.pairs}:{n}: expected 'LEFT RIGHT', got {len(parts)} fields")
-            pairs.append(Pair(*(p if Path(p).is_absolute() else lst.parent / p for p in map(Path, parts))))
-        if not pairs:
-            raise InputError(f"pair list {args.pairs!r} holds no pairs")
-        return pairs, []
-    if not args.left or not args.right:
-        raise UsageError("give LEFT RIGHT images (or folders), --pairs LIST or --demo")
-    left, right = Path(args.left), Path(args.right)
-    if left.is_dir() != right.is_dir():
-        raise UsageError(f"{args.left!r} and {args.right!r} must both be files or both be folders")
-    if not left.is_dir():
-        return [Pair(left, right)], []
-    lefts, rights = _images_in(left), _images_in(right)
-    names = sorted(set(lefts) & set(rights))
-    if not names:
-        raise InputError(f"no image file name is present in both {args.left!r} and {args.right!r}")
-    unmatched = [(str(lefts.get(n) or rights[n]), "no image of that name in the other folder")
-                 for n in sorted(set(lefts) ^ set(rights))]
-    return [Pair(lefts[n], rights[n]) for n in names], unmatched
+    return input_pairs(args.left, args.right, args.pairs)
 
 
 def _out_dir(path: str) -> tuple[Path, bool]:
@@ -183,29 +121,6 @@ def _out_dir(path: str) -> tuple[Path, bool]:
     except OSError as exc:
         raise OutputError(f"cannot create output folder {path!r}: {exc.strerror or exc}") from None
     return out, True
-
-
-def encode_outputs(stem: str, result: StereoResult, save: Sequence[str], calibration: StereoCalibration | None,
-                   *, ply_binary: bool = True) -> dict[str, bytes]:
-    """File name -> bytes for the requested outputs of one pair (PLY colours: ``result.left_rgb``)."""
-    files: dict[str, bytes] = {}
-    if "npy" in save:
-        files[f"{stem}_disparity.npy"] = encode_npy(result.disparity)
-    if "depth" in save and result.depth is not None:
-        files[f"{stem}_depth.npy"] = encode_npy(result.depth)
-    if "png16" in save:
-        files[f"{stem}_disparity.png"] = encode_disparity_png16(result.disparity, result.mask)
-    if "preview" in save:
-        files[f"{stem}_preview.png"] = encode_preview_png(result.disparity, result.mask)
-    if "mask" in save:
-        files[f"{stem}_mask.png"] = encode_mask_png(result.mask)
-    if "ply" in save and result.depth is not None and calibration is not None:
-        h, w = result.depth.shape
-        cx = calibration.cx if calibration.cx is not None else (w - 1) / 2
-        cy = calibration.cy if calibration.cy is not None else (h - 1) / 2
-        pts, rgb = point_cloud(result.depth, calibration.fx, cx, cy, result.left_rgb)
-        files[f"{stem}_points.ply"] = encode_ply(pts, rgb, binary=ply_binary)
-    return files
 
 
 def summary(name: str, result: StereoResult) -> str:
@@ -328,14 +243,11 @@ def run(args: argparse.Namespace) -> int:
     if args.bag is not None:
         return run_bag(args, _calibration(args), lambda: _engine(args, None))
     if args.demo:
-        return run_demo(args, _parse_save(args.save, True))
+        return run_demo(args, parse_save(args.save, True))
     calibration = _calibration(args)
-    save = _parse_save(args.save, calibration is not None)
+    save = parse_save(args.save, calibration is not None)
     pairs, failures = _pairs(args)
-    stems = [p.left.stem for p in pairs]
-    dup = sorted({s for s in stems if stems.count(s) > 1})
-    if dup:
-        raise UsageError(f"several left images share the stem {dup[0]!r}; their outputs would collide")
+    check_stems(pairs)
     engine = _engine(args, calibration)
     out, created = _out_dir(args.out_dir or ".")
     errors: list[tuple[str, DTDError]] = []

@@ -14,11 +14,12 @@ Disparities are float32 pixels, positive, left-referenced, 0 where invalid; dept
 from __future__ import annotations
 
 import io
+from typing import Any, Sequence
 
 import cv2
 import numpy as np
 
-from dtd_runtime.errors import InputError, OutputError
+from dtd_runtime.errors import InputError, OutputError, UsageError
 
 
 def _float_map(array: object, what: str) -> np.ndarray:
@@ -139,3 +140,45 @@ def encode_pfm(array: np.ndarray) -> bytes:
         raise InputError(f"PFM holds (H, W) or (H, W, 3) arrays, got shape {arr.shape}")
     header = kind + b"\n%d %d\n-1.0\n" % (arr.shape[1], arr.shape[0])
     return header + np.flipud(arr).astype("<f4").tobytes()
+
+
+#: the outputs of one pair dtd-infer and dtd-batch can write (``--save``)
+SAVE_CHOICES = ("npy", "depth", "png16", "preview", "mask", "ply")
+DEFAULT_SAVE = ("npy", "depth", "png16", "preview", "mask")
+
+
+def parse_save(text: str | None, calibrated: bool) -> tuple[str, ...]:
+    """The outputs a ``--save`` value asks for (default: DEFAULT_SAVE, without depth when uncalibrated)."""
+    if text is None:
+        return DEFAULT_SAVE if calibrated else tuple(s for s in DEFAULT_SAVE if s != "depth")
+    items = tuple(s.strip() for s in text.split(",") if s.strip())
+    bad = [s for s in items if s not in SAVE_CHOICES]
+    if bad or not items:
+        raise UsageError(f"--save {text!r}: unknown output {', '.join(bad) or '(none)'}; choose among {','.join(SAVE_CHOICES)}")
+    if not calibrated and ("depth" in items or "ply" in items):
+        raise UsageError("--save depth/ply needs a calibration (--calib FILE or --focal F --baseline B)")
+    return items
+
+
+def encode_outputs(stem: str, result: Any, save: Sequence[str], calibration: Any,
+                   *, ply_binary: bool = True) -> dict[str, bytes]:
+    """File name -> bytes for the requested outputs of one pair (a StereoResult; PLY colours: ``result.left_rgb``):
+    what dtd-infer and dtd-batch write. Disparity in px (positive, left-referenced), depth in metres, 0 invalid."""
+    files: dict[str, bytes] = {}
+    if "npy" in save:
+        files[f"{stem}_disparity.npy"] = encode_npy(result.disparity)
+    if "depth" in save and result.depth is not None:
+        files[f"{stem}_depth.npy"] = encode_npy(result.depth)
+    if "png16" in save:
+        files[f"{stem}_disparity.png"] = encode_disparity_png16(result.disparity, result.mask)
+    if "preview" in save:
+        files[f"{stem}_preview.png"] = encode_preview_png(result.disparity, result.mask)
+    if "mask" in save:
+        files[f"{stem}_mask.png"] = encode_mask_png(result.mask)
+    if "ply" in save and result.depth is not None and calibration is not None:
+        h, w = result.depth.shape
+        cx = calibration.cx if calibration.cx is not None else (w - 1) / 2
+        cy = calibration.cy if calibration.cy is not None else (h - 1) / 2
+        pts, rgb = point_cloud(result.depth, calibration.fx, cx, cy, result.left_rgb)
+        files[f"{stem}_points.ply"] = encode_ply(pts, rgb, binary=ply_binary)
+    return files
