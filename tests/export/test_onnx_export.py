@@ -97,10 +97,13 @@ def test_openvino_runs_the_same_file_within_1e3_px(full_none, reference, i):
 
     from dtd_runtime.backends.openvino import native_bf16
 
-    if native_bf16(openvino.Core()):
-        for precision in ("bf16", "bf16-encoder"):
+    for precision in ("bf16", "bf16-encoder"):
+        if native_bf16(openvino.Core()):
             bf16_disp, _ = OpenVinoBackend(full_none["path"], precision=precision).run_graph(feeds)
             assert np.isfinite(bf16_disp).all() and np.abs(bf16_disp - ort_disp).mean() > 1e-3, precision
+        else:  # refused, not run at f32 under a bf16 name
+            with pytest.raises(UsageError, match=f"precision='{precision}': this CPU has no native bf16"):
+                OpenVinoBackend(full_none["path"], precision=precision)
 
 
 def test_encoder_outputs_are_named_and_split_exactly(tiny_onnx, monkeypatch):
@@ -317,7 +320,8 @@ def test_int8_static_quantizes_attention_products_of_an_unfused_export(tmp_path)
 
 def test_int8_static_file_runs_its_matmuls_in_int8_under_openvino_bf16(tiny_onnx, tmp_path):
     """dtd-export's static QDQ file is one ``static_int8`` accepts under the bf16 hint, as the NNCF file:
-    OpenVINO keeps its 16 quantized MatMuls in int8 (u8 activations), the rest in bf16.
+    OpenVINO keeps its 16 quantized MatMuls in int8 (u8 activations), the rest in bf16. Without native
+    bf16 the bf16 hint is refused, and the f32 hint still runs the 16 MatMuls in int8.
 
     Only that it runs is held here, not its disparities: on this random tiny network the file's
     disparities under the bf16 hint are 4.3 px (mean disparity 2.0 px) from onnxruntime's run of it,
@@ -328,11 +332,18 @@ def test_int8_static_file_runs_its_matmuls_in_int8_under_openvino_bf16(tiny_onnx
     from dtd_runtime.backends import openvino as openvino_backend
     from dtd_runtime.backends.openvino import OpenVinoBackend, static_int8
 
-    if not openvino_backend.native_bf16(ov.Core()):
-        pytest.skip("this CPU has no native bf16")
     pairs = synthetic_pairs(64, 96, 1)
     rep = quantize_int8(tiny_onnx, tmp_path / "s.onnx", calibration_images=pairs, eval_pairs=pairs)
     assert static_int8(parse_contract(read_metadata(rep.path)))
+    if not openvino_backend.native_bf16(ov.Core()):
+        # refused, not run at f32 under the bf16 name; the f32 hint keeps the 16 MatMuls in int8 here too
+        with pytest.raises(UsageError, match=r"precision='bf16': this CPU has no native bf16"):
+            OpenVinoBackend(rep.path, precision="bf16")
+        backend = OpenVinoBackend(rep.path)
+        layers = [(op.get_rt_info()["layerType"].astype(str), op.get_rt_info()["runtimePrecision"].astype(str))
+                  for op in backend.compiled.get_runtime_model().get_ops()]
+        assert sum(layer == ("FullyConnected", "u8") for layer in layers) == 16
+        return
     backend = OpenVinoBackend(rep.path, precision="bf16")
     assert backend.compiled.get_property("INFERENCE_PRECISION_HINT") == ov.Type.bf16
     layers = [(op.get_rt_info()["layerType"].astype(str), op.get_rt_info()["runtimePrecision"].astype(str))
