@@ -26,7 +26,7 @@ not the held-back seed 1001) and reports, pooled over every valid GT pixel of al
   ``LARGE_PX``, the share whose winner-take-all candidate is within half a cell (4 px) of the
   GT, for the network's global matching, for the raw encoder features entering the
   projection head (L2-normalised, correlated along the row as the matching does) and for the
-  images' own 8x8 blocks (the L1 block matcher of :func:`export.losses.block_match_cost`, the
+  images' own 8x8 blocks (the L1 block matcher of :func:`export.standin_losses.block_match_cost`, the
   cost's argmin). A share the encoder reaches and the matching does not is information the head
   loses.
 """
@@ -70,10 +70,10 @@ def row_wta(left, right):
 def block_wta(left, right, factor: int = 8):
     """Winner-take-all disparity of the L1 block matcher, in px of the input: images of shape
     (3, H, W) each -> (H/f, W/f), ``f * (x - argmin_{x' <= x} cost[y, x, x'])`` with the cost of
-    :func:`export.losses.block_match_cost` (the cells of the 1/8 matching for f = 8)."""
+    :func:`export.standin_losses.block_match_cost` (the cells of the 1/8 matching for f = 8)."""
     import torch
 
-    from export.losses import block_match_cost
+    from export.standin_losses import block_match_cost
     from export.matching import right_of_query
 
     cost = block_match_cost(left[None], right[None], factor)[0]  # [h, w, w]: left cell x against right cell x'

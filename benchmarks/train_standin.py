@@ -18,7 +18,7 @@ the coarse transformer input dominated by the position encoding). ``--disp-offse
 trains on one synthetic set per offset K, its disparities shifted to [min + K, max + K]
 (:func:`training_parts`: a matching that answers zero disparity is wrong everywhere in a
 shifted pair). ``--match-photo-weight W`` / ``--match-temperature T`` add dtd-train's term on
-the 1/8 matching itself (:func:`export.losses.match_teacher_loss`: every candidate column scored
+the 1/8 matching itself (:func:`export.standin_losses.match_teacher_loss`: every candidate column scored
 by its 8x8 block difference). ``--lr-schedule cosine`` decays the lr to 0 over ``--steps``; without ``--steps`` the length is
 planned from the measured cached step rate and re-planned after each segment from the rate
 measured over it (load and pauses included), so the schedule ends near the wall budget. Training data: synthetic pairs (``SyntheticStereo`` seed 1, day and night
@@ -33,7 +33,9 @@ the curve (choose settings on another ``--eval-seed``, never on it). The wall bu
 
 Writes the head (with the trained encoder blocks, if any) as an fp16 package checkpoint
 (``--checkpoint-out``, default ``models/standin/dtd_standin_head_fp16.pt``; ``extra["weights"] =
-"standin"``, the DINO file's sha256, ``extra["encoder_trained_blocks"]``) and ``benchmarks/results/train_standin_<machine>_<date>.json`` (command, seed, data, the
+"standin"``, the DINO file's sha256, ``extra["encoder_trained_blocks"]``, the settings in
+``extra["train"]`` with the loss weights as ``"loss"``, ``LossWeights.to_dict()``: checkpoints of before
+hold them flat under old names, read by ``LossWeights.split_record``) and ``benchmarks/results/train_standin_<machine>_<date>.json`` (command, seed, data, the
 curve of steps / minutes / held-back EPE, cached and uncached step rates).
 """
 
@@ -62,6 +64,7 @@ from export.data import CaseFolders
 from export.feature_cache import CachedFeatures, FeatureCache
 from export.synthetic import SyntheticStereo, write_cases
 from export.train import TrainConfig, build_model, evaluate, train
+from export.train_cli import add_loss_arguments, loss_weights
 
 REPO = Path(__file__).resolve().parents[1]
 TRAIN_SEED, EVAL_SEED = 1, 1001
@@ -193,18 +196,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=2e-4, help="peak learning rate")
     p.add_argument("--lr-schedule", choices=("constant", "cosine"), default="constant")
     p.add_argument("--warmup-steps", type=int, default=0)
-    p.add_argument("--distance-coarse", type=float, default=0.0, metavar="W",
-                   help="weight of the distance regulariser on the coarse (1/8) features (dtd-train "
-                        "--distance-coarse; default 0, the authors' loss)")
-    p.add_argument("--photo-pyramid", type=int, nargs="+", default=[], metavar="S",
-                   help="photometric terms on images area-downsampled by each factor (dtd-train --photo-pyramid; "
-                        "default none, the authors' loss)")
-    p.add_argument("--photo-pyramid-weight", type=float, default=1.0, metavar="W",
-                   help="weight of those terms (dtd-train --photo-pyramid-weight)")
-    p.add_argument("--match-photo-weight", type=float, default=0.0, metavar="W",
-                   help="weight of the 1/8 matching's expected block cost (dtd-train --match-photo-weight)")
-    p.add_argument("--match-temperature", type=float, default=0.0, metavar="T",
-                   help="> 0: that term as the cross-entropy to the block costs' softmin (dtd-train --match-temperature)")
+    add_loss_arguments(p)  # dtd-train's flags of our loss terms, its defaults (the authors' loss)
     p.add_argument("--steps", type=int, help="optimizer steps of this phase (the cosine schedule's length); "
                                              "the wall budget still stops the run. Default: as many as the "
                                              "cached step rate measured at the start fits into the budget")
@@ -316,9 +308,7 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit("--proj-init-scale starts a fresh head: give it without --init-checkpoint")
         init_path = scaled_projection_init(cfg, dino, args.proj_init_scale, run_dir / "init_scaled.pth")
     tcfg = TrainConfig(lr=args.lr, lr_schedule=args.lr_schedule, warmup_steps=args.warmup_steps,
-                       beta_coarse=args.distance_coarse, photo_pyramid=tuple(args.photo_pyramid),
-                       beta_pyramid=args.photo_pyramid_weight, beta_match=args.match_photo_weight,
-                       match_temperature=args.match_temperature, max_steps=args.steps, batch_size=args.batch_size, epochs=10_000, units="pixels", seed=0,
+                       loss=loss_weights(args), max_steps=args.steps, batch_size=args.batch_size, epochs=10_000, units="pixels", seed=0,
                        val_every=args.val_every, log_every=10, progress=False, cache_features=str(args.cache),
                        cache_dtype=args.cache_dtype, out_dir=str(run_dir))
 
@@ -364,9 +354,7 @@ def main(argv: list[str] | None = None) -> int:
              "encoder_trained_blocks": list(range(cfg.depth - n_blocks + 1, cfg.depth + 1)),
              "train": {"seed": tcfg.seed, "steps": step0 + result.step, "lr": tcfg.lr, "batch_size": tcfg.batch_size,
                        "lr_schedule": tcfg.lr_schedule, "warmup_steps": tcfg.warmup_steps,
-                       "beta_coarse": tcfg.beta_coarse, "size": list(size),
-                       "photo_pyramid": list(tcfg.photo_pyramid), "beta_pyramid": tcfg.beta_pyramid,
-                       "beta_match": tcfg.beta_match, "match_temperature": tcfg.match_temperature,
+                       "loss": tcfg.loss.to_dict(), "size": list(size),
                        "proj_init_scale": args.proj_init_scale,
                        "data": f"SyntheticStereo(seed {TRAIN_SEED}, {args.train_pairs}, day+night) + unlabelled real"
                                + (f", disparity offsets {args.disp_offsets} px" if args.disp_offsets != [0] else "")},

@@ -7,26 +7,12 @@ Terms (all on [0, 1] RGB images, never ImageNet-normalised ones):
 - distance regulariser on the fine left nearest-neighbour distances ``p``:
   ``-mean((1 - p)^gamma * log(p + 1e-6))``;
 - edge-aware smoothness of each disparity against the left image;
-- ``total = sum(photo) + beta1 * distance + beta2 * sum(w_i * smooth_i)``;
-- optionally (not the authors'; ``beta_coarse`` > 0) the same regulariser on the coarse (1/8)
-  left distances, ``+ beta_coarse * distance_coarse``: the coarse mask multiplies the global
-  matching's disparity, and where every coarse distance falls below zeta that branch gets no
-  gradient at all. Training the random-encoder stand-in with the authors' loss alone did that
-  (its coarse mask ended 0 on every pixel; the untrained head's is partly open; models/README.md).
-- optionally (not the authors'; ``pyramid`` factors, pixel units only) the photometric loss again on
-  images area-downsampled by each factor ``s``, each prediction area-downsampled and divided by ``s``
-  (disparity in pixels of the smaller image): ``+ beta_pyramid * sum_s sum_i photo_i^(s)``. At full
-  resolution the photometric gradient sees only a few pixels around the current estimate; at 1/s it
-  sees ``s`` times as far, so a disparity far below the truth is still pulled up (the stand-in's large
-  disparities, models/README.md).
-- optionally (not the authors'; ``beta_match`` > 0) a term on the 1/8 global matching's softmax
-  ``prob`` over each row's candidate columns, scored by the L1 difference of the cells' 8 x 8
-  image blocks (:func:`block_match_cost`): the expected cost ``sum_j prob_j * cost_j``
-  (``match_temperature`` 0) or the cross-entropy to ``softmax(-cost / T)`` (``T`` > 0), meaned
-  over cells, ``+ beta_match * match_photo``. The photometric loss of the expected disparity only
-  says "a little more" or "a little less"; this term scores every candidate in the row. The
-  random-encoder stand-in's matching otherwise keeps its argmax on the zero-disparity candidate
-  (models/README.md).
+- ``total = sum(photo) + beta1 * distance + beta2 * sum(w_i * smooth_i)``.
+
+This module holds the authors' method only. The terms we add to train our stand-in model (not
+in the paper or the authors' code) are in :mod:`export.standin_losses`, and so is
+:func:`~export.standin_losses.training_losses`, the loss ``dtd-train`` minimises (this one by
+default).
 
 Disparity units. Two named conventions (``units``):
 
@@ -41,7 +27,6 @@ Disparity units. Two named conventions (``units``):
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import torch
@@ -49,7 +34,6 @@ import torch.nn.functional as F
 
 from dtd_runtime import robotcar
 from dtd_runtime.errors import InputError, UsageError
-from export.matching import right_of_query
 
 #: the two disparity-unit conventions a loss (and a checkpoint) can be trained in
 UNITS = ("reference", "pixels")
@@ -93,7 +77,7 @@ def unit_baseline_pose(batch: int = 1, *, dtype=torch.float32, device=None) -> t
     return pose.expand(batch, 4, 4).clone()  # [B, 4, 4]
 
 
-def _as_b1hw(disp: torch.Tensor, name: str = "disparity") -> torch.Tensor:
+def as_b1hw(disp: torch.Tensor, name: str = "disparity") -> torch.Tensor:
     """(B, H, W) or (B, 1, H, W) -> (B, 1, H, W)."""
     if disp.dim() == 3:
         return disp.unsqueeze(1)  # [B, 1, H, W]
@@ -139,121 +123,6 @@ def photometric_loss(target: torch.Tensor, warped: torch.Tensor) -> torch.Tensor
     return photometric_map(target, warped).mean(2, True).mean(3, True).mean()
 
 
-def pyramid_photometric_loss(left: torch.Tensor, right: torch.Tensor, disp_px: torch.Tensor,
-                             factor: int) -> torch.Tensor:
-    """Photometric loss at 1/``factor`` resolution, for a disparity in pixels of the full image.
-
-    ``left``, ``right`` of shape (B, 3, H, W) in [0, 1] and ``disp_px`` of shape (B, 1, H, W) or
-    (B, H, W) (pixels, positive, left-referenced) are area-downsampled by ``factor`` (``avg_pool2d``,
-    H and W must be multiples of it); the disparity is then divided by ``factor`` (pixels of the
-    small image) and :func:`photometric_loss` of the left against the exactly warped right is
-    returned (a scalar). ``factor`` 1 is :func:`photometric_loss` of :func:`warp_pixels`.
-    """
-    disp_px = _as_b1hw(disp_px)
-    h, w = left.shape[-2:]
-    if not (isinstance(factor, int) and factor >= 1):
-        raise UsageError(f"pyramid factor must be an integer >= 1, got {factor!r}")
-    if h % factor or w % factor:
-        raise InputError(f"image {h}x{w} is not a multiple of the pyramid factor {factor}")
-    if factor == 1:
-        return photometric_loss(left, warp_pixels(right, disp_px))
-    small_l = F.avg_pool2d(left, factor)  # [B, 3, H/s, W/s]
-    small_r = F.avg_pool2d(right, factor)  # [B, 3, H/s, W/s]
-    small_d = F.avg_pool2d(disp_px, factor) / factor  # [B, 1, H/s, W/s] pixels of the small image
-    return photometric_loss(small_l, warp_pixels(small_r, small_d))
-
-
-def block_match_cost(left: torch.Tensor, right: torch.Tensor, factor: int = 8) -> torch.Tensor:
-    """L1 cost of every left block against every right block of its row.
-
-    ``left``, ``right`` of shape (B, 3, H, W) (H, W multiples of ``factor``) -> cost of shape
-    (B, H/f, W/f, W/f): ``cost[b, y, i, j]`` is the mean absolute difference over the 3 x f x f
-    values of the left block of pixels [f*y, f*y + f) x [f*i, f*i + f) and the right block at
-    column j of the same block row. These blocks are the cells of the 1/8 global matching
-    (f = 8); candidate j of cell i stands for the disparity f * (i - j) px. No gradient flows to
-    the images.
-    """
-    if left.dim() != 4 or left.shape != right.shape:
-        raise InputError(f"left {tuple(left.shape)} and right {tuple(right.shape)} must both be (B, 3, H, W)")
-    b, _, h, w = left.shape
-    if h % factor or w % factor:
-        raise InputError(f"image {h}x{w} is not a multiple of the block size {factor}")
-    hb, wb = h // factor, w // factor
-    with torch.no_grad():
-        lb = F.unfold(left, factor, stride=factor)  # [B, 3*f*f, hb*wb], blocks row-major
-        rb = F.unfold(right, factor, stride=factor)  # [B, 3*f*f, hb*wb]
-        k = lb.shape[1]
-        lb = lb.view(b, k, hb, wb).permute(0, 2, 3, 1).reshape(b * hb, wb, k)  # [B*hb, wb, K]
-        rb = rb.view(b, k, hb, wb).permute(0, 2, 3, 1).reshape(b * hb, wb, k)  # [B*hb, wb, K]
-        cost = torch.cdist(lb, rb, p=1) / k  # [B*hb, wb, wb]: left block i against right block j
-    return cost.view(b, hb, wb, wb)  # [B, hb, wb, wb]
-
-
-def match_photometric_loss(prob: torch.Tensor, left: torch.Tensor, right: torch.Tensor,
-                           factor: int = 8) -> torch.Tensor:
-    """Expected block cost under the global matching's distribution (a scalar).
-
-    ``prob`` of shape (B, H/f, W/f, W/f) (the 1/8 global matching's softmax over the candidates
-    of each row, ``global_match_prob``, whose cells are f = 2 x patch stride pixels wide;
-    excluded candidates carry probability 0), ``left``,
-    ``right`` of shape (B, 3, H, W) in [0, 1]. Returns the mean over cells of
-    ``sum_j prob[..., j] * cost[..., j]`` with ``cost`` of :func:`block_match_cost`.
-
-    Not the authors' loss (``dtd-train --match-photo-weight``): the photometric loss of the
-    expected disparity only says whether a cell's disparity should grow or shrink a little; this
-    term scores every candidate column, so it moves probability to the best-matching block
-    anywhere in the row, however far from the current estimate.
-    """
-    cost = _matching_block_cost(prob, left, right, factor)  # [B, h, w, w]
-    return (prob * cost.to(prob.dtype)).sum(-1).mean()
-
-
-def _matching_block_cost(prob: torch.Tensor, left: torch.Tensor, right: torch.Tensor, factor: int) -> torch.Tensor:
-    """:func:`block_match_cost` of the images, checked against the matching ``prob`` it scores."""
-    if prob.dim() != 4 or left.dim() != 4:
-        raise InputError(f"prob {tuple(prob.shape)} must be (B, h, w, w) and left {tuple(left.shape)} (B, 3, H, W)")
-    cost = block_match_cost(left, right, factor)  # [B, h, w, w]
-    if prob.shape != cost.shape:
-        raise InputError(f"matching probabilities {tuple(prob.shape)} do not fit images {tuple(left.shape)} "
-                         f"at block size {factor}: expected {tuple(cost.shape)}")
-    return cost
-
-
-def match_teacher_loss(prob: torch.Tensor, left: torch.Tensor, right: torch.Tensor, factor: int = 8,
-                       temperature: float = 0.01) -> torch.Tensor:
-    """Cross-entropy of the global matching against the block costs' softmin (a scalar).
-
-    Shapes as :func:`match_photometric_loss`. The target of cell i is ``softmax(-cost[..., j] /
-    temperature)`` over its candidates j <= i (the classical block matcher's belief, from the
-    images alone); returns the mean over cells of ``-sum_j target_j * log prob_j``. Its gradient on
-    the matching's logits is ``prob - target``: unlike the expected cost, whose gradient on a
-    candidate is scaled by that candidate's (small) probability, it pulls a far, improbable
-    candidate up as hard as a near one. Not the authors' loss.
-    """
-    if not (temperature > 0 and math.isfinite(temperature)):
-        raise UsageError(f"match temperature must be a finite number > 0, got {temperature}")
-    cost = _matching_block_cost(prob, left, right, factor)  # [B, h, w, w]
-    excluded = right_of_query(cost.shape[-1], cost.device)  # [w, w]
-    target = (-cost / temperature).masked_fill(excluded, -math.inf).softmax(-1)  # [B, h, w, w]
-    log_p = prob.clamp_min(1e-12).log()  # [B, h, w, w]; excluded candidates have target 0
-    return -(target.to(prob.dtype) * log_p).sum(-1).mean()
-
-
-def check_pyramid(pyramid: Sequence[int], beta_pyramid: float, units: str) -> tuple[int, ...]:
-    """Validated pyramid factors (a tuple of ints >= 2) for ``units``; raises ``UsageError``."""
-    factors = tuple(pyramid)
-    for s in factors:
-        if isinstance(s, bool) or not isinstance(s, int) or s < 2:
-            raise UsageError(f"pyramid factors must be integers >= 2, got {factors}")
-    if len(set(factors)) != len(factors):
-        raise UsageError(f"pyramid factors must differ, got {factors}")
-    if not (beta_pyramid >= 0 and math.isfinite(beta_pyramid)):
-        raise UsageError(f"beta_pyramid must be a finite number >= 0, got {beta_pyramid}")
-    if factors and units != "pixels":
-        raise UsageError(f"the pyramid photometric term needs units='pixels', got {units!r}")
-    return factors
-
-
 def warp_authors(right: torch.Tensor, disp: torch.Tensor, K: torch.Tensor,
                  pose: torch.Tensor) -> torch.Tensor:
     """Warp ``right`` to the left view exactly as the authors' ``ImageWarping`` does.
@@ -273,7 +142,7 @@ def warp_authors(right: torch.Tensor, disp: torch.Tensor, K: torch.Tensor,
     Returns:
         the warped image, shape (B, C, H, W).
     """
-    disp = _as_b1hw(disp)
+    disp = as_b1hw(disp)
     b, _, h, w = right.shape
     if disp.shape[0] != b or disp.shape[2:] != right.shape[2:]:
         raise InputError(f"disparity shape {tuple(disp.shape)} does not match image {tuple(right.shape)}")
@@ -305,7 +174,7 @@ def warp_pixels(right: torch.Tensor, disp_px: torch.Tensor, padding_mode: str = 
     Returns:
         the right image resampled into the left view, shape (B, C, H, W).
     """
-    disp_px = _as_b1hw(disp_px)
+    disp_px = as_b1hw(disp_px)
     b, _, h, w = right.shape
     if disp_px.shape[0] != b or disp_px.shape[2:] != right.shape[2:]:
         raise InputError(f"disparity shape {tuple(disp_px.shape)} does not match image {tuple(right.shape)}")
@@ -339,7 +208,7 @@ def smoothness_loss(disp: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
         disp: disparity of shape (B, 1, H, W) or (B, H, W).
         image: the left image of shape (B, 3, H, W) in [0, 1].
     """
-    disp = _as_b1hw(disp)
+    disp = as_b1hw(disp)
     grad_disp_x = torch.abs(disp[:, :, :, :-1] - disp[:, :, :, 1:])  # [B, 1, H, W-1]
     grad_disp_y = torch.abs(disp[:, :, :-1, :] - disp[:, :, 1:, :])  # [B, 1, H-1, W]
     grad_img_x = torch.mean(torch.abs(image[:, :, :, :-1] - image[:, :, :, 1:]), 1, keepdim=True)
@@ -347,7 +216,8 @@ def smoothness_loss(disp: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
     return (grad_disp_x * torch.exp(-grad_img_x)).mean() + (grad_disp_y * torch.exp(-grad_img_y)).mean()
 
 
-def _check_units(units: str) -> None:
+def check_units(units: str) -> None:
+    """``UsageError`` unless ``units`` is one of :data:`UNITS`."""
     if units not in UNITS:
         raise UsageError(f"units must be one of {UNITS}, got {units!r}")
 
@@ -356,13 +226,8 @@ def compute_losses(preds: Sequence[torch.Tensor], left: torch.Tensor, right: tor
                    nn_distance_fine: torch.Tensor | None, *, units: str = "reference",
                    K: torch.Tensor | None = None, pose: torch.Tensor | None = None,
                    beta1: float = 1.0, beta2: float = 0.1,
-                   smooth_weights: Sequence[float] = DEFAULT_SMOOTH_WEIGHTS,
-                   nn_distance_coarse: torch.Tensor | None = None,
-                   beta_coarse: float = 0.0, pyramid: Sequence[int] = (),
-                   beta_pyramid: float = 1.0, match_prob: torch.Tensor | None = None,
-                   beta_match: float = 0.0, match_block: int = 8,
-                   match_temperature: float = 0.0) -> dict[str, torch.Tensor]:
-    """All DTD training terms for one batch.
+                   smooth_weights: Sequence[float] = DEFAULT_SMOOTH_WEIGHTS) -> dict[str, torch.Tensor]:
+    """The authors' DTD training terms for one batch.
 
     Args:
         preds: the model's predictions in training order (coarse matched, coarse propagated,
@@ -379,40 +244,13 @@ def compute_losses(preds: Sequence[torch.Tensor], left: torch.Tensor, right: tor
         beta1: weight of the distance regulariser.
         beta2: weight of the smoothness sum.
         smooth_weights: per-prediction smoothness weights, one per prediction.
-        nn_distance_coarse: coarse (1/8) left nearest-neighbour distances of shape (B, n); used
-            only when ``beta_coarse`` > 0 (then required).
-        beta_coarse: weight of the regulariser on the coarse distances; 0 (default) is the
-            authors' loss, which regularises only the fine distances.
-        pyramid: downsampling factors (integers >= 2, pixel units only) of the extra photometric
-            terms (:func:`pyramid_photometric_loss`, every prediction at every factor); empty
-            (default) is the authors' loss.
-        beta_pyramid: weight of their sum.
-        match_prob: the 1/8 global matching's probabilities of shape (B, H/8, W/8, W/8)
-            (``global_match_prob``); used only when ``beta_match`` > 0 (then required).
-        beta_match: weight of the block-cost term on ``match_prob``; 0 (default) is the authors' loss.
-        match_block: the 1/8 matching's cell size in pixels of the input (2 x the patch stride:
-            8 for ViT-S/8, 14 for DINOv2 ViT-S/14).
-        match_temperature: 0 (default): the term is :func:`match_photometric_loss` (expected
-            cost); > 0: :func:`match_teacher_loss` at this temperature.
 
     Returns:
         dict of tensors: ``photo`` (N,) per prediction, ``smooth`` (N,) per prediction (before
         any weight), ``distance`` (), ``photo_sum`` (), ``smooth_sum`` () = sum(w_i * smooth_i),
-        and ``total`` () = photo_sum + beta1 * distance + beta2 * smooth_sum
-        (+ beta_coarse * ``distance_coarse`` (), a key present only when beta_coarse > 0;
-        + beta_pyramid * ``photo_pyramid_sum`` () with ``photo_pyramid`` (N, S) per prediction and
-        factor, keys present only when ``pyramid`` is not empty;
-        + beta_match * ``match_photo`` (), a key present only when beta_match > 0).
+        and ``total`` () = photo_sum + beta1 * distance + beta2 * smooth_sum.
     """
-    _check_units(units)
-    factors = check_pyramid(pyramid, beta_pyramid, units)
-    if not (beta_coarse >= 0 and math.isfinite(beta_coarse)):
-        raise UsageError(f"beta_coarse must be a finite number >= 0, got {beta_coarse}")
-    if beta_coarse > 0 and nn_distance_coarse is None:
-        raise UsageError("beta_coarse > 0 needs nn_distance_coarse (the model's training output)")
-    check_beta_match(beta_match)
-    if beta_match > 0 and match_prob is None:
-        raise UsageError("beta_match > 0 needs match_prob (the model's training output global_match_prob)")
+    check_units(units)
     if len(preds) != len(smooth_weights):
         raise InputError(f"got {len(preds)} predictions but {len(smooth_weights)} smoothness weights")
     if left.dim() != 4 or left.shape != right.shape:
@@ -426,7 +264,7 @@ def compute_losses(preds: Sequence[torch.Tensor], left: torch.Tensor, right: tor
 
     photo, smooth = [], []
     for disp in preds:
-        disp = _as_b1hw(disp, "prediction")  # [B, 1, H, W]
+        disp = as_b1hw(disp, "prediction")  # [B, 1, H, W]
         if units == "reference":
             warped = warp_authors(right, disp, K, pose)  # [B, 3, H, W]
         else:
@@ -443,63 +281,5 @@ def compute_losses(preds: Sequence[torch.Tensor], left: torch.Tensor, right: tor
     photo_sum = photo_t.sum()
     smooth_sum = (weights * smooth_t).sum()
     total = photo_sum + beta1 * distance + beta2 * smooth_sum
-    out = {"photo": photo_t, "smooth": smooth_t, "distance": distance, "photo_sum": photo_sum,
-           "smooth_sum": smooth_sum, "total": total}
-    if beta_coarse > 0:
-        out["distance_coarse"] = distance_regulariser(nn_distance_coarse)
-        out["total"] = out["total"] + beta_coarse * out["distance_coarse"]
-    if factors:
-        rows = [torch.stack([pyramid_photometric_loss(left, right, disp, s) for s in factors]) for disp in preds]
-        out["photo_pyramid"] = torch.stack(rows)  # [N, S]
-        out["photo_pyramid_sum"] = out["photo_pyramid"].sum()
-        out["total"] = out["total"] + beta_pyramid * out["photo_pyramid_sum"]
-    if beta_match > 0:
-        out["match_photo"] = (match_teacher_loss(match_prob, left, right, match_block, match_temperature)
-                              if match_temperature > 0 else match_photometric_loss(match_prob, left, right, match_block))
-        out["total"] = out["total"] + beta_match * out["match_photo"]
-    return out
-
-
-def check_beta_match(beta_match: float) -> float:
-    """``beta_match`` if it is a finite number >= 0; raises ``UsageError``."""
-    if isinstance(beta_match, bool) or not (beta_match >= 0 and math.isfinite(beta_match)):
-        raise UsageError(f"beta_match must be a finite number >= 0, got {beta_match}")
-    return float(beta_match)
-
-
-class DTDLoss(torch.nn.Module):
-    """Module form of :func:`compute_losses` with its weights and units fixed at construction.
-
-    ``forward(preds, left, right, nn_distance_fine, K=None, pose=None, nn_distance_coarse=None)``
-    takes the shapes of :func:`compute_losses` and returns its dict; ``nn_distance_coarse`` is
-    needed when ``beta_coarse`` > 0 (the coarse distance regulariser, 0 = the authors' loss).
-    ``pyramid`` / ``beta_pyramid``: the extra downsampled photometric terms (empty = the authors').
-    """
-
-    def __init__(self, units: str = "reference", beta1: float = 1.0, beta2: float = 0.1,
-                 smooth_weights: Sequence[float] = DEFAULT_SMOOTH_WEIGHTS, beta_coarse: float = 0.0,
-                 pyramid: Sequence[int] = (), beta_pyramid: float = 1.0) -> None:
-        super().__init__()
-        _check_units(units)
-        self.pyramid = check_pyramid(pyramid, beta_pyramid, units)
-        self.beta_pyramid = float(beta_pyramid)
-        if not (beta_coarse >= 0 and math.isfinite(beta_coarse)):
-            raise UsageError(f"beta_coarse must be a finite number >= 0, got {beta_coarse}")
-        self.units = units
-        self.beta1 = float(beta1)
-        self.beta2 = float(beta2)
-        self.smooth_weights = tuple(float(x) for x in smooth_weights)
-        self.beta_coarse = float(beta_coarse)
-
-    def forward(self, preds: Sequence[torch.Tensor], left: torch.Tensor, right: torch.Tensor,
-                nn_distance_fine: torch.Tensor | None, K: torch.Tensor | None = None,
-                pose: torch.Tensor | None = None,
-                nn_distance_coarse: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-        return compute_losses(preds, left, right, nn_distance_fine, units=self.units, K=K, pose=pose,
-                              beta1=self.beta1, beta2=self.beta2, smooth_weights=self.smooth_weights,
-                              nn_distance_coarse=nn_distance_coarse, beta_coarse=self.beta_coarse,
-                              pyramid=self.pyramid, beta_pyramid=self.beta_pyramid)
-
-    def extra_repr(self) -> str:
-        return (f"units={self.units!r}, beta1={self.beta1}, beta2={self.beta2}, smooth_weights={self.smooth_weights}, "
-                f"beta_coarse={self.beta_coarse}, pyramid={self.pyramid}, beta_pyramid={self.beta_pyramid}")
+    return {"photo": photo_t, "smooth": smooth_t, "distance": distance, "photo_sum": photo_sum,
+            "smooth_sum": smooth_sum, "total": total}

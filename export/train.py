@@ -1,7 +1,8 @@
 """Self-supervised training of the DTD head: one process, or many under torchrun / DDP.
 
 Per step: the model's training forward on a batch of rectified pairs, the authors' losses
-(:mod:`export.losses`), backward, an Adam step on the trainable parameters (the head; the
+(:mod:`export.losses`) plus those of our additions that ``TrainConfig.loss`` switches on
+(:mod:`export.standin_losses`; none by default), backward, an Adam step on the trainable parameters (the head; the
 encoder too only when ``DTDConfig.freeze_encoder`` is False). Checkpoints are package
 checkpoints (:func:`export.checkpoints.save_checkpoint`): head weights, the model config (whose
 ``disparity_units`` says what the output means), the optimizer, the step, and in ``extra`` what an
@@ -46,9 +47,9 @@ from export.checkpoints import (Checkpoint, load_encoder_for_checkpoint, load_he
                                 save_checkpoint)
 from export.config import DTDConfig
 from export.feature_cache import CachedFeatures, FeatureCache, batch_features
-from export.losses import (DEFAULT_SMOOTH_WEIGHTS, UNITS, check_beta_match, check_pyramid, compute_losses,
-                           reference_intrinsics)
+from export.losses import UNITS, reference_intrinsics
 from export.model import DTDNet
+from export.standin_losses import LossWeights, training_losses
 
 log = logging.getLogger(__name__)
 
@@ -72,14 +73,7 @@ class TrainConfig:
     seed: int = 0  # head init, train/val split and the sampler's shuffling
     num_workers: int = 0  # DataLoader worker processes
     units: str = "pixels"  # "pixels" (exact warp, runtime units) or "reference" (authors)
-    beta1: float = 1.0  # weight of the distance regulariser (authors)
-    beta2: float = 0.1  # weight of the smoothness sum (authors)
-    beta_coarse: float = 0.0  # weight of the distance regulariser on the coarse (1/8) distances; 0: authors (fine only)
-    photo_pyramid: tuple[int, ...] = ()  # extra photometric terms on images area-downsampled by these factors; (): authors
-    beta_pyramid: float = 1.0  # weight of the sum of those terms (export.losses.pyramid_photometric_loss)
-    beta_match: float = 0.0  # weight of the 1/8 matching's block-cost term (export.losses, form: match_temperature); 0: authors
-    match_temperature: float = 0.0  # 0: that term is the expected cost (match_photometric_loss); > 0: cross-entropy to softmin(cost / T) (match_teacher_loss)
-    smooth_weights: tuple[float, ...] = DEFAULT_SMOOTH_WEIGHTS  # per prediction (authors)
+    loss: LossWeights = LossWeights()  # every loss weight (export.standin_losses); the default is the authors' loss
     out_dir: str = "runs/dtd-train"  # last.pth, best.pth and the JSON-lines log go here
     val_fraction: float = 0.05  # held out of the training set when no val_dataset is given
     val_every: int = 0  # validate every this many steps; 0: at the end of each epoch
@@ -109,25 +103,31 @@ class TrainConfig:
             raise UsageError(f"time_limit_s must be > 0 or None, got {self.time_limit_s}")
         if self.max_steps is not None and self.max_steps < 1:
             raise UsageError(f"max_steps must be >= 1 or None, got {self.max_steps}")
-        if not (math.isfinite(self.beta_coarse) and self.beta_coarse >= 0):
-            raise UsageError(f"beta_coarse must be a finite number >= 0, got {self.beta_coarse}")
-        object.__setattr__(self, "photo_pyramid", check_pyramid(self.photo_pyramid, self.beta_pyramid, self.units))
-        object.__setattr__(self, "beta_match", check_beta_match(self.beta_match))
-        if not (math.isfinite(self.match_temperature) and self.match_temperature >= 0):
-            raise UsageError(f"match_temperature must be a finite number >= 0, got {self.match_temperature}")
+        if isinstance(self.loss, Mapping):  # to_dict's form, e.g. read back from JSON
+            object.__setattr__(self, "loss", LossWeights.from_dict(self.loss))
+        if not isinstance(self.loss, LossWeights):
+            raise UsageError(f"loss must be a LossWeights or its to_dict(), got {self.loss!r}")
+        self.loss.check_units(self.units)
         if not 0.0 <= self.val_fraction < 1.0:
             raise UsageError(f"val_fraction must lie in [0, 1), got {self.val_fraction}")
-        if len(self.smooth_weights) != 4:
-            raise UsageError(f"smooth_weights needs one weight per prediction (4), got {self.smooth_weights}")
-        object.__setattr__(self, "smooth_weights", tuple(float(w) for w in self.smooth_weights))
         if self.cache_dtype not in ("float16", "float32"):
             raise UsageError(f"cache_dtype={self.cache_dtype!r}, expected 'float16' or 'float32'")
 
     def to_dict(self) -> dict[str, Any]:
         out = dataclasses.asdict(self)
-        out["smooth_weights"] = list(self.smooth_weights)
-        out["photo_pyramid"] = list(self.photo_pyramid)
+        out["loss"] = self.loss.to_dict()
         return out
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "TrainConfig":
+        """:meth:`to_dict`'s form, or that of a checkpoint's ``extra["train_config"]`` or a results
+        file written before :class:`LossWeights`: its flat loss entries (``beta1``, ``beta_coarse``,
+        ``photo_pyramid``, ...) are read into ``loss`` (:meth:`LossWeights.split_record`)."""
+        loss, rest = LossWeights.split_record(d)
+        unknown = sorted(set(rest) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise UsageError(f"unknown TrainConfig entries {unknown}")
+        return cls(**rest, loss=loss)
 
     def lr_at(self, step: int, total_steps: int) -> float:
         """Learning rate of optimizer step ``step`` (0-based) of a run of ``total_steps`` steps.
@@ -180,13 +180,9 @@ def training_intrinsics(cfg: DTDConfig, height: int, width: int, batch: int = 1,
 
 
 def step_losses(model: torch.nn.Module, cfg: DTDConfig, left: torch.Tensor, right: torch.Tensor, *,
-                units: str, beta1: float = 1.0, beta2: float = 0.1,
-                smooth_weights: Sequence[float] = DEFAULT_SMOOTH_WEIGHTS, K: torch.Tensor | None = None,
+                units: str, weights: LossWeights = LossWeights(), K: torch.Tensor | None = None,
                 pose: torch.Tensor | None = None,
-                features: tuple[torch.Tensor, torch.Tensor] | None = None,
-                beta_coarse: float = 0.0, photo_pyramid: Sequence[int] = (),
-                beta_pyramid: float = 1.0, beta_match: float = 0.0,
-                match_temperature: float = 0.0) -> tuple[dict[str, torch.Tensor], dict]:
+                features: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[dict[str, torch.Tensor], dict]:
     """Training forward and every loss term for one batch.
 
     Args:
@@ -194,27 +190,21 @@ def step_losses(model: torch.nn.Module, cfg: DTDConfig, left: torch.Tensor, righ
         cfg: its config (reference units take fx from it, see :func:`training_intrinsics`).
         left, right: [0, 1] RGB of shape (B, 3, H, W).
         units: "pixels" or "reference" (the predictions are read in these units).
+        weights: every loss weight (the default: the authors' loss).
         K, pose: reference units only; default ``training_intrinsics`` and the unit-baseline pose.
         features: the batch's cached encoder features (:func:`export.feature_cache.batch_features`),
             None to run the encoder.
-        beta_coarse: weight of the regulariser on the coarse distances (0: the authors' loss).
-        photo_pyramid, beta_pyramid: the downsampled photometric terms (empty: the authors' loss).
-        beta_match, match_temperature: weight of the 1/8 matching's block-cost term (0: the
-            authors' loss) and its form (0: expected cost, > 0: teacher cross-entropy).
 
-    Returns (losses of :func:`export.losses.compute_losses`, the model's output dict).
+    Returns (losses of :func:`export.standin_losses.training_losses`, the model's output dict).
     """
     out = model(left, right, features=features) if features is not None else model(left, right)
     if units == "reference" and K is None:
         b, _, h, w = left.shape
         K = training_intrinsics(cfg, h, w, b, dtype=left.dtype, device=left.device)
-    losses = compute_losses(out["preds"], left, right, out["nn_distance_fine"], units=units, K=K, pose=pose,
-                            beta1=beta1, beta2=beta2, smooth_weights=smooth_weights,
-                            nn_distance_coarse=out["nn_distance_coarse"], beta_coarse=beta_coarse,
-                            pyramid=photo_pyramid, beta_pyramid=beta_pyramid,
-                            match_prob=out["global_match_prob"] if beta_match > 0 else None, beta_match=beta_match,
-                            match_block=2 * cfg.patch_stride,  # a 1/8 cell: two strided patches
-                            match_temperature=match_temperature)
+    losses = training_losses(out["preds"], left, right, out["nn_distance_fine"], units=units, K=K, pose=pose,
+                             weights=weights, nn_distance_coarse=out["nn_distance_coarse"],
+                             match_prob=out["global_match_prob"] if weights.match_photo_weight > 0 else None,
+                             match_block=2 * cfg.patch_stride)  # a 1/8 cell: two strided patches
     return losses, out
 
 
@@ -399,11 +389,8 @@ def evaluate(model: DTDNet, dataset: Dataset, train_cfg: TrainConfig, device: to
     n_pairs, err_sum, err_count = 0, 0.0, 0
     for batch in loader:
         left, right = batch["left"].to(device), batch["right"].to(device)
-        losses, out = step_losses(model, model.config, left, right, units=train_cfg.units, beta1=train_cfg.beta1,
-                                  beta2=train_cfg.beta2, smooth_weights=train_cfg.smooth_weights,
-                                  features=batch_features(batch, device), beta_coarse=train_cfg.beta_coarse,
-                                  photo_pyramid=train_cfg.photo_pyramid, beta_pyramid=train_cfg.beta_pyramid,
-                                  beta_match=train_cfg.beta_match, match_temperature=train_cfg.match_temperature)
+        losses, out = step_losses(model, model.config, left, right, units=train_cfg.units, weights=train_cfg.loss,
+                                  features=batch_features(batch, device))
         b = left.shape[0]
         for k, v in loss_record(losses, "val_").items():
             sums[k] = sums.get(k, 0.0) + v * b
@@ -653,11 +640,8 @@ class _Run:
         self.lr = tc.lr_at(self.state.step, self.total_steps)
         for group in self.optimizer.param_groups:
             group["lr"] = self.lr
-        losses, _ = step_losses(self.net, self.cfg, left, right, units=tc.units, beta1=tc.beta1, beta2=tc.beta2,
-                                smooth_weights=tc.smooth_weights, features=batch_features(batch, dev),
-                                beta_coarse=tc.beta_coarse, photo_pyramid=tc.photo_pyramid,
-                                beta_pyramid=tc.beta_pyramid, beta_match=tc.beta_match,
-                                match_temperature=tc.match_temperature)
+        losses, _ = step_losses(self.net, self.cfg, left, right, units=tc.units, weights=tc.loss,
+                                features=batch_features(batch, dev))
         losses["total"].backward()
         self.optimizer.step()
         self.state.step += 1

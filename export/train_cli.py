@@ -15,6 +15,7 @@ Errors: one line on stderr, exit code from :mod:`dtd_runtime.errors`, traceback 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import sys
 from typing import Sequence
@@ -23,6 +24,7 @@ from dtd_runtime.cli.common import ArgumentParser, run_cli
 from dtd_runtime.errors import UsageError
 from export.checkpoints import Checkpoint
 from export.config import DTDConfig
+from export.standin_losses import LossWeights
 from export.train import TrainConfig, train
 
 log = logging.getLogger("dtd-train")
@@ -62,21 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--lr-schedule", choices=("constant", "cosine"), default=TrainConfig.lr_schedule,
                      help="constant (authors) or cosine decay to 0 at the last step (needs --max-steps or --epochs)")
     run.add_argument("--warmup-steps", type=int, default=TrainConfig.warmup_steps, help="linear lr warm-up steps")
-    run.add_argument("--distance-coarse", type=float, default=TrainConfig.beta_coarse, metavar="W",
-                     help="weight of the distance regulariser on the coarse (1/8) features too (default 0: "
-                          "the authors' loss, fine only); > 0 keeps the 1/8 mask open, which training the "
-                          "random-encoder stand-in with the authors' loss closed (every coarse distance below zeta)")
-    run.add_argument("--photo-pyramid", type=int, nargs="+", default=list(TrainConfig.photo_pyramid), metavar="S",
-                     help="add the photometric loss on images area-downsampled by each factor S (e.g. 2 4; "
-                          "pixel units only; default none: the authors' loss): a wider basin for large disparities")
-    run.add_argument("--photo-pyramid-weight", type=float, default=TrainConfig.beta_pyramid, metavar="W",
-                     help="weight of the --photo-pyramid terms (default %(default)s)")
-    run.add_argument("--match-photo-weight", type=float, default=TrainConfig.beta_match, metavar="W",
-                     help="add the 1/8 global matching's expected block cost (every candidate column scored by "
-                          "the L1 difference of its 8x8 block; default 0: the authors' loss)")
-    run.add_argument("--match-temperature", type=float, default=TrainConfig.match_temperature, metavar="T",
-                     help="> 0: that term is the cross-entropy to the block costs' softmin at temperature T "
-                          "instead of the expected cost (default 0)")
+    add_loss_arguments(run)
     run.add_argument("--units", choices=("pixels", "reference"), default=TrainConfig.units,
                      help="pixels: output is disparity in pixels (exact warp); reference: the authors' units")
     run.add_argument("--out", metavar="DIR", default=TrainConfig.out_dir, help="checkpoints and log (default %(default)s)")
@@ -91,6 +79,36 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--debug", action="store_true", help="debug logging and tracebacks")
     return p
+
+
+def add_loss_arguments(group) -> None:
+    """Our loss terms' flags (:mod:`export.standin_losses`; the authors' weights have none), each
+    with the :class:`LossWeights` field as its destination and that field's default. Also used by
+    benchmarks/train_standin.py. ``group``: a parser or an argument group."""
+    d = LossWeights()
+    group.add_argument("--distance-coarse", dest="distance_coarse_weight", type=float, default=d.distance_coarse_weight,
+                       metavar="W",
+                       help="weight of the distance regulariser on the coarse (1/8) features too (default 0: "
+                            "the authors' loss, fine only); > 0 keeps the 1/8 mask open, which training the "
+                            "random-encoder stand-in with the authors' loss closed (every coarse distance below zeta)")
+    group.add_argument("--photo-pyramid", type=int, nargs="+", default=list(d.photo_pyramid), metavar="S",
+                       help="add the photometric loss on images area-downsampled by each factor S (e.g. 2 4; "
+                            "pixel units only; default none: the authors' loss): a wider basin for large disparities")
+    group.add_argument("--photo-pyramid-weight", type=float, default=d.photo_pyramid_weight, metavar="W",
+                       help="weight of the --photo-pyramid terms (default %(default)s)")
+    group.add_argument("--match-photo-weight", type=float, default=d.match_photo_weight, metavar="W",
+                       help="add the 1/8 global matching's expected block cost (every candidate column scored by "
+                            "the L1 difference of its 8x8 block; default 0: the authors' loss)")
+    group.add_argument("--match-temperature", type=float, default=d.match_temperature, metavar="T",
+                       help="> 0: that term is the cross-entropy to the block costs' softmin at temperature T "
+                            "instead of the expected cost (default 0)")
+
+
+def loss_weights(args: argparse.Namespace) -> LossWeights:
+    """The :class:`LossWeights` of the flags of :func:`add_loss_arguments` (each flag's destination
+    is its field); a field without a flag (the authors' weights) keeps its default."""
+    names = [f.name for f in dataclasses.fields(LossWeights) if hasattr(args, f.name)]
+    return LossWeights(**{name: getattr(args, name) for name in names})
 
 
 def _model_config(args: argparse.Namespace) -> tuple[DTDConfig | None, DTDConfig, Checkpoint | None]:
@@ -153,9 +171,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.resume and not args.dino_weights and not args.random_encoder:
         raise UsageError("give --dino-weights PATH (the official DINO file) or --random-encoder")
     train_cfg = TrainConfig(lr=args.lr, lr_schedule=args.lr_schedule, warmup_steps=args.warmup_steps, batch_size=args.batch_size, epochs=args.epochs, max_steps=args.max_steps,
-                            beta_coarse=args.distance_coarse, photo_pyramid=tuple(args.photo_pyramid),
-                            beta_pyramid=args.photo_pyramid_weight, beta_match=args.match_photo_weight,
-                            match_temperature=args.match_temperature, seed=args.seed, num_workers=args.workers, units=args.units, out_dir=args.out,
+                            loss=loss_weights(args), seed=args.seed, num_workers=args.workers, units=args.units, out_dir=args.out,
                             val_fraction=args.val_fraction, val_every=args.val_every, save_every=args.save_every,
                             progress=False if args.no_progress else None, cache_features=args.cache_features,
                             cache_dtype=args.cache_dtype)

@@ -10,6 +10,7 @@ import torch
 from export.config import DTDConfig
 from export.model import DTDNet
 from export.synthetic import SyntheticStereo
+from export.standin_losses import LossWeights
 from export.train import TrainConfig, build_model
 
 REPO = Path(__file__).resolve().parents[2]
@@ -53,7 +54,8 @@ def test_standin_global_matching_is_not_masked_out(reference_dir):
     (--distance-coarse) and its mask is open (measured on this pair: 1.0; the untrained head 0.22)."""
     from export.checkpoints import Checkpoint
 
-    assert Checkpoint.read(STANDIN).extra["train"]["beta_coarse"] > 0
+    recorded = Checkpoint.read(STANDIN).extra["train"]  # the committed file: flat old names (beta_coarse, ...)
+    assert LossWeights.split_record(recorded)[0].distance_coarse_weight > 0
     standin, untrained = _models(reference_dir / "dino_vits8_random_fp16.pth")
     item = _held_back_pair()
     with torch.no_grad():

@@ -3,6 +3,7 @@ DDP on CPU (gloo, two processes) and the dtd-train CLI."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -20,6 +21,8 @@ from export.checkpoints import read_package_checkpoint
 from export.config import DTDConfig
 from export.synthetic import SyntheticStereo
 from export.train import LAST, TrainConfig, step_losses, train, training_intrinsics
+from export.standin_losses import LossWeights
+from export.train_cli import build_parser, loss_weights
 from export.train_cli import main as train_main
 from tests.fixtures import on_recorded_cpu
 
@@ -107,7 +110,7 @@ def test_smoke_run_lowers_the_loss(tmp_path):
 
 
 def test_coarse_distance_regulariser_raises_the_coarse_distances(tmp_path):
-    # the same 4 pairs, seed and steps; only beta_coarse differs. The coarse nearest-neighbour
+    # the same 4 pairs, seed and steps; only distance_coarse_weight differs. The coarse nearest-neighbour
     # distances (the input of the 1/8 mask) must rise more with the term than without it.
     pairs = tiny_pairs(4)
     batch = {k: torch.stack([pairs[i][k] for i in range(4)]) for k in ("left", "right")}
@@ -117,9 +120,10 @@ def test_coarse_distance_regulariser_raises_the_coarse_distances(tmp_path):
     rise, logged = {}, {}
     for beta in (0.0, 1.0):
         run = tmp_path / f"beta{beta}"
-        res = train(tiny_cfg(), tcfg(run, batch_size=4, max_steps=15, lr=2e-3, beta_coarse=beta), pairs)
+        weights = LossWeights(distance_coarse_weight=beta)
+        res = train(tiny_cfg(), tcfg(run, batch_size=4, max_steps=15, lr=2e-3, loss=weights), pairs)
         losses, out = step_losses(res.model.train(), res.config, batch["left"], batch["right"], units="pixels",
-                                  beta_coarse=beta)
+                                  weights=weights)
         rise[beta] = float((out["nn_distance_coarse"].mean() - out0["nn_distance_coarse"].mean()).detach())
         lines = [json.loads(s) for s in (run / "train_log.jsonl").read_text().splitlines()]
         logged[beta] = ("distance_coarse" in losses, all("distance_coarse" in r for r in lines if r["kind"] == "train"))
@@ -128,8 +132,9 @@ def test_coarse_distance_regulariser_raises_the_coarse_distances(tmp_path):
 
 
 def test_pyramid_photometric_terms_are_trained_and_logged(tmp_path):
-    tc = tcfg(tmp_path, batch_size=2, max_steps=2, photo_pyramid=[2, 4], beta_pyramid=0.5)
-    assert tc.photo_pyramid == (2, 4) and TrainConfig(**tc.to_dict()) == tc  # a list from JSON reads back
+    tc = tcfg(tmp_path, batch_size=2, max_steps=2, loss={"photo_pyramid": [2, 4], "photo_pyramid_weight": 0.5})
+    assert tc.loss.photo_pyramid == (2, 4) and TrainConfig(**tc.to_dict()) == tc  # a list from JSON reads back
+    assert TrainConfig.from_dict(json.loads(json.dumps(tc.to_dict()))) == tc
     train(tiny_cfg(), tc, tiny_pairs(2))
     recs = [json.loads(s) for s in (tmp_path / "train_log.jsonl").read_text().splitlines()]
     rec = next(r for r in recs if r["kind"] == "train")
@@ -140,9 +145,9 @@ def test_pyramid_photometric_terms_are_trained_and_logged(tmp_path):
 
 
 def test_match_photo_term_is_trained_and_logged(tmp_path):
-    """``beta_match`` > 0: the training forward's 1/8 matching probabilities (a distribution over
+    """``match_photo_weight`` > 0: the training forward's 1/8 matching probabilities (a distribution over
     each row's candidates) feed the expected block cost, which is logged and in the total."""
-    tc = tcfg(tmp_path, batch_size=2, max_steps=2, beta_match=0.5)
+    tc = tcfg(tmp_path, batch_size=2, max_steps=2, loss=LossWeights(match_photo_weight=0.5))
     assert TrainConfig(**tc.to_dict()) == tc
     res = train(tiny_cfg(), tc, tiny_pairs(2))
     recs = [json.loads(s) for s in (tmp_path / "train_log.jsonl").read_text().splitlines()]
@@ -160,10 +165,63 @@ def test_match_photo_term_is_trained_and_logged(tmp_path):
     assert float(prob.detach().triu(1).abs().max()) == 0.0  # no candidate right of the query
 
 
-def test_train_config_refuses_a_bad_beta_coarse():
+def test_train_config_refuses_bad_loss_weights():
     for bad in (-1.0, float("nan")):
-        with pytest.raises(UsageError, match="beta_coarse"):
-            TrainConfig(beta_coarse=bad)
+        with pytest.raises(UsageError, match="distance_coarse_weight"):
+            TrainConfig(loss={"distance_coarse_weight": bad})
+        with pytest.raises(UsageError, match="distance_coarse_weight"):
+            TrainConfig.from_dict({"beta_coarse": bad})  # the old name, validated as the field
+    with pytest.raises(UsageError, match="loss must be a LossWeights"):
+        TrainConfig(loss=0.5)
+    with pytest.raises(UsageError, match="units='pixels'"):
+        TrainConfig(units="reference", loss=LossWeights(photo_pyramid=(2,)))
+    with pytest.raises(UsageError, match=r"unknown TrainConfig entries \['beta3'\]"):
+        TrainConfig.from_dict({"beta3": 1.0})
+
+
+#: results files whose train_config TrainConfig.to_dict wrote before LossWeights (flat beta1, beta_coarse, ...)
+RESULTS = Path(__file__).resolve().parents[2] / "benchmarks" / "results"
+OLD_RESULTS = sorted(p.name for p in RESULTS.glob("train_*.json") if "train_config" in json.loads(p.read_text()))
+
+
+@pytest.mark.parametrize("name", OLD_RESULTS)
+def test_train_config_reads_the_recorded_results_flat_loss_names(name):
+    old = json.loads((RESULTS / name).read_text())["train_config"]
+    assert "loss" not in old and "beta1" in old  # written before LossWeights
+    tc = TrainConfig.from_dict(old)
+    got = tc.loss
+    assert (got.beta1, got.beta2, got.smooth_weights) == (old["beta1"], old["beta2"], tuple(old["smooth_weights"]))
+    assert got.distance_coarse_weight == old.get("beta_coarse", 0.0)
+    assert got.photo_pyramid == tuple(old.get("photo_pyramid", ()))
+    assert got.photo_pyramid_weight == old.get("beta_pyramid", 1.0)
+    assert got.match_photo_weight == old.get("beta_match", 0.0)
+    assert got.match_temperature == old.get("match_temperature", 0.0)
+    assert (tc.lr, tc.seed, tc.units) == (old["lr"], old["seed"], old["units"])
+    assert TrainConfig.from_dict(tc.to_dict()) == tc  # and the new form reads back
+
+
+def test_checkpoint_train_config_reads_back(tmp_path):
+    tc = tcfg(tmp_path, batch_size=2, max_steps=1, loss=LossWeights(distance_coarse_weight=0.5, match_photo_weight=0.25))
+    train(tiny_cfg(), tc, tiny_pairs(2))
+    saved = read_package_checkpoint(tmp_path / LAST)["extra"]["train_config"]
+    assert saved["loss"]["distance_coarse_weight"] == 0.5 and "beta_coarse" not in saved
+    assert TrainConfig.from_dict(saved) == tc
+
+
+@pytest.mark.parametrize("argv, want", [
+    ([], LossWeights()),
+    (["--distance-coarse", "1", "--photo-pyramid", "2", "4", "--photo-pyramid-weight", "0.5",
+      "--match-photo-weight", "4", "--match-temperature", "0.01"],
+     LossWeights(distance_coarse_weight=1.0, photo_pyramid=(2, 4), photo_pyramid_weight=0.5, match_photo_weight=4.0,
+                 match_temperature=0.01)),
+])
+def test_cli_loss_flags_set_their_fields(argv, want):
+    """Each loss flag's destination is its LossWeights field, its default the field's default."""
+    args = build_parser().parse_args(["--synthetic", "2"] + argv)
+    assert loss_weights(args) == want
+    dests = {a.dest for a in build_parser()._actions}
+    ours = {f.name for f in dataclasses.fields(LossWeights) if f.name not in ("beta1", "beta2", "smooth_weights")}
+    assert ours <= dests
 
 
 def _optimizer_tensors(state: dict) -> list[torch.Tensor]:
