@@ -74,7 +74,7 @@ def latency_summary() -> str:
 
 
 def stages() -> str:
-    """onnxruntime profiler time per stage, unfused and fused fp32 (benchmarks/stages.py)."""
+    """onnxruntime profiler time per stage, unfused and fused fp32 (benchmarks/profile/stages.py)."""
     unfused, fused = _load(f"stages_{INTEL}_fp32-unfused_*.json"), _load(f"stages_{INTEL}_fp32_*.json")
     peak = fused["peak_gflops"]
     lines = ["| stage | unfused fp32 (ms) | fused fp32 (ms) | share | GFLOP | GFLOP/s (fused) | "
@@ -91,7 +91,7 @@ def stages() -> str:
 
 
 def stages_openvino() -> str:
-    """OpenVINO per-node counters per stage, fp32 and bf16 (benchmarks/stages.py --backend openvino)."""
+    """OpenVINO per-node counters per stage, fp32 and bf16 (benchmarks/profile/stages.py --backend openvino)."""
     f32, bf16 = _load(f"stages_{INTEL}_openvino-fp32_*.json"), _load(f"stages_{INTEL}_openvino-bf16_*.json")
     peak = f32["peak_gflops"]
 
@@ -114,7 +114,7 @@ def stages_openvino() -> str:
 
 
 def ceiling(machine: str = INTEL) -> str:
-    """Best isolated kernel time per stage (python -m benchmarks.ceiling)."""
+    """Best isolated kernel time per stage (python -m benchmarks.profile.ceiling)."""
     c = _load(f"ceiling_{machine}_*.json")
     lines = ["| stage | GFLOP | best kernels (ms) | GFLOP/s |", "|---|---|---|---|"]
     for r in c["stages"]:
@@ -316,7 +316,7 @@ def attention_forms() -> str:
 
 def fast_contract() -> str:
     """The shipped fast-mode contract (dtd_runtime/fast_contract.json) as int8_deviation prints it."""
-    from benchmarks.int8_deviation import contract_markdown
+    from benchmarks.standin.int8_deviation import contract_markdown
     from dtd_runtime.fast import DEFAULT_CONTRACT
 
     return contract_markdown(json.loads(DEFAULT_CONTRACT.read_text()))

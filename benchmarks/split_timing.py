@@ -8,7 +8,7 @@ the encoder (the ViT, both views) and the head (projection, mask, transformers, 
 propagation, refinement, upsampling). Each part and the whole graph are compiled with each
 inference precision hint (``f32``; ``bf16`` only where OpenVINO reports native bf16) and timed
 interleaved: per round, every configuration once, ``--runs`` rounds after one warm-up round;
-the p50 per configuration. Unlike OpenVINO's per-node counters (``benchmarks/stages.py``), which
+the p50 per configuration. Unlike OpenVINO's per-node counters (``benchmarks/profile/stages.py``), which
 summed to 2.9x the whole graph's wall time on the AVX2 AMD EPYC (benchmarks/README.md), these are
 wall-clock seconds of one ``infer`` call, so they add up: encoder + head against the whole graph
 is in the output.

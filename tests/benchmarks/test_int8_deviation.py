@@ -1,4 +1,4 @@
-"""benchmarks/int8_deviation.py: the contract's task figures are what the runtime's evaluation measures."""
+"""benchmarks/standin/int8_deviation.py: the contract's task figures are what the runtime's evaluation measures."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ def tiny(tmp_path_factory):
 
 def test_task_errors_equal_the_evaluation_of_the_same_model(tiny):
     """fp32 on onnxruntime both ways: the same EPE, bad-1, bad-3 per case as dtd-eval's evaluate()."""
-    from benchmarks.int8_deviation import load_gt_cases, task_errors
+    from benchmarks.standin.int8_deviation import load_gt_cases, task_errors
     from dtd_runtime.evaluation.evaluate import Method, evaluate
     from export.onnx_export import ort_session
 
@@ -40,7 +40,7 @@ def test_task_errors_equal_the_evaluation_of_the_same_model(tiny):
 def test_task_errors_of_a_constant_disparity(tiny, value):
     """A session that outputs one disparity everywhere (network px): EPE is the mean over cases of
     |GT - value scaled to the GT width|, by hand; 0 is invalid and counts as 0."""
-    from benchmarks.int8_deviation import load_gt_cases, task_errors
+    from benchmarks.standin.int8_deviation import load_gt_cases, task_errors
 
     _, cases = tiny
     loaded = load_gt_cases(cases, 64, 96)

@@ -145,7 +145,7 @@ def _result(machine: str, bf16_epe: float, keys=("fp32", "int8_dynamic_encoder",
         models[key] = m
     models["noise_0.5"] = {"deviation": {"mean_abs_px": 0.003}, "task": {"/x/heldback96": task(0.00003, 0.01)}}
     return {"machine": machine, "date": "2026-12-17T12:00:00+00:00", "weights": "standin (test)", "input": "96x160",
-            "command": "python -m benchmarks.int8_deviation --test", "models": models}
+            "command": "python -m benchmarks.standin.int8_deviation --test", "models": models}
 
 
 def _latency(tmp_path, p50s: dict) -> list[str]:
@@ -228,7 +228,7 @@ def test_generator_knows_nncf_int8_with_bf16(tmp_path):
 
 def test_shipped_table_is_what_the_generator_makes_of_its_sources():
     """dtd_runtime/fast/fast_contract.json is not hand-edited: regenerated from the files it names, it is the same."""
-    from benchmarks.int8_deviation import STANDIN_NOTE
+    from benchmarks.standin.int8_deviation import STANDIN_NOTE
     from dtd_runtime.bench.contract import build_contract
 
     shipped = json.loads(fast.DEFAULT_CONTRACT.read_text())

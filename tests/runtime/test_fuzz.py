@@ -7,7 +7,7 @@ mutated valid metadata and non-mappings. Inputs are random bytes/text and struct
 of a valid file: truncate, flip, insert or delete bytes, splice two seeds, rewrite header numbers
 (binary: 2/4-byte fields near the start, PNG IHDR with a correct CRC; text: numeric tokens).
 
-Examples per test: ``$DTD_FUZZ_EXAMPLES`` (default 60; ``benchmarks/fuzz.py`` runs >= 2000).
+Examples per test: ``$DTD_FUZZ_EXAMPLES`` (default 60; ``benchmarks/quality/fuzz.py`` runs >= 2000).
 With ``$DTD_FUZZ_OUTCOMES`` set, the outcome counts per target are written there as JSON when the
 module finishes.
 """

@@ -1,6 +1,6 @@
 """Soak: consecutive ``StereoDepth.predict`` calls, resident memory at start and end.
 
-    python benchmarks/soak.py [--calls 500] [--warmup 20] [--out benchmarks/results/soak_<machine>_<date>.json]
+    python -m benchmarks.quality.soak [--calls 500] [--warmup 20] [--out benchmarks/results/soak_<machine>_<date>.json]
 
 Backends: SGM, and a small ONNX model: a real random-weight DTD export from
 ``dtd_testing/onnx_tiny.py`` (exported in a subprocess, so this process never imports torch),
@@ -33,7 +33,7 @@ from dtd_runtime.calibration import StereoCalibration
 from dtd_runtime.errors import DTDError
 from dtd_runtime.stereo import StereoDepth
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 ONNX_TINY = REPO / "dtd_testing" / "onnx_tiny.py"
 MAX_GROWTH = 0.05
 
@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out or REPO / "benchmarks" / "results" / f"soak_{machine}_{date}.json"
     calib = StereoCalibration.from_focal_baseline(500.0, 0.1)
     frames = [synthetic_pair(320, 192, disparity=d, seed=s) for s, d in enumerate((6.0, 9.0, 12.0, 4.0))]
-    report = {"command": f"python benchmarks/soak.py --calls {args.calls} --warmup {args.warmup}",
+    report = {"command": f"python -m benchmarks.quality.soak --calls {args.calls} --warmup {args.warmup}",
               "date": date, "machine": machine, "machine_info": machine_info(), "image": "320x192 RGB uint8",
               "max_growth": MAX_GROWTH, "backends": {}}
     with tempfile.TemporaryDirectory() as tmp:

@@ -1,6 +1,6 @@
 """Long fuzzing run: the hypothesis tests of ``tests/runtime/test_fuzz.py`` with many more examples.
 
-    python benchmarks/fuzz.py [--examples 2000] [--out benchmarks/results/fuzz_<machine>_<date>.json]
+    python -m benchmarks.quality.fuzz [--examples 2000] [--out benchmarks/results/fuzz_<machine>_<date>.json]
 
 Runs the same test functions as the default suite (which uses 60 examples each) in a pytest
 subprocess with ``DTD_FUZZ_EXAMPLES`` set, collects the outcome counts per target (a result, or
@@ -21,7 +21,7 @@ import tempfile
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 TESTS = REPO / "tests" / "runtime" / "test_fuzz.py"
 
 
@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
         data = json.loads(outcomes.read_text()) if outcomes.is_file() else {"targets": {}, "seconds": {}}
     targets = data["targets"]
     report = {
-        "command": "python benchmarks/fuzz.py --examples %d" % args.examples,
+        "command": "python -m benchmarks.quality.fuzz --examples %d" % args.examples,
         "date": date, "machine": machine, "platform": platform.platform(), "cpu_count": os.cpu_count(),
         "python": platform.python_version(),
         "examples_per_test": args.examples,

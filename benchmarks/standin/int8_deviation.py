@@ -10,10 +10,10 @@ onnxruntime time per pair (2 threads; times drift on shared machines, compare wi
 
 Run from the repository root:
 
-    python -m benchmarks.int8_deviation [--fp32 model.onnx] [--variants dynamic:encoder,static:all,openvino:bf16]
-    python -m benchmarks.int8_deviation --fp32 standin.onnx --weights standin \
+    python -m benchmarks.standin.int8_deviation [--fp32 model.onnx] [--variants dynamic:encoder,static:all,openvino:bf16]
+    python -m benchmarks.standin.int8_deviation --fp32 standin.onnx --weights standin \
         --task-data HELD_BACK_DIR --task-data ../shared/data/stereo --variants dynamic:encoder,openvino:bf16
-    python -m benchmarks.int8_deviation --fp32 standin.onnx --nncf standin.nncf_int8.onnx --variants nncf:openvino ...
+    python -m benchmarks.standin.int8_deviation --fp32 standin.onnx --nncf standin.nncf_int8.onnx --variants nncf:openvino ...
 
 With ``--task-data`` (folders of cases with GT) each mode also gets its task error (EPE, bad-1,
 bad-3 against GT, :func:`task_errors`) and its change against fp32, beside the deviation: with a
@@ -27,9 +27,9 @@ The package's fast-mode contract table (:mod:`dtd_runtime.fast`, ``dtd_runtime/f
 measured on the stand-in) is written from such results and from latency files (speed order per CPU
 class) with :mod:`dtd_runtime.bench.contract`, which ``dtd-bench --contract`` uses for your model:
 
-    python -m benchmarks.int8_deviation ... --task-data ... --write-contract dtd_runtime/fast/fast_contract.json \
+    python -m benchmarks.standin.int8_deviation ... --task-data ... --write-contract dtd_runtime/fast/fast_contract.json \
         --contract-from OLDER.json --latency "amx=benchmarks/results/latency_intel-*_2026-12-14.json"
-    python -m benchmarks.int8_deviation --contract-only --contract-from A.json [--contract-from B.json] \
+    python -m benchmarks.standin.int8_deviation --contract-only --contract-from A.json [--contract-from B.json] \
         --latency CLASS=GLOB --write-contract OUT.json
 
 A mode's figures come from the first results file that has it (this run's first); ``--latency``
@@ -55,10 +55,10 @@ from dtd_runtime.bench.contract import (build_contract, contract_markdown, file_
                                         write_contract as write_table)
 from dtd_runtime.bench.latency import machine_slug
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 SHARED = Path(os.environ.get("DTD_SHARED", REPO.parent / "shared"))
 
-log = logging.getLogger("benchmarks.int8_deviation")
+log = logging.getLogger("benchmarks.standin.int8_deviation")
 
 
 def time_session(session, left, right, runs: int) -> float:
@@ -254,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
                     "onnxruntime": onnxruntime.__version__, "torch": torch.__version__, "package": __version__,
                     "date": datetime.now(timezone.utc).replace(microsecond=0).isoformat(),
                     "input": f"{args.size[0]}x{args.size[1]}", "weights": args.weights,
-                    "command": "python -m benchmarks.int8_deviation " + " ".join(sys.argv[1:] if argv is None else argv)}
+                    "command": "python -m benchmarks.standin.int8_deviation " + " ".join(sys.argv[1:] if argv is None else argv)}
     fp32 = args.fp32
     if fp32 is None:
         loaded = export.load_model(args.reference / "dino_vits8_random_fp16.pth",

@@ -1,0 +1,1 @@
+"""Quality runs: fuzzing of the parsers and a memory soak of repeated predict calls."""
