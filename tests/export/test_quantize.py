@@ -41,3 +41,9 @@ def test_the_hand_built_graph_runs():
     ort = pytest.importorskip("onnxruntime")
     x = np.arange(8, dtype=np.float32).reshape(1, 2, 4) / 10
     assert ort.InferenceSession(qdq_graph().SerializeToString()).run(None, {"x": x})[0].shape == (1, 2, 4)
+
+
+def test_a_fused_attention_reading_a_dequantize_counts_as_quantized():
+    model = qdq_graph()
+    model.graph.node[-1].input[1] = "xd"  # MultiHeadAttention's k straight from a DequantizeLinear
+    assert quantized_ops(model)["attention_quantized"] == 1
