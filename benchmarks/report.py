@@ -184,23 +184,6 @@ def coldstart_amd() -> str:
     return "\n".join(lines)
 
 
-def levers_amd() -> str:
-    """Runtime levers on the AMD VM, onnxruntime and OpenVINO (benchmarks/ort_levers.py)."""
-    lines = ["| runtime | variant | session start (s) | p50 (s) | p90 (s) | vs the first row |", "|---|---|---|---|---|---|"]
-    cmds = []
-    for runtime in ("onnxruntime", "openvino"):
-        files = [f for f in newest(f"levers_{AMD}_*.json") if json.loads(f.read_text())["runtime"] == runtime]
-        if not files:
-            continue
-        r = json.loads(files[-1].read_text())
-        cmds.append(f"`{r['command']}`")
-        for name, v in r["results"].items():
-            lines.append(f"| {runtime} | {name} | {v['session_start_s']:.2f} | {v['p50']:.3f} | {v['p90']:.3f} | "
-                         f"{v['ratio_to_first']:.3f}x |")
-    lines.append(f"\nCommands: {'; '.join(cmds)}")
-    return "\n".join(lines)
-
-
 def prepost_amd(machine: str = AMD) -> str:
     """StereoDepth.predict's own cost around the network (benchmarks/prepost.py)."""
     c = _load(f"prepost_{machine}_*.json")
@@ -273,19 +256,6 @@ def _or_missing(render: Callable[[], str]) -> Callable[[], str]:
     return wrapped
 
 
-def split_timing() -> str:
-    """Encoder and head of the export timed alone per OpenVINO precision (benchmarks/split_timing.py)."""
-    from benchmarks.split_timing import render
-
-    files = newest("split_timing_*.json")
-    if not files:
-        raise FileNotFoundError(f"no {RESULTS / 'split_timing_*.json'}")
-    r = json.loads(files[-1].read_text())
-    note = f" {r['cpu_note']}" if r.get("cpu_note") else ""
-    return (f"{render(r)}\n\n{r['machine']['cpu']}, {r['threads']} threads, p50 of {r['runs']} interleaved rounds, "
-            f"{r['machine']['date'][:10]} (`{files[-1].name}`).{note} Command: `{r['command']}`")
-
-
 #: the AMD EPYC Zen 4 VM (family 25: native bf16 and VNNI, no AMX) of 2026-12-21
 ZEN4 = "amd-epyc-family25-avx512bf16-2c"
 
@@ -301,19 +271,6 @@ def latency_zen4() -> str:
     return render_table(files) + "".join(f"\n\nCPU note ({name}): {note}" for name, note in notes if note)
 
 
-def attention_forms() -> str:
-    """The attention forms in the real graph and one block alone (benchmarks/attention_forms.py)."""
-    from benchmarks.attention_forms import render
-
-    files = newest("attention_forms_*.json")
-    if not files:
-        raise FileNotFoundError(f"no {RESULTS / 'attention_forms_*.json'}")
-    r = json.loads(files[-1].read_text())
-    return (f"{render(r)}\n\n{r['machine']['cpu']}, {r['threads']} threads, p50 of {r['runs']} interleaved rounds "
-            f"(whole graph) and {r['block_runs']} (one attention), {r['machine']['date'][:10]} (`{files[-1].name}`). "
-            f"Command: `{r['command']}`")
-
-
 def fast_contract() -> str:
     """The shipped fast-mode contract (dtd_runtime/fast_contract.json) as int8_deviation prints it."""
     from benchmarks.standin.int8_deviation import contract_markdown
@@ -324,11 +281,10 @@ def fast_contract() -> str:
 
 TABLES: dict[Path, dict[str, Callable[[], str]]] = {
     HERE / "README.md": {"ros-node": _or_missing(ros_node), "latency-amd": latency_amd, "coldstart-amd": _or_missing(coldstart_amd),
-                         "levers-amd": _or_missing(levers_amd), "ceiling-amd": ceiling_amd,
+                         "ceiling-amd": ceiling_amd,
                          "stages-amd": _or_missing(stages_amd), "prepost-amd": _or_missing(prepost_amd),
-                         "split-timing": _or_missing(split_timing), "latency-zen4": _or_missing(latency_zen4),
+                         "latency-zen4": _or_missing(latency_zen4),
                          "ceiling-zen4": _or_missing(lambda: ceiling_amd(ZEN4)),
-                         "attention-forms": _or_missing(attention_forms),
                          "prepost-zen4": _or_missing(lambda: prepost_amd(ZEN4)),
                          "latency": latency, "stages": stages, "stages-openvino": stages_openvino,
                          "ceiling": ceiling, "eval-sgm": eval_sgm, "sgm-accuracy": sgm_accuracy},
