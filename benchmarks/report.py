@@ -6,13 +6,15 @@ Each table sits between ``<!-- BEGIN generated:NAME -->`` and ``<!-- END generat
 and is rendered from the newest ``benchmarks/results/*.json`` of its kind (the newest date in
 the file names), with the renderer of the script that wrote it where it has one
 (``benchmarks.latency.render_table``, ``benchmarks.sgm_accuracy.markdown``,
-``benchmarks.parity_table.render_table``). Text outside the markers is left alone.
+``benchmarks.parity_table.render_table``); a machine's tables read the files with its tag (``MACHINES``,
+the one place that names machines). Text outside the markers is left alone.
 ``--check`` rewrites nothing and exits 1 when a table is out of date.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import re
 import sys
@@ -41,29 +43,35 @@ def _load(pattern: str) -> dict:
     return json.loads(files[-1].read_text())
 
 
-#: the Intel Xeon (AMX) VM of 2026-12-14/15, whose tables stay as they were measured
-INTEL = "intel-xeon-processor-2c"
-#: the AMD EPYC (Zen 3, AVX2 only) VM of 2026-12-17
-AMD = "amd-epyc-2c"
+#: The machines of benchmarks/README.md's sections: section -> the tag in the result file names
+#: (``<name>_<tag>_..._<date>.json``, the machine table at the top of benchmarks/README.md). The
+#: renderers below take the tag; TABLES, at the end, says which section each region renders. A new
+#: machine is a row here and its regions in TABLES and the README.
+MACHINES = {
+    "intel": "intel-xeon-processor-2c",  # Intel Xeon with AMX, 2026-12-13 to 15; its tables stay as measured
+    "amd": "amd-epyc-2c",  # AMD EPYC Zen 3 (AVX2 only), 2026-12-17: the reference machine of README.md
+    "zen4": "amd-epyc-family25-avx512bf16-2c",  # AMD EPYC Zen 4 (AVX-512 BF16 and VNNI, no AMX), 2026-12-21
+}
 
 
-def latency(machine: str = INTEL) -> str:
+def latency(machine: str) -> str:
+    """The latency runs of ``machine`` on its newest date, with the files' CPU notes (benchmarks/latency.py)."""
     from benchmarks.latency import render_table
 
-    return render_table(newest(f"latency_{machine}_*.json"))
+    files = newest(f"latency_{machine}_*.json")
+    if not files:
+        raise FileNotFoundError(f"no latency_{machine}_*.json")
+    notes = [(f.name, json.loads(f.read_text()).get("cpu_note", {}).get("note", "")) for f in files]
+    return render_table(files) + "".join(f"\n\nCPU note ({name}): {note}" for name, note in notes if note)
 
 
-def latency_amd() -> str:
-    return latency(AMD)
-
-
-def latency_summary() -> str:
-    """README.md's short table: the reference AMD run's modes, p50, ratio, RSS (benchmarks/latency.py)."""
+def latency_summary(machine: str) -> str:
+    """README.md's short table: the run 'all' of ``machine``: modes, p50, ratio, RSS (benchmarks/latency.py)."""
     from benchmarks.latency import LABELS, _order, mode_key
 
-    runs = [json.loads(f.read_text()) for f in newest(f"latency_{AMD}_run-all_*.json")]
+    runs = [json.loads(f.read_text()) for f in newest(f"latency_{machine}_run-all_*.json")]
     if not runs:
-        raise FileNotFoundError(f"no latency_{AMD}_run-all_*.json")
+        raise FileNotFoundError(f"no latency_{machine}_run-all_*.json")
     r = runs[-1]
     lines = ["| mode | p50 (s) | ratio to the plain export | peak RSS (MB) |", "|---|---|---|---|"]
     for kind in sorted(r["modes"], key=_order):
@@ -73,9 +81,9 @@ def latency_summary() -> str:
     return "\n".join(lines)
 
 
-def stages() -> str:
+def stages(machine: str) -> str:
     """onnxruntime profiler time per stage, unfused and fused fp32 (benchmarks/profile/stages.py)."""
-    unfused, fused = _load(f"stages_{INTEL}_fp32-unfused_*.json"), _load(f"stages_{INTEL}_fp32_*.json")
+    unfused, fused = _load(f"stages_{machine}_fp32-unfused_*.json"), _load(f"stages_{machine}_fp32_*.json")
     peak = fused["peak_gflops"]
     lines = ["| stage | unfused fp32 (ms) | fused fp32 (ms) | share | GFLOP | GFLOP/s (fused) | "
              f"of {peak:.0f} GFLOP/s peak |", "|---|---|---|---|---|---|---|"]
@@ -90,9 +98,9 @@ def stages() -> str:
     return "\n".join(lines)
 
 
-def stages_openvino() -> str:
+def stages_openvino(machine: str) -> str:
     """OpenVINO per-node counters per stage, fp32 and bf16 (benchmarks/profile/stages.py --backend openvino)."""
-    f32, bf16 = _load(f"stages_{INTEL}_openvino-fp32_*.json"), _load(f"stages_{INTEL}_openvino-bf16_*.json")
+    f32, bf16 = _load(f"stages_{machine}_openvino-fp32_*.json"), _load(f"stages_{machine}_openvino-bf16_*.json")
     peak = f32["peak_gflops"]
 
     def rate(r):  # GFLOP/s only where the stage has FLOPs and OpenVINO reports its own time
@@ -113,7 +121,7 @@ def stages_openvino() -> str:
     return "\n".join(lines)
 
 
-def ceiling(machine: str = INTEL) -> str:
+def ceiling(machine: str) -> str:
     """Best isolated kernel time per stage (python -m benchmarks.profile.ceiling)."""
     c = _load(f"ceiling_{machine}_*.json")
     lines = ["| stage | GFLOP | best kernels (ms) | GFLOP/s |", "|---|---|---|---|"]
@@ -124,8 +132,8 @@ def ceiling(machine: str = INTEL) -> str:
     return "\n".join(lines)
 
 
-def ceiling_amd(machine: str = AMD) -> str:
-    """The kernel ceiling on an AMD VM (default the AVX2 one), with the whole graph of the same run against it."""
+def ceiling_run(machine: str) -> str:
+    """The kernel ceiling with the whole graph of the same run against it, the CPU and the command."""
     c = _load(f"ceiling_{machine}_*.json")
     lines = [ceiling(machine), ""]
     for name, w in c.get("whole_graph", {}).items():
@@ -139,23 +147,23 @@ def ceiling_amd(machine: str = AMD) -> str:
     return "\n".join(lines)
 
 
-#: stages_amd's columns: result file kind -> header
-AMD_STAGE_RUNS = {"onnxruntime-int8": "ORT int8, fused (fastest)", "onnxruntime-fp32": "ORT fp32, fused",
+#: stages_by_run's columns: result file kind -> header
+STAGE_RUNS = {"onnxruntime-int8": "ORT int8, fused (fastest)", "onnxruntime-fp32": "ORT fp32, fused",
                   "openvino-fp32": "OpenVINO fp32", "openvino-int8": "OpenVINO int8 (NNCF)"}
 
 
-def stages_amd() -> str:
-    """Time per stage on the AMD VM of the fastest modes: onnxruntime profiler / OpenVINO counters (stages.py)."""
+def stages_by_run(machine: str) -> str:
+    """Time per stage of the fastest modes, one column per run: onnxruntime profiler / OpenVINO counters (stages.py)."""
     runs = {}
-    for kind in AMD_STAGE_RUNS:
+    for kind in STAGE_RUNS:
         try:
-            runs[kind] = _load(f"stages_{AMD}_{kind}_*.json")
+            runs[kind] = _load(f"stages_{machine}_{kind}_*.json")
         except FileNotFoundError:
             continue
     if not runs:
-        raise FileNotFoundError(f"no stages_{AMD}_*.json")
+        raise FileNotFoundError(f"no stages_{machine}_*.json")
     first = next(iter(runs.values()))
-    lines = ["| stage | GFLOP | " + " | ".join(f"{AMD_STAGE_RUNS[k]} (ms)" for k in runs) + " |",
+    lines = ["| stage | GFLOP | " + " | ".join(f"{STAGE_RUNS[k]} (ms)" for k in runs) + " |",
              "|---|---|" + "---|" * len(runs)]
     by_stage = {k: {r["stage"]: r for r in v["stages"]} for k, v in runs.items()}
     for r in first["stages"]:
@@ -171,9 +179,9 @@ def stages_amd() -> str:
     return "\n".join(lines)
 
 
-def coldstart_amd() -> str:
+def coldstart(machine: str) -> str:
     """Construct-to-first-result of each backend, no cache / first start / warm cache (benchmarks/coldstart.py)."""
-    c = _load(f"coldstart_{AMD}_*.json")
+    c = _load(f"coldstart_{machine}_*.json")
     lines = ["| mode | model | load, no cache (s) | load, warm cache (s) | cold start, no cache (s) | "
              "first start, empty cache (s) | cold start, warm cache (s) |", "|---|---|---|---|---|---|---|"]
     for mode, r in c["modes"].items():
@@ -184,7 +192,7 @@ def coldstart_amd() -> str:
     return "\n".join(lines)
 
 
-def prepost_amd(machine: str = AMD) -> str:
+def prepost(machine: str) -> str:
     """StereoDepth.predict's own cost around the network (benchmarks/prepost.py)."""
     c = _load(f"prepost_{machine}_*.json")
     lines = ["| size | input | rectify (ms) | preprocess (ms) | postprocess (ms) | depth (ms) | around the network (ms) |",
@@ -236,13 +244,13 @@ def mode_table() -> str:
                               f"`benchmarks/results/{files[-1].name}`)"
 
 
-def ros_node() -> str:
-    """dtd-ros-node at 10 Hz (benchmarks/ros_node.py): the newest run of each engine on the reference AMD machine."""
+def ros_node(machine: str) -> str:
+    """dtd-ros-node at 10 Hz (benchmarks/ros_node.py): the newest run of each engine on ``machine``."""
     from benchmarks.ros_node import render
 
-    files = newest(f"ros_node_{AMD}_*.json")
+    files = newest(f"ros_node_{machine}_*.json")
     if not files:
-        raise FileNotFoundError(f"no ros_node_{AMD}_*.json")
+        raise FileNotFoundError(f"no ros_node_{machine}_*.json")
     return render(files)
 
 
@@ -256,21 +264,6 @@ def _or_missing(render: Callable[[], str]) -> Callable[[], str]:
     return wrapped
 
 
-#: the AMD EPYC Zen 4 VM (family 25: native bf16 and VNNI, no AMX) of 2026-12-21
-ZEN4 = "amd-epyc-family25-avx512bf16-2c"
-
-
-def latency_zen4() -> str:
-    """The latency run on the Zen 4 VM, with its CPU note."""
-    from benchmarks.latency import render_table
-
-    files = newest(f"latency_{ZEN4}_*.json")
-    if not files:
-        raise FileNotFoundError(f"no latency_{ZEN4}_*.json")
-    notes = [(f.name, json.loads(f.read_text()).get("cpu_note", {}).get("note", "")) for f in files]
-    return render_table(files) + "".join(f"\n\nCPU note ({name}): {note}" for name, note in notes if note)
-
-
 def fast_contract() -> str:
     """The shipped fast-mode contract (dtd_runtime/fast_contract.json) as int8_deviation prints it."""
     from benchmarks.standin.int8_deviation import contract_markdown
@@ -279,16 +272,23 @@ def fast_contract() -> str:
     return contract_markdown(json.loads(DEFAULT_CONTRACT.read_text()))
 
 
+def on(render: Callable[[str], str], section: str) -> Callable[[], str]:
+    """``render`` for the machine of ``section`` (a key of MACHINES)."""
+    return functools.partial(render, MACHINES[section])
+
+
 TABLES: dict[Path, dict[str, Callable[[], str]]] = {
-    HERE / "README.md": {"ros-node": _or_missing(ros_node), "latency-amd": latency_amd, "coldstart-amd": _or_missing(coldstart_amd),
-                         "ceiling-amd": ceiling_amd,
-                         "stages-amd": _or_missing(stages_amd), "prepost-amd": _or_missing(prepost_amd),
-                         "latency-zen4": _or_missing(latency_zen4),
-                         "ceiling-zen4": _or_missing(lambda: ceiling_amd(ZEN4)),
-                         "prepost-zen4": _or_missing(lambda: prepost_amd(ZEN4)),
-                         "latency": latency, "stages": stages, "stages-openvino": stages_openvino,
-                         "ceiling": ceiling, "eval-sgm": eval_sgm, "sgm-accuracy": sgm_accuracy},
-    HERE.parent / "README.md": {"latency-summary": latency_summary},
+    HERE / "README.md": {"ros-node": _or_missing(on(ros_node, "amd")), "latency-amd": on(latency, "amd"),
+                         "coldstart-amd": _or_missing(on(coldstart, "amd")), "ceiling-amd": on(ceiling_run, "amd"),
+                         "stages-amd": _or_missing(on(stages_by_run, "amd")),
+                         "prepost-amd": _or_missing(on(prepost, "amd")),
+                         "latency-zen4": _or_missing(on(latency, "zen4")),
+                         "ceiling-zen4": _or_missing(on(ceiling_run, "zen4")),
+                         "prepost-zen4": _or_missing(on(prepost, "zen4")),
+                         "latency": on(latency, "intel"), "stages": on(stages, "intel"),
+                         "stages-openvino": on(stages_openvino, "intel"), "ceiling": on(ceiling, "intel"),
+                         "eval-sgm": eval_sgm, "sgm-accuracy": sgm_accuracy},
+    HERE.parent / "README.md": {"latency-summary": on(latency_summary, "amd")},
     HERE.parent / "docs" / "model.md": {"parity": parity},
     HERE.parent / "docs" / "fast-mode.md": {"fast_contract": fast_contract, "mode-table": _or_missing(mode_table)},
 }
