@@ -65,7 +65,7 @@ def test_peak_rss_is_the_childs_own_not_the_parents():
     from dtd_runtime.bench.latency import peak_rss_mb
 
     ballast = np.ones(300 * 1024 * 1024 // 8)  # the parent holds 300 MiB when it forks
-    code = "from dtd_runtime.bench import peak_rss_mb; print(peak_rss_mb())"
+    code = "from dtd_runtime.bench.latency import peak_rss_mb; print(peak_rss_mb())"
     child = float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout)
     assert peak_rss_mb() >= 300 and ballast.sum() > 0
     assert 0 < child < 200, child

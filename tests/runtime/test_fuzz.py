@@ -31,9 +31,10 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from dtd_runtime import calibration as cal
-from dtd_runtime.calibration.formats import ros as cal_yaml
 from dtd_runtime.calibration import StereoCalibration
+from dtd_runtime.calibration import formats
+from dtd_runtime.calibration.formats import robotcar
+from dtd_runtime.calibration.formats import ros as cal_yaml
 from dtd_runtime.model.contract import REQUIRED_KEYS, build_metadata, parse_contract
 from dtd_runtime.errors import DTDError
 from dtd_runtime.io.gt import decode_gt
@@ -309,13 +310,13 @@ def test_fuzz_calibration_files(calib_dir, fmt, data):
 
 
 _TEXT_READERS = {
-    "opencv": lambda text: cal._from_opencv(text, "fuzz"),
-    "kitti": lambda text: cal._from_kitti(text, "fuzz"),
-    "middlebury": lambda text: cal._from_middlebury(text, "fuzz"),
-    "robotcar_rows": lambda text: cal._robotcar_rows(text),
-    "ros_yaml": lambda text: cal_yaml.from_camera_info(cal_yaml.ros_yaml_camera(text, "fuzz"),
-                                                        cal_yaml.ros_yaml_camera(ROS_RIGHT, "right")),
-    "kalibr": lambda text: cal_yaml.from_kalibr(text, "fuzz"),
+    "opencv": lambda text: StereoCalibration(**formats.read_opencv(text, "fuzz")),
+    "kitti": lambda text: StereoCalibration(**formats.read_kitti(text, "fuzz")),
+    "middlebury": lambda text: StereoCalibration(**formats.read_middlebury(text, "fuzz")),
+    "robotcar_rows": lambda text: robotcar.robotcar_rows(text),
+    "ros_yaml": lambda text: StereoCalibration(**cal_yaml.camera_info_fields(cal_yaml.ros_yaml_camera(text, "fuzz"),
+                                                                           cal_yaml.ros_yaml_camera(ROS_RIGHT, "right"))),
+    "kalibr": lambda text: StereoCalibration(**formats.read_kalibr(text, "fuzz")),
 }
 _ALL_CALIB_SEEDS = [s for _, seeds in CALIB_SEEDS.values() for s in seeds]
 
@@ -436,4 +437,4 @@ def test_opencv_matrix_without_cols_does_not_corrupt_the_heap():
     text = OPENCV_YAML.replace("cols: 3", "colr: 3", 1)
     for _ in range(3000):
         with pytest.raises(DTDError):
-            cal._from_opencv(text, "fuzz")
+            StereoCalibration(**formats.read_opencv(text, "fuzz"))
