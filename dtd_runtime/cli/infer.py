@@ -164,8 +164,10 @@ def _run_pair(engine: StereoDepth, pair: Pair, out: Path, save: Sequence[str], a
     return summary(pair.left.name, result)
 
 
-def _engine(args: argparse.Namespace, calibration: StereoCalibration | None,
-            num_disparities: int = SGMParams.num_disparities) -> StereoDepth:
+def engine_kwargs(args: argparse.Namespace, calibration: StereoCalibration | None,
+                  num_disparities: int = SGMParams.num_disparities, prog: str = "dtd-infer") -> dict:
+    """StereoDepth's keyword arguments for these options (the model found as --model, $DTD_MODEL, the user
+    cache, else SGM, said on stderr)."""
     check_fast_arguments(args)
     model = None if args.backend == "sgm" else find_model(args.model)
     if model is None:
@@ -174,13 +176,18 @@ def _engine(args: argparse.Namespace, calibration: StereoCalibration | None,
         if args.backend in NETWORK_BACKENDS:
             raise UsageError(f"--backend {args.backend} needs a model (--model, $DTD_MODEL or the user cache file)")
         if args.backend != "sgm":
-            print("dtd-infer: no model configured (--model, $DTD_MODEL, user cache); using the SGM backend",
+            print(f"{prog}: no model configured (--model, $DTD_MODEL, user cache); using the SGM backend",
                   file=sys.stderr)
     sgm = SGMParams(num_disparities=args.num_disparities or num_disparities)
-    engine = StereoDepth(model=model, backend=args.backend if model else "sgm", calibration=calibration,
-                         threads=args.threads, crop_bottom=args.crop_bottom, sgm_params=sgm, max_pixels=args.max_pixels,
-                         precision=args.precision, providers=providers_from_args(args), cache_dir=args.cache_dir,
-                         fast_contract=args.fast_contract)
+    return dict(model=model, backend=args.backend if model else "sgm", calibration=calibration,
+                threads=args.threads, crop_bottom=args.crop_bottom, sgm_params=sgm, max_pixels=args.max_pixels,
+                precision=args.precision, providers=providers_from_args(args), cache_dir=args.cache_dir,
+                fast_contract=args.fast_contract)
+
+
+def _engine(args: argparse.Namespace, calibration: StereoCalibration | None,
+            num_disparities: int = SGMParams.num_disparities) -> StereoDepth:
+    engine = StereoDepth(**engine_kwargs(args, calibration, num_disparities))
     if engine.fast_choice is not None:
         print(fast_choice_line("dtd-infer", engine.fast_choice), file=sys.stderr)
     return engine

@@ -1,0 +1,249 @@
+"""``dtd-batch``'s pipeline on Ray Data (extra ``[ray]``; our addition, not the authors').
+
+Pairs go through three stages, one Ray Data dataset:
+
+1. ``map`` tasks read and decode both images (:func:`_decode`);
+2. an actor pool of ``workers`` actors runs StereoDepth, one engine per actor, the model loaded
+   once per actor, ``threads`` CPUs each (:class:`_Predict`);
+3. ``map`` tasks encode the outputs (the bytes ``dtd-infer`` writes for that pair) and write them
+   under a temporary name, then rename (:func:`_write`).
+
+The driver appends one manifest line per result as it streams in (it is the manifest's only
+writer, so a pair is recorded once even when Ray reran a task). Ray restarts a lost actor and
+reruns its tasks (Ray Data's defaults for actor pools: ``max_restarts=-1``, ``max_task_retries=-1``);
+files are written atomically, so a rerun writes the same bytes again and a killed write leaves
+none. A bag is one task running :func:`dtd_runtime.ros.process_bag` on a worker: it is not split
+into frame ranges (one bag runs on one worker; many bags spread over the cluster).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+from dtd_runtime.batch.plan import MANIFEST, Manifest, Plan, task_row
+from dtd_runtime.errors import DTDError, InputError, UsageError, require_extra
+
+log = logging.getLogger(__name__)
+
+#: logical CPUs of a decode or write task: they must fit beside engines that hold every CPU of a machine
+IO_CPUS = 0.25
+
+
+@dataclass(frozen=True)
+class BatchSummary:
+    """What a run did: pairs done, failed, skipped (already done in the manifest); seconds; per worker."""
+
+    done: int
+    failed: int
+    skipped: int
+    seconds: float
+    per_worker: Mapping[str, int] = field(default_factory=dict)
+    #: exit codes of the failed pairs (dtd-infer's: 3 input, 4 calibration, ...)
+    failure_codes: tuple[int, ...] = ()
+    manifest: str = ""
+
+    @property
+    def pairs_per_s(self) -> float:
+        return self.done / self.seconds if self.seconds > 0 else float("nan")
+
+    def line(self) -> str:
+        workers = ", ".join(f"{w}: {n}" for w, n in sorted(self.per_worker.items()))
+        per = self.pairs_per_s / max(len(self.per_worker), 1)
+        return (f"dtd-batch: {self.done} pairs done, {self.failed} failed, {self.skipped} skipped (already done); "
+                f"{self.pairs_per_s:.3f} pairs/s overall, {per:.3f} per worker ({workers or 'none'}); "
+                f"manifest {self.manifest}")
+
+
+def require_ray() -> Any:
+    return require_extra("ray", "dtd-batch", "ray")
+
+
+def init_ray(address: str | None, num_cpus: int | None) -> None:
+    """Connect to ``address`` (``auto``, ``ray://HOST:PORT``) or start a local cluster; Ray's logs stay off stdout."""
+    ray = require_ray()
+    if ray.is_initialized():
+        return
+    os.environ.setdefault("RAY_BACKEND_LOG_LEVEL", "fatal")  # Ray's C++ core logs, before it starts
+    kwargs: dict[str, Any] = dict(log_to_driver=False, logging_level=logging.WARNING, configure_logging=True)
+    if address:
+        ray.init(address=address, **kwargs)
+    else:
+        ray.init(num_cpus=num_cpus or os.cpu_count(), include_dashboard=False, **kwargs)
+    from ray.data import DataContext
+
+    ctx = DataContext.get_current()
+    ctx.enable_progress_bars = False
+    ctx.print_on_execution_start = False
+    ctx.verbose_stats_logs = False
+    logging.getLogger("ray.data").setLevel(logging.ERROR)
+
+
+# ---- the three stages (module level: Ray pickles them by reference)
+def _decode(row: dict[str, Any], max_pixels: int) -> dict[str, Any]:
+    from dtd_runtime.io.image import read_image
+
+    row = dict(row)
+    try:
+        row["left_img"] = read_image(row["left"], max_pixels=max_pixels)
+        row["right_img"] = read_image(row["right"], max_pixels=max_pixels)
+        row["error"], row["code"] = "", 0
+    except DTDError as exc:
+        row["left_img"] = row["right_img"] = np.zeros((1, 1), np.uint8)
+        row["error"], row["code"] = str(exc), exc.exit_code
+    return row
+
+
+class _Predict:
+    """One StereoDepth per actor, built once from ``engine`` (StereoDepth's keyword arguments)."""
+
+    def __init__(self, engine: Mapping[str, Any]) -> None:
+        import socket
+
+        from dtd_runtime.stereo import StereoDepth
+
+        self.engine = StereoDepth(**engine)
+        self.worker = f"{socket.gethostname()}:{os.getpid()}"
+
+    def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        out: dict[str, list] = {k: list(v) for k, v in batch.items() if k not in ("left_img", "right_img")}
+        for name in ("disparity", "mask", "depth", "left_rgb", "latency", "worker"):
+            out[name] = []
+        for i in range(len(batch["key"])):
+            result, latency = None, 0.0
+            if not batch["error"][i]:
+                t0 = time.perf_counter()
+                try:
+                    result = self.engine.predict(batch["left_img"][i], batch["right_img"][i])
+                except DTDError as exc:
+                    out["error"][i], out["code"][i] = str(exc), exc.exit_code
+                latency = time.perf_counter() - t0
+            empty = np.zeros((1, 1), np.float32)
+            out["disparity"].append(result.disparity if result is not None else empty)
+            out["mask"].append(result.mask if result is not None else empty.astype(bool))
+            out["depth"].append(result.depth if result is not None and result.depth is not None else empty)
+            out["left_rgb"].append(result.left_rgb if result is not None else np.zeros((1, 1, 3), np.float32))
+            out["latency"].append(latency)
+            out["worker"].append(self.worker)
+        return {k: _column(v) for k, v in out.items()}
+
+
+def _column(values: list) -> Any:
+    """A batch column: a numpy array for scalars and strings, an object array for arrays of any shape."""
+    if values and isinstance(values[0], np.ndarray):
+        col = np.empty(len(values), dtype=object)
+        col[:] = values
+        return col
+    return np.asarray(values)
+
+
+def _write(row: dict[str, Any], save: Sequence[str], calibration: Any, ply_binary: bool) -> dict[str, Any]:
+    from dtd_runtime.io.files import write_files_atomic
+    from dtd_runtime.io.outputs import encode_outputs
+
+    rec = {k: _plain(row[k]) for k in ("key", "input", "left", "right", "stem", "out_dir", "worker", "latency")}
+    rec.update(stamp=None, files=[], status="failed", error=_plain(row["error"]), exit_code=int(row["code"]))
+    if row["error"]:
+        return rec
+    depth = row["depth"] if calibration is not None else None
+    result = SimpleNamespace(disparity=row["disparity"], mask=row["mask"].astype(bool), depth=depth,
+                             left_rgb=row["left_rgb"])
+    try:
+        files = encode_outputs(row["stem"], result, save, calibration, ply_binary=ply_binary)
+        out = Path(row["out_dir"])
+        out.mkdir(parents=True, exist_ok=True)
+        write_files_atomic({out / name: data for name, data in files.items()})
+    except DTDError as exc:
+        rec.update(error=str(exc), exit_code=exc.exit_code)
+        return rec
+    rec.update(files=sorted(files), status="done", exit_code=0)
+    return rec
+
+
+def _plain(value: Any) -> Any:
+    return value.item() if isinstance(value, np.generic) else value
+
+
+def _run_bag(task: dict[str, Any], engine: Mapping[str, Any], bag_options: Mapping[str, Any]) -> dict[str, Any]:
+    import socket
+
+    from dtd_runtime.ros import process_bag
+    from dtd_runtime.stereo import StereoDepth
+
+    t0 = time.perf_counter()
+    rec = {**task, "worker": f"{socket.gethostname()}:{os.getpid()}", "stamp": None, "files": [], "status": "failed",
+           "error": "", "exit_code": 0}
+    try:
+        engine = {**engine, "calibration": None}  # a bag is calibrated by bag_options or its camera_info
+        summary = process_bag(task["bag"], task["out"], StereoDepth(**engine), progress=False, **bag_options)
+    except DTDError as exc:
+        rec.update(error=str(exc), exit_code=exc.exit_code, latency=time.perf_counter() - t0)
+        return rec
+    rec.update(status="done", files=[task["out"]], latency=time.perf_counter() - t0, pairs_done=summary.pairs_done,
+               skipped=[s.reason for s in summary.skipped], summary=summary.lines()[0])
+    return rec
+
+
+# ---- the driver
+def run_plan(plan: Plan, out_dir: Path, *, engine: Mapping[str, Any], save: Sequence[str], calibration: Any = None,
+             workers: int = 1, threads: int = 2, address: str | None = None, max_pixels: int,
+             ply_binary: bool = True, bag_options: Mapping[str, Any] | None = None,
+             on_row: Callable[[dict[str, Any]], None] | None = None) -> BatchSummary:
+    """Run the plan's pairs (and bags) on Ray, recording each in ``out_dir/manifest.jsonl``; pairs the
+    manifest records as done are skipped. ``engine``: StereoDepth's keyword arguments (``threads`` is set
+    here); ``on_row`` sees every manifest row as it is written (the CLI's progress bar)."""
+    if workers < 1 or threads < 1:
+        raise UsageError(f"--workers {workers} and --threads {threads} must be >= 1")
+    manifest = Manifest(out_dir / MANIFEST)
+    done_before = manifest.done()
+    pairs = [t for t in plan.pairs if t.key not in done_before]
+    bags = [t for t in plan.bags if t.key not in done_before]
+    skipped = len(plan.pairs) + len(plan.bags) - len(pairs) - len(bags)
+    engine = {**engine, "threads": threads}
+    # a local cluster gets a logical CPU beyond the engines' for the decode and write tasks
+    init_ray(address, num_cpus=max(os.cpu_count() or 1, workers * threads) + 1)
+    import ray
+
+    seen: set[str] = set()
+    per_worker: dict[str, int] = {}
+    done = failed = 0
+    codes: list[int] = []
+    t0 = time.perf_counter()
+    with manifest.open() as handle:
+        def record(row: dict[str, Any]) -> None:
+            nonlocal done, failed
+            if row["key"] in seen:  # a rerun task's second result: already recorded
+                return
+            seen.add(row["key"])
+            Manifest.write(handle, row)
+            if row["status"] == "done":
+                done += 1
+                per_worker[row["worker"]] = per_worker.get(row["worker"], 0) + 1
+            else:
+                failed += 1
+                codes.append(row["exit_code"] or InputError.exit_code)
+            if on_row is not None:
+                on_row(row)
+
+        bag_refs = [ray.remote(num_cpus=threads, max_retries=3)(_run_bag).remote(task_row(t), engine, bag_options or {})
+                    for t in bags]
+        if pairs:
+            ds = ray.data.from_items([task_row(t) for t in pairs], override_num_blocks=max(1, len(pairs)))
+            ds = ds.map(_decode, fn_kwargs={"max_pixels": max_pixels}, num_cpus=IO_CPUS)
+            ds = ds.map_batches(_Predict, batch_size=1, compute=ray.data.ActorPoolStrategy(size=workers),
+                                num_cpus=threads, fn_constructor_kwargs={"engine": engine}, batch_format="numpy")
+            ds = ds.map(_write, fn_kwargs={"save": tuple(save), "calibration": calibration, "ply_binary": ply_binary},
+                        num_cpus=IO_CPUS)
+            for row in ds.iter_rows():
+                record(dict(row))
+        for ref in bag_refs:
+            record(ray.get(ref))
+    return BatchSummary(done=done, failed=failed, skipped=skipped, seconds=time.perf_counter() - t0,
+                        per_worker=per_worker, failure_codes=tuple(codes), manifest=str(manifest.path))

@@ -1,0 +1,198 @@
+"""dtd-batch on a local Ray (2 CPUs): dtd-infer's bytes, the manifest, resume, a bad pair, a killed worker.
+
+Without the [ray] extra these tests skip here and fail under CI (CI / DTD_REQUIRE_FIXTURES)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from tests.fixtures import fixtures_required
+
+try:
+    import ray  # noqa: F401
+except ImportError:
+    if fixtures_required():
+        pytest.fail("the [ray] extra is missing (pip install -e '.[ray]'): dtd-batch cannot be tested",
+                    pytrace=False)
+    pytest.skip("the [ray] extra is not installed", allow_module_level=True)
+
+from dtd_runtime.cli.batch import main as batch_main  # noqa: E402
+from dtd_runtime.cli.infer import main as infer_main  # noqa: E402
+from dtd_runtime.errors import EXIT_CODES  # noqa: E402
+from dtd_testing.onnx_models import write_model  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[2]
+CALIB = ["--focal", "500", "--baseline", "0.2"]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def local_ray():
+    import ray
+
+    from dtd_runtime.batch.run import init_ray
+
+    init_ray(None, num_cpus=3)  # this machine's 2 cores, plus one logical CPU for the I/O tasks
+    yield
+    ray.shutdown()
+
+
+def _pairs(folder: Path, n: int = 4, size=(96, 240), shift: int = 5) -> tuple[Path, Path]:
+    rng = np.random.default_rng(7)
+    left, right = folder / "L", folder / "R"
+    left.mkdir(parents=True), right.mkdir(parents=True)
+    for i in range(n):
+        texture = cv2.GaussianBlur(rng.integers(0, 255, (size[0], size[1] + 20), dtype=np.uint8), (3, 3), 0)
+        cv2.imwrite(str(left / f"p{i:02d}.png"), texture[:, :size[1]])
+        cv2.imwrite(str(right / f"p{i:02d}.png"), texture[:, shift:shift + size[1]])
+    return left, right
+
+
+def _digests(folder: Path) -> dict[str, str]:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir())
+            if p.is_file() and p.name != "manifest.jsonl"}
+
+
+def _manifest(folder: Path) -> list[dict]:
+    return [json.loads(line) for line in (folder / "manifest.jsonl").read_text().splitlines()]
+
+
+@pytest.mark.parametrize("engine", ["sgm", "onnx"])
+def test_outputs_are_dtd_infers_bytes(tmp_path, capsys, engine):
+    left, right = _pairs(tmp_path)
+    extra = ["--backend", "sgm", "--num-disparities", "32"] if engine == "sgm" else \
+        ["--model", str(write_model(tmp_path / "m.onnx", kind="absdiff", scale=30.0))]
+    assert infer_main([str(left), str(right), *CALIB, *extra, "--save", "npy,depth,png16,preview,mask,ply",
+                       "--out-dir", str(tmp_path / "infer"), "--no-progress"]) == 0
+    code = batch_main([str(left), str(right), *CALIB, *extra, "--save", "npy,depth,png16,preview,mask,ply",
+                       "--out-dir", str(tmp_path / "batch"), "--workers", "2", "--threads", "1", "--no-progress"])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert _digests(tmp_path / "batch") == _digests(tmp_path / "infer")
+    rows = _manifest(tmp_path / "batch")
+    assert sorted(r["stem"] for r in rows) == [f"p{i:02d}" for i in range(4)]
+    for r in rows:
+        assert r["status"] == "done" and r["error"] == "" and r["latency"] > 0 and r["worker"]
+        assert sorted(r["files"]) == sorted(f for f in _digests(tmp_path / "infer") if f.startswith(r["stem"]))
+    assert "4 pairs done, 0 failed, 0 skipped" in out and "pairs/s" in out
+
+
+def test_a_bag_gives_dtd_infers_bag(tmp_path, capsys):
+    pytest.importorskip("rosbags")
+    from dtd_testing.bags import LEFT, RIGHT, camera_infos, scaled_rig, stereo_messages, write_bag
+    from dtd_testing import synthetic
+
+    rig = scaled_rig(160, 120)
+    l, r = synthetic.render_pair(rig)
+    bag = write_bag(tmp_path / "drive", "ros1", stereo_messages(l, r, camera_infos(rig), rig.size,
+                                                                 [10 ** 18 + i * 10 ** 8 for i in range(3)]))
+    args = ["--left-topic", LEFT, "--right-topic", RIGHT, "--backend", "sgm", "--num-disparities", "32"]
+    assert infer_main(["--bag", str(bag), *args, "--out-bag", str(tmp_path / "infer.bag")]) == 0
+    assert batch_main(["--bag", str(bag), *args, "--out-dir", str(tmp_path / "batch")]) == 0, capsys.readouterr()
+    (row,) = _manifest(tmp_path / "batch")
+    assert row["status"] == "done" and row["pairs_done"] == 3
+    assert Path(row["out"]).read_bytes() == (tmp_path / "infer.bag").read_bytes()
+
+
+def test_a_second_run_skips_what_is_done_and_redoes_what_is_missing(tmp_path, capsys):
+    left, right = _pairs(tmp_path, n=3)
+    argv = [str(left), str(right), *CALIB, "--backend", "sgm", "--num-disparities", "32", "--out-dir",
+            str(tmp_path / "out"), "--no-progress"]
+    assert batch_main(argv) == 0
+    first = _digests(tmp_path / "out")
+    assert batch_main(argv) == 0
+    assert "0 pairs done, 0 failed, 3 skipped" in capsys.readouterr().out
+    # an interrupted run: p01's manifest line torn, its files gone -> only p01 runs again
+    lines = (tmp_path / "out" / "manifest.jsonl").read_text().splitlines()
+    kept = [line for line in lines if '"stem": "p01"' not in line]
+    (tmp_path / "out" / "manifest.jsonl").write_text("\n".join(kept) + "\n" + '{"key": "torn')
+    for f in (tmp_path / "out").glob("p01_*"):
+        f.unlink()
+    assert batch_main(argv) == 0
+    assert "1 pairs done, 0 failed, 2 skipped" in capsys.readouterr().out
+    assert _digests(tmp_path / "out") == first
+    assert sum(r["status"] == "done" for r in _manifest_lenient(tmp_path / "out")) == 3
+
+
+def _manifest_lenient(folder):
+    rows = []
+    for line in (folder / "manifest.jsonl").read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except ValueError:
+            pass
+    return rows
+
+
+def test_a_bad_pair_is_recorded_and_the_run_goes_on(tmp_path, capsys):
+    left, right = _pairs(tmp_path, n=3)
+    (left / "p01.png").write_bytes(b"not a png")
+    code = batch_main([str(left), str(right), *CALIB, "--backend", "sgm", "--num-disparities", "32", "--out-dir",
+                       str(tmp_path / "out"), "--no-progress"])
+    captured = capsys.readouterr()
+    assert code == EXIT_CODES["input"]
+    rows = {r["stem"]: r for r in _manifest(tmp_path / "out")}
+    assert rows["p01"]["status"] == "failed" and rows["p01"]["exit_code"] == EXIT_CODES["input"]
+    assert "p01.png" in rows["p01"]["error"] and rows["p01"]["files"] == []
+    assert rows["p00"]["status"] == rows["p02"]["status"] == "done"
+    assert not list((tmp_path / "out").glob("p01_*"))
+    assert "2 pairs done, 1 failed" in captured.out
+
+
+def test_inputs_file_gives_each_input_its_folder(tmp_path, capsys):
+    a_l, a_r = _pairs(tmp_path / "a", n=2)
+    b_l, b_r = _pairs(tmp_path / "b", n=2)
+    lst = tmp_path / "inputs.txt"
+    lst.write_text(f"# two folders\n{a_l} {a_r}\n{b_l} {b_r}\n")
+    assert batch_main(["--inputs", str(lst), *CALIB, "--backend", "sgm", "--num-disparities", "32",
+                       "--out-dir", str(tmp_path / "out"), "--no-progress"]) == 0
+    folders = sorted(p.name for p in (tmp_path / "out").iterdir() if p.is_dir())
+    assert len(folders) == 2 and all(f.endswith("_L") for f in folders)
+    assert len(_manifest(tmp_path / "out")) == 4
+
+
+def test_usage_errors(tmp_path, capsys):
+    left, right = _pairs(tmp_path, n=1)
+    assert batch_main([str(left), str(right), "--backend", "sgm"]) == EXIT_CODES["usage"]
+    assert "needs --out-dir" in capsys.readouterr().err
+    assert batch_main(["--demo", "--out-dir", str(tmp_path / "o")]) == EXIT_CODES["usage"]
+    assert batch_main([str(left), str(right), "--pairs", "x.txt", "--out-dir", str(tmp_path / "o")]) == EXIT_CODES["usage"]
+
+
+def test_a_killed_worker_is_replaced_and_every_pair_is_written_once(tmp_path):
+    """SIGKILL the actor's process while it runs; Ray restarts it and reruns its task."""
+    left, right = _pairs(tmp_path, n=10, size=(240, 480))
+    out = tmp_path / "out"
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen([sys.executable, "-m", "dtd_runtime.cli.batch", str(left), str(right), *CALIB,
+                             "--backend", "sgm", "--num-disparities", "128", "--out-dir", str(out), "--workers", "1",
+                             "--threads", "1", "--no-progress"], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    killed = None
+    deadline = time.monotonic() + 240
+    while killed is None and time.monotonic() < deadline and proc.poll() is None:
+        done = len((out / "manifest.jsonl").read_text().splitlines()) if (out / "manifest.jsonl").is_file() else 0
+        if done >= 2:
+            pids = subprocess.run(["pgrep", "-f", "MapWorker"], capture_output=True, text=True).stdout.split()
+            if pids:
+                killed = int(pids[0])
+                os.kill(killed, signal.SIGKILL)
+        time.sleep(0.05)
+    stdout, stderr = proc.communicate(timeout=300)
+    assert killed is not None, "no worker process to kill: " + stderr[-2000:]
+    assert proc.returncode == 0, stderr[-3000:]
+    rows = _manifest(out)
+    assert sorted(r["stem"] for r in rows) == [f"p{i:02d}" for i in range(10)]  # each pair exactly once
+    assert all(r["status"] == "done" for r in rows)
+    assert len({r["worker"] for r in rows}) == 2, rows  # the first process and its replacement
+    assert len(list(out.glob("*_disparity.npy"))) == 10 and not list(out.glob(".*tmp*"))
