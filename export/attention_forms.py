@@ -12,7 +12,7 @@ nothing else, into one of :data:`FORMS`:
 - ``attention23``: the ONNX opset-23 ``Attention`` operator (the standard scaled-dot-product
   attention), the file's default opset raised to 23.
 
-``benchmarks/attention_forms.py`` times the forms against each other.
+The forms were timed against each other by benchmarks/attention_forms.py (deleted; benchmarks/README.md, "Decided probes").
 """
 
 from __future__ import annotations

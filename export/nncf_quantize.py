@@ -27,7 +27,7 @@ The written file keeps the DTD contract (``dtd.precision = "int8"``; ``dtd.quant
 holds the recipe as ``mode``/``tool``, by which ``precision="fast"`` recognises it), so the runtime
 loads it like any int8 export; OpenVINO reads the QDQ pairs as int8 kernels, and with the bf16
 precision hint runs the other ops in bf16. Accuracy is not measured here: judge the file by the
-stand-in contract (``python -m benchmarks.int8_deviation --nncf FILE``) or on your data (dtd-eval).
+stand-in contract (``python -m benchmarks.standin.int8_deviation --nncf FILE``) or on your data (``dtd-bench --contract``).
 """
 
 from __future__ import annotations

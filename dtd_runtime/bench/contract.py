@@ -46,7 +46,7 @@ MODES = {
 }
 #: the fp32 reference every other mode is judged against
 REFERENCE = "onnx-fp32"
-#: results keys of benchmarks/int8_deviation.py files written before the modes had one name
+#: results keys of benchmarks/standin/int8_deviation.py files written before the modes had one name
 LEGACY_RESULT_KEYS = {"fp32": "onnx-fp32", "openvino_fp32": "openvino-fp32",
                       "openvino_bf16-encoder": "openvino-bf16-encoder", "openvino_bf16": "openvino-bf16",
                       "nncf_openvino": "openvino-nncf-int8", "nncf_openvino-bf16": "openvino-nncf-int8-bf16",
