@@ -72,6 +72,7 @@ nav:
       - Fast mode: fast-mode.md
       - Accelerators: accelerators.md
       - ROS: ros.md
+      - Many inputs on Ray (dtd-batch): batch.md
   - Evaluation: evaluation.md
   - Training: training.md
   - Export: export.md
@@ -91,5 +92,8 @@ nav:
       - reference/calibration.md
       - reference/io.md
       - reference/ros.md
+      - reference/stream.md
+      - reference/batch.md
+      - reference/bench.md
       - reference/evaluation.md
       - reference/cli.md

@@ -33,6 +33,7 @@ PARSERS = {
     "dtd-infer": "dtd_runtime.cli.infer",
     "dtd-eval": "dtd_runtime.cli.eval",
     "dtd-bench": "dtd_runtime.cli.bench",
+    "dtd-batch": "dtd_runtime.cli.batch",
     "dtd-export": "export.cli",
     "dtd-train": "export.train_cli",
 }
