@@ -70,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.out_dir and not (args.out_bag and not several):
         raise UsageError("dtd-batch needs --out-dir DIR (the outputs and manifest.jsonl)")
     require_ray()
-    calibration = infer._calibration(args)
+    calibration = infer.calibration_from_args(args)
     save = parse_save(args.save, calibration is not None)
     out_dir = Path(args.out_dir) if args.out_dir else Path(args.out_bag).parent / (Path(args.out_bag).name + ".batch")
     plan = expand(inputs, out_dir, subfolders=several, out_bag=args.out_bag)

@@ -86,7 +86,8 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _calibration(args: argparse.Namespace) -> StereoCalibration | None:
+def calibration_from_args(args: argparse.Namespace) -> StereoCalibration | None:
+    """The calibration the options give (--calib [--calib-right] or --focal/--baseline), or None."""
     if args.calib and (args.focal is not None or args.baseline is not None):
         raise UsageError("give --calib FILE or --focal/--baseline, not both")
     if args.calib_right and not args.calib:
@@ -248,10 +249,10 @@ def _run_batch(engine: StereoDepth, pairs: Sequence[Pair], out: Path, save: Sequ
 def run(args: argparse.Namespace) -> int:
     check_bag_arguments(args)
     if args.bag is not None:
-        return run_bag(args, _calibration(args), lambda: _engine(args, None))
+        return run_bag(args, calibration_from_args(args), lambda: _engine(args, None))
     if args.demo:
         return run_demo(args, parse_save(args.save, True))
-    calibration = _calibration(args)
+    calibration = calibration_from_args(args)
     save = parse_save(args.save, calibration is not None)
     pairs, failures = _pairs(args)
     check_stems(pairs)
