@@ -244,6 +244,16 @@ def mode_table() -> str:
                               f"`benchmarks/results/{files[-1].name}`)"
 
 
+def batch_throughput(machine: str) -> str:
+    """dtd-infer against dtd-batch (benchmarks/batch_throughput.py): the newest runs on ``machine``."""
+    from benchmarks.batch_throughput import render
+
+    files = newest(f"batch_throughput_{machine}_*.json")
+    if not files:
+        raise FileNotFoundError(f"no batch_throughput_{machine}_*.json")
+    return render(files)
+
+
 def ros_node(machine: str) -> str:
     """dtd-ros-node at 10 Hz (benchmarks/ros_node.py): the newest run of each engine on ``machine``."""
     from benchmarks.ros_node import render
@@ -278,7 +288,8 @@ def on(render: Callable[[str], str], section: str) -> Callable[[], str]:
 
 
 TABLES: dict[Path, dict[str, Callable[[], str]]] = {
-    HERE / "README.md": {"ros-node": _or_missing(on(ros_node, "amd")), "latency-amd": on(latency, "amd"),
+    HERE / "README.md": {"ros-node": _or_missing(on(ros_node, "amd")),
+                         "batch-throughput": _or_missing(on(batch_throughput, "amd")), "latency-amd": on(latency, "amd"),
                          "coldstart-amd": _or_missing(on(coldstart, "amd")), "ceiling-amd": on(ceiling_run, "amd"),
                          "stages-amd": _or_missing(on(stages_by_run, "amd")),
                          "prepost-amd": _or_missing(on(prepost, "amd")),

@@ -104,12 +104,13 @@ def _decode(row: dict[str, Any], max_pixels: int) -> dict[str, Any]:
 class _Predict:
     """One StereoDepth per actor, built once from ``engine`` (StereoDepth's keyword arguments)."""
 
-    def __init__(self, engine: Mapping[str, Any]) -> None:
+    def __init__(self, engine: Mapping[str, Any], keep_rgb: bool = True) -> None:
         import socket
 
         from dtd_runtime.stereo import StereoDepth
 
         self.engine = StereoDepth(**engine)
+        self.keep_rgb = keep_rgb  # the left image goes on to the writer only for a PLY's colours
         self.worker = f"{socket.gethostname()}:{os.getpid()}"
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -129,7 +130,8 @@ class _Predict:
             out["disparity"].append(result.disparity if result is not None else empty)
             out["mask"].append(result.mask if result is not None else empty.astype(bool))
             out["depth"].append(result.depth if result is not None and result.depth is not None else empty)
-            out["left_rgb"].append(result.left_rgb if result is not None else np.zeros((1, 1, 3), np.float32))
+            out["left_rgb"].append(result.left_rgb if result is not None and self.keep_rgb
+                                   else np.zeros((1, 1, 3), np.float32))
             out["latency"].append(latency)
             out["worker"].append(self.worker)
         return {k: _column(v) for k, v in out.items()}
@@ -238,7 +240,8 @@ def run_plan(plan: Plan, out_dir: Path, *, engine: Mapping[str, Any], save: Sequ
             ds = ray.data.from_items([task_row(t) for t in pairs], override_num_blocks=max(1, len(pairs)))
             ds = ds.map(_decode, fn_kwargs={"max_pixels": max_pixels}, num_cpus=IO_CPUS)
             ds = ds.map_batches(_Predict, batch_size=1, compute=ray.data.ActorPoolStrategy(size=workers),
-                                num_cpus=threads, fn_constructor_kwargs={"engine": engine}, batch_format="numpy")
+                                num_cpus=threads, fn_constructor_kwargs={"engine": engine, "keep_rgb": "ply" in save},
+                                batch_format="numpy")
             ds = ds.map(_write, fn_kwargs={"save": tuple(save), "calibration": calibration, "ply_binary": ply_binary},
                         num_cpus=IO_CPUS)
             for row in ds.iter_rows():
