@@ -5,7 +5,7 @@ dropped frames, and the node's own time beyond StereoDepth.
     python -m benchmarks.ros_node --label standin96 --seconds 30 -- _model:=$PWD/out/standin96.onnx
 
 Runs ``dtd_testing.ros1`` (rosmaster, the node under ``/stereo``, the camera) with the ROS 1 Python
-(``.ros-venv/bin/python`` as .ci/run makes it, or ``--ros-python``), 640x480 mono8 pairs of the
+(``dtd_testing.ros1.ROS_PYTHON``, the venv .ci/run makes, or ``--ros-python``), 640x480 mono8 pairs of the
 synthetic rig at ``--rate`` Hz. Records ``benchmarks/results/ros_node_<machine>_<label>_<date>.json``;
 ``python -m benchmarks.report`` renders the newest ones into benchmarks/README.md (region ros-node).
 """
@@ -17,9 +17,11 @@ import json
 import os
 import statistics
 import subprocess
+import sys
 from pathlib import Path
 
 from benchmarks.results_file import RESULTS, write_record
+from dtd_testing.ros1 import ROS_PYTHON
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -63,7 +65,7 @@ def main(argv=None) -> int:
     p.add_argument("--label", required=True)
     p.add_argument("--rate", type=float, default=10.0)
     p.add_argument("--seconds", type=float, default=30.0)
-    p.add_argument("--ros-python", default=str(REPO / ".ros-venv" / "bin" / "python"))
+    p.add_argument("--ros-python", default=str(ROS_PYTHON))
     p.add_argument("--json", help="results path (default benchmarks/results/ros_node_<machine>_<label>_<date>.json)")
     p.add_argument("node", nargs="*", help="the node's private parameters, after --")
     args = p.parse_args(argv)
@@ -79,7 +81,7 @@ def main(argv=None) -> int:
     record = {"label": args.label, "rate": args.rate, "size": run["size"], "node": args.node, "summary": summary,
               "diagnostics": run["diagnostics"], "ages": [d["age"] for d in run["depth"]], "machine": machine_info(),
               "command": "python -m benchmarks.ros_node " + " ".join(argv if argv is not None else
-                                                                     os.sys.argv[1:])}
+                                                                     sys.argv[1:])}
     from datetime import date
 
     write_record(record, "ros_node", args.json or RESULTS / f"ros_node_{machine_slug()}_{args.label}_{date.today()}.json")

@@ -1,6 +1,6 @@
 """A real ROS 1 master, dtd-ros-node and a synthetic stereo camera on loopback; run with a Python that has rospy.
 
-    .ros-venv/bin/python -m dtd_testing.ros1 --rate 10 --seconds 8 --node _backend:=sgm _num_disparities:=64
+    ~/.cache/dtd-runtime/ros-venv/bin/python -m dtd_testing.ros1 --rate 10 --seconds 8 --node _backend:=sgm _num_disparities:=64
 
 Starts ``rosmaster`` on a free loopback port, ``dtd-ros-node`` under ``/stereo`` with the given
 private parameters, then publishes the synthetic rig's raw pair and its camera_info pair at
@@ -27,6 +27,11 @@ from pathlib import Path
 import numpy as np
 
 from dtd_testing import synthetic
+
+#: the venv .ci/run makes with Debian's python3, which sees ROS 1's packages (outside the repository,
+#: so that no third-party code lies in the tree); DTD_ROS_PYTHON names another Python
+ROS_VENV = Path(os.environ.get("DTD_ROS_VENV", Path.home() / ".cache" / "dtd-runtime" / "ros-venv"))
+ROS_PYTHON = Path(os.environ.get("DTD_ROS_PYTHON", ROS_VENV / "bin" / "python"))
 
 
 def free_port() -> int:
