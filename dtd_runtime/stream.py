@@ -90,6 +90,7 @@ class StreamStats:
     running: int
     latency_p50: float
     latency_p90: float
+    latency_max: float
     age_p50: float
     age_p90: float
 
@@ -217,7 +218,7 @@ class StereoStream:
             return StreamStats(received=s.received, dropped=s.dropped, done=s.done, failed=s.failed,
                                pending=len(self._pending), running=s.running,
                                latency_p50=_percentile(s.latency, 50), latency_p90=_percentile(s.latency, 90),
-                               age_p50=_percentile(s.age, 50), age_p90=_percentile(s.age, 90))
+                               latency_max=_percentile(s.latency, 100), age_p50=_percentile(s.age, 50), age_p90=_percentile(s.age, 90))
 
     @property
     def closed(self) -> bool:

@@ -252,7 +252,7 @@ class DepthNodeCore:
             return f"{ages[min(len(ages) - 1, int(q * len(ages)))]:.3f}" if ages else "nan"
 
         kv = [("rate (Hz)", f"{s.done / elapsed:.2f}"), ("latency p50 (s)", f"{s.latency_p50:.3f}"),
-              ("latency p90 (s)", f"{s.latency_p90:.3f}"), ("age p50 (s)", pct(0.5)), ("age p90 (s)", pct(0.9)),
+              ("latency p90 (s)", f"{s.latency_p90:.3f}"), ("latency max (s)", f"{s.latency_max:.3f}"), ("age p50 (s)", pct(0.5)), ("age p90 (s)", pct(0.9)),
               *[(k, str(v)) for k, v in values]]
         if c.published == 0 and waiting:
             return 1, "waiting for camera_info", kv

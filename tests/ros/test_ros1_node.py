@@ -2,7 +2,7 @@
 backlog, a bad image, a publisher restart.
 
 ROS 1's Python packages are Debian's, for /usr/bin/python3: the tests run the node and the camera in
-the venv .ci/run makes (``.ros-venv``, or ``DTD_ROS_PYTHON``). Without it the tests skip here and fail
+the venv .ci/run makes (``dtd_testing.ros1.ROS_VENV``, or ``DTD_ROS_PYTHON``). Without it the tests skip here and fail
 under CI (``CI`` / ``DTD_REQUIRE_FIXTURES``), as missing fixtures do.
 """
 
@@ -15,10 +15,10 @@ from pathlib import Path
 
 import pytest
 
+from dtd_testing.ros1 import ROS_PYTHON
 from tests.fixtures import fixtures_required
 
 REPO = Path(__file__).resolve().parents[2]
-ROS_PYTHON = Path(os.environ.get("DTD_ROS_PYTHON", REPO / ".ros-venv" / "bin" / "python"))
 RATE = 10.0  # Hz, the camera
 
 
@@ -28,11 +28,18 @@ def ros_python() -> str:
                                                  timeout=120).returncode == 0
     if not ok:
         why = (f"no ROS 1 Python at {ROS_PYTHON} (apt-get install ros-core python3-rospy ...; "
-               "/usr/bin/python3 -m venv --system-site-packages .ros-venv; .ros-venv/bin/pip install -e .: see .ci/run)")
+               f"/usr/bin/python3 -m venv --system-site-packages {ROS_PYTHON.parents[1]}; pip install -e . into it: see .ci/run)")
         if fixtures_required():
             pytest.fail(why, pytrace=False)
         pytest.skip(why)
     return str(ROS_PYTHON)
+
+
+def age_bound(diag: dict) -> float:
+    """The longest inference plus two frame periods (one in the time synchroniser, one waiting for the
+    worker), plus 0.4 s for the node's decoding and publishing and the ROS transport of 600 KB a frame on
+    two cores; a backlog at 10 Hz and ~1 s a pair grows by ~0.9 s per second."""
+    return float(diag["latency max (s)"]) + 2 / RATE + 0.4
 
 
 def run_rig(*args: str, timeout: float = 240) -> dict:
@@ -63,16 +70,23 @@ def test_the_node_keeps_up_with_the_newest_frame(slow_run):
     assert 0.2 < latency_p90 < 5, diag  # a slow engine, as on a vehicle
     assert len(depth) >= 5 and int(diag["dropped"]) > len(depth)  # most frames are dropped, not queued
     ages = [d["age"] for d in depth]
-    # one inference plus two frame periods, for the whole run; a backlog at 10 Hz and ~1 s a pair grows
-    # by ~0.9 s per second (9 s behind after 10 s)
-    bound = 1.5 * latency_p90 + 2 / RATE
-    assert max(ages) < bound, (ages, diag)
+    # for the whole run (age_bound)
+    assert max(ages) < age_bound(diag), (ages, diag)
     third = max(1, len(ages) // 3)
     assert sum(ages[-third:]) / third < sum(ages[:third]) / third + 0.5, ages
     # every received pair is published, dropped, failed, or waited for camera_info
     counts = {k: int(diag[k]) for k in ("received", "published", "dropped", "failed", "waiting for camera_info")}
     assert counts["received"] - counts["published"] - counts["dropped"] - counts["failed"] - \
         counts["waiting for camera_info"] in (0, 1), counts  # one may still be running
+
+
+def test_a_queue_of_frames_breaks_the_age_bound():
+    """The bound's margin: the same camera and engine with a FIFO of pairs instead of the newest pair
+    falls seconds behind, far past the bound the default policy keeps."""
+    r = run_rig("--rate", str(RATE), "--seconds", "8", "--settle", "1", "--node", "_backend:=sgm",
+                "_num_disparities:=256", "_policy:=queue", "_max_pending:=1000")
+    ages = [d["age"] for d in r["depth"]]
+    assert max(ages) > 3 * age_bound(r["diagnostics"]), ages
 
 
 def test_a_bad_image_is_counted_and_the_node_answers_after_it(slow_run):

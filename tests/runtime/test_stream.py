@@ -204,7 +204,7 @@ def test_concurrent_submitters_keep_the_counters_balanced():
         assert stream.wait_idle(WAIT)
         s = stream.stats()
     assert s.received == 800 and s.done + s.dropped == 800 and s.failed == 0 and _balanced(s)
-    assert s.latency_p50 <= s.latency_p90 and s.age_p50 <= s.age_p90
+    assert s.latency_p50 <= s.latency_p90 <= s.latency_max and s.age_p50 <= s.age_p90
 
 
 @pytest.mark.parametrize("kwargs, message", [
