@@ -12,14 +12,16 @@ The driver appends one manifest line per result as it streams in (it is the mani
 writer, so a pair is recorded once even when Ray reran a task). Ray restarts a lost actor and
 reruns its tasks (Ray Data's defaults for actor pools: ``max_restarts=-1``, ``max_task_retries=-1``);
 files are written atomically, so a rerun writes the same bytes again and a killed write leaves
-none. A bag is one task running :func:`dtd_runtime.ros.process_bag` on a worker: it is not split
-into frame ranges (one bag runs on one worker; many bags spread over the cluster).
+none. A bag is split into frame ranges (:mod:`dtd_runtime.ros.parts`): a task plans its parts, an actor
+pool of ``workers`` engines runs them (:class:`_BagEngine`, restarted with its calls retried), and a task
+merges them into the bag ``process_bag`` writes, once all of its parts are in.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,7 +31,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from dtd_runtime.batch.plan import MANIFEST, Manifest, Plan, task_row
-from dtd_runtime.errors import DTDError, InputError, UsageError, require_extra
+from dtd_runtime.errors import DTDError, InputError, OutputError, UsageError, require_extra
 
 log = logging.getLogger(__name__)
 
@@ -173,41 +175,142 @@ def _plain(value: Any) -> Any:
     return value.item() if isinstance(value, np.generic) else value
 
 
-def _run_bag(task: dict[str, Any], engine: Mapping[str, Any], bag_options: Mapping[str, Any]) -> dict[str, Any]:
+def _worker() -> str:
     import socket
 
-    from dtd_runtime.ros import process_bag
-    from dtd_runtime.stereo import StereoDepth
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def _plan_bag(task: dict[str, Any], bag_options: Mapping[str, Any], part_pairs: int | None, workers: int) -> Any:
+    """The bag's parts (:func:`dtd_runtime.ros.parts.plan_parts`), or the manifest row of a bag that cannot run."""
+    from dtd_runtime.ros.parts import plan_parts
+
+    try:
+        Path(task["out"]).parent.mkdir(parents=True, exist_ok=True)
+        return plan_parts(task["bag"], task["out"], part_pairs=part_pairs, spread=workers, **bag_options)
+    except (DTDError, OSError) as exc:
+        return _bag_failed(task, exc)
+
+
+def _bag_failed(task: Mapping[str, Any], exc: BaseException) -> dict[str, Any]:
+    code = exc.exit_code if isinstance(exc, DTDError) else OutputError.exit_code
+    return _failed_row(task, str(exc), code)
+
+
+def _failed_row(task: Mapping[str, Any], error: str, code: int) -> dict[str, Any]:
+    return {**task, "kind": "bag", "worker": _worker(), "stamp": None, "files": [], "status": "failed",
+            "error": error, "exit_code": code, "latency": 0.0}
+
+
+class _BagEngine:
+    """An actor with one StereoDepth that runs parts of bags (:func:`dtd_runtime.ros.parts.run_part`)."""
+
+    def __init__(self, engine: Mapping[str, Any]) -> None:
+        from dtd_runtime.stereo import StereoDepth
+
+        self.engine = StereoDepth(**{**engine, "calibration": None})  # a bag: --calib or its camera_info
+
+    def run(self, parts: Any, index: int, key: str) -> dict[str, Any]:
+        from dtd_runtime.ros.parts import run_part
+
+        try:
+            r = run_part(parts, index, self.engine)
+        except DTDError as exc:
+            return {"key": key, "error": str(exc), "exit_code": exc.exit_code}
+        return {"key": key, "error": "", "pairs": r.pairs_done + r.skipped, "wall": r.wall_s}
+
+
+def _merge_bag(task: dict[str, Any], parts: Any, wall_s: float) -> list[dict[str, Any]]:
+    """The output bag from its parts: one manifest row per pair, then the bag's own row."""
+    from dtd_runtime.ros.parts import merge_parts
 
     t0 = time.perf_counter()
-    rec = {**task, "worker": f"{socket.gethostname()}:{os.getpid()}", "stamp": None, "files": [], "status": "failed",
-           "error": "", "exit_code": 0}
     try:
-        engine = {**engine, "calibration": None}  # a bag is calibrated by bag_options or its camera_info
-        summary = process_bag(task["bag"], task["out"], StereoDepth(**engine), progress=False, **bag_options)
+        summary, pairs = merge_parts(parts, wall_s)
     except DTDError as exc:
-        rec.update(error=str(exc), exit_code=exc.exit_code, latency=time.perf_counter() - t0)
-        return rec
-    rec.update(status="done", files=[task["out"]], latency=time.perf_counter() - t0, pairs_done=summary.pairs_done,
-               skipped=[s.reason for s in summary.skipped], summary=summary.lines()[0])
-    return rec
+        return [_bag_failed(task, exc)]
+    rows = [{"key": f"{task['key']}@{p['bag_time']}", "kind": "bag-pair", "input": task["input"], "bag": task["bag"],
+             "stamp": p["stamp_ns"] / 1e9, "files": [task["out"]] if p["status"] == "done" else [],
+             "status": p["status"], "error": p["error"], "exit_code": p["exit_code"], "latency": p["latency"],
+             "worker": p["worker"]} for p in pairs]
+    rows.append({**task, "kind": "bag", "worker": _worker(), "stamp": None, "files": [task["out"]], "status": "done",
+                 "error": "", "exit_code": 0, "latency": time.perf_counter() - t0, "pairs_done": summary.pairs_done,
+                 "skipped": [s.reason for s in summary.skipped], "summary": summary.lines()[0]})
+    return rows
+
+
+def _run_bags(ray: Any, bags: Sequence[Any], plans: Mapping[str, Any], engine: Mapping[str, Any], workers: int,
+              threads: int, record: Callable[[dict[str, Any]], None],
+              on_progress: Callable[[int, int], None] | None) -> None:
+    """Every part of every bag on an actor pool of ``workers`` engines; a bag is merged once its parts are done."""
+    from ray.util import ActorPool
+
+    todo: dict[str, tuple[dict[str, Any], Any]] = {}
+    for task in bags:
+        row = task_row(task)
+        parts = ray.get(plans[task.key])
+        if isinstance(parts, dict):  # the bag could not be planned
+            record(parts)
+            continue
+        todo[task.key] = row, parts
+        if on_progress is not None:
+            on_progress(0, sum(len(p.lefts) for p in parts.parts) - 1)  # the bag counted as one pair so far
+    if not todo:
+        return
+    n_parts = sum(len(p.parts) for _, p in todo.values())
+    actor = ray.remote(num_cpus=threads, max_restarts=-1, max_task_retries=-1)(_BagEngine)
+    pool = ActorPool([actor.remote(engine) for _ in range(min(workers, n_parts))])
+    refs = {key: ray.put(parts) for key, (_, parts) in todo.items()}
+    left = {key: len(parts.parts) for key, (_, parts) in todo.items()}
+    wall = dict.fromkeys(todo, 0.0)
+    failed: dict[str, dict[str, Any]] = {}  # the first failed part of a bag: the bag fails, as in process_bag
+    for key, (_, parts) in todo.items():
+        for k in range(len(parts.parts)):
+            pool.submit(lambda a, v: a.run.remote(*v), (refs[key], k, key))
+    merges = []
+    while pool.has_next():
+        result = pool.get_next_unordered()
+        key = result["key"]
+        row, parts = todo[key]
+        left[key] -= 1
+        if result["error"]:
+            failed.setdefault(key, result)
+        else:
+            wall[key] += result["wall"]
+            if on_progress is not None:
+                on_progress(result["pairs"], 0)
+        if left[key] == 0:
+            if key in failed:
+                record(_failed_row(row, failed[key]["error"], failed[key]["exit_code"]))
+                shutil.rmtree(parts.parts_dir, ignore_errors=True)
+            else:
+                merges.append(ray.remote(num_cpus=IO_CPUS, max_retries=3)(_merge_bag).remote(row, refs[key], wall[key]))
+    for ref in merges:
+        for row in ray.get(ref):
+            record(row)
 
 
 # ---- the driver
 def run_plan(plan: Plan, out_dir: Path, *, engine: Mapping[str, Any], save: Sequence[str], calibration: Any = None,
              workers: int = 1, threads: int = 2, address: str | None = None, max_pixels: int,
-             ply_binary: bool = True, bag_options: Mapping[str, Any] | None = None,
-             on_row: Callable[[dict[str, Any]], None] | None = None) -> BatchSummary:
-    """Run the plan's pairs (and bags) on Ray, recording each in ``out_dir/manifest.jsonl``; pairs the
-    manifest records as done are skipped. ``engine``: StereoDepth's keyword arguments (``threads`` is set
-    here); ``on_row`` sees every manifest row as it is written (the CLI's progress bar)."""
+             ply_binary: bool = True, bag_options: Mapping[str, Any] | None = None, part_pairs: int | None = None,
+             on_row: Callable[[dict[str, Any]], None] | None = None,
+             on_progress: Callable[[int, int], None] | None = None) -> BatchSummary:
+    """Run the plan's pairs (and bags, in parts of ``part_pairs`` pairs) on Ray, recording each in
+    ``out_dir/manifest.jsonl``; pairs the manifest records as done are skipped, and bags it records as done.
+    ``engine``: StereoDepth's keyword arguments (``threads`` is set here). ``on_row`` sees every manifest row
+    as it is written; ``on_progress(done, more)``: pairs done, and pairs found in a bag beyond the one it
+    was counted as (the CLI's progress bar)."""
     if workers < 1 or threads < 1:
         raise UsageError(f"--workers {workers} and --threads {threads} must be >= 1")
     manifest = Manifest(out_dir / MANIFEST)
-    done_before = manifest.done()
+    before = manifest.rows()
+    done_before = {r["key"] for r in before if r.get("status") == "done"}
     pairs = [t for t in plan.pairs if t.key not in done_before]
     bags = [t for t in plan.bags if t.key not in done_before]
-    skipped = len(plan.pairs) + len(plan.bags) - len(pairs) - len(bags)
+    bags_done = {t.key for t in plan.bags} - {t.key for t in bags}
+    skipped = len(plan.pairs) - len(pairs) + sum(r.get("pairs_done", 0) for r in before
+                                                   if r["key"] in bags_done and r.get("kind") == "bag")
     engine = {**engine, "threads": threads}
     # a local cluster gets a logical CPU beyond the engines' for the decode and write tasks
     init_ray(address, num_cpus=max(os.cpu_count() or 1, workers * threads) + 1)
@@ -225,17 +328,22 @@ def run_plan(plan: Plan, out_dir: Path, *, engine: Mapping[str, Any], save: Sequ
                 return
             seen.add(row["key"])
             Manifest.write(handle, row)
-            if row["status"] == "done":
+            kind = row.get("kind")
+            if row["status"] == "done" and kind != "bag":  # a bag's row follows its pairs' rows
                 done += 1
                 per_worker[row["worker"]] = per_worker.get(row["worker"], 0) + 1
-            else:
+            elif row["status"] != "done":
                 failed += 1
                 codes.append(row["exit_code"] or InputError.exit_code)
             if on_row is not None:
                 on_row(row)
+            if on_progress is not None and kind is None:
+                on_progress(1, 0)
+            elif on_progress is not None and kind == "bag" and row["status"] != "done":
+                on_progress(1, 0)
 
-        bag_refs = [ray.remote(num_cpus=threads, max_retries=3)(_run_bag).remote(task_row(t), engine, bag_options or {})
-                    for t in bags]
+        plans = {t.key: ray.remote(num_cpus=IO_CPUS, max_retries=3)(_plan_bag).remote(
+            task_row(t), bag_options or {}, part_pairs, workers) for t in bags}
         if pairs:
             ds = ray.data.from_items([task_row(t) for t in pairs], override_num_blocks=max(1, len(pairs)))
             ds = ds.map(_decode, fn_kwargs={"max_pixels": max_pixels}, num_cpus=IO_CPUS)
@@ -246,7 +354,6 @@ def run_plan(plan: Plan, out_dir: Path, *, engine: Mapping[str, Any], save: Sequ
                         num_cpus=IO_CPUS)
             for row in ds.iter_rows():
                 record(dict(row))
-        for ref in bag_refs:
-            record(ray.get(ref))
+        _run_bags(ray, bags, plans, engine, workers, threads, record, on_progress)
     return BatchSummary(done=done, failed=failed, skipped=skipped, seconds=time.perf_counter() - t0,
                         per_worker=per_worker, failure_codes=tuple(codes), manifest=str(manifest.path))

@@ -33,6 +33,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--inputs", metavar="FILE", help="one input per line: 'LEFT RIGHT', '--pairs LIST' or '--bag BAG'")
     g.add_argument("--workers", type=int, default=1, help="actors, each with its own StereoDepth (default 1)")
     g.add_argument("--address", help="an existing Ray cluster: auto or ray://HOST:PORT (default: start a local one)")
+    g.add_argument("--part-pairs", type=int, metavar="N",
+                   help="a bag runs in parts of N consecutive pairs, spread over the workers (default: 8, fewer "
+                        "when a short bag would not reach every worker)")
     return p
 
 
@@ -65,6 +68,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("a bag input needs --left-topic and --right-topic")
     if not has_bag and any(getattr(args, d) for d in ("left_topic", "right_topic", "out_bag")):
         raise UsageError("--left-topic, --right-topic and --out-bag go with a bag input")
+    if args.part_pairs is not None and args.part_pairs < 1:
+        raise UsageError(f"--part-pairs {args.part_pairs} must be >= 1")
     if args.out_bag and several:
         raise UsageError("--out-bag names one bag's output; with --inputs each bag writes into --out-dir")
     if not args.out_dir and not (args.out_bag and not several):
@@ -88,11 +93,17 @@ def run(args: argparse.Namespace) -> int:
         def on_row(row):
             if row["status"] != "done":
                 progress_write(f"dtd-batch: {row['left'] if 'left' in row else row['bag']}: {row['error']}", sys.stderr)
-            bar.update()
+
+        def on_progress(done, more):
+            if more:
+                bar.total += more
+                bar.refresh()
+            bar.update(done)
 
         summary = run_plan(plan, out_dir, engine=spec, save=save, calibration=calibration, workers=args.workers,
                            threads=args.threads, address=args.address, max_pixels=args.max_pixels,
-                           ply_binary=not args.ply_ascii, bag_options=bag_options, on_row=on_row)
+                           ply_binary=not args.ply_ascii, bag_options=bag_options, part_pairs=args.part_pairs,
+                           on_row=on_row, on_progress=on_progress)
     for name, file, why in plan.unmatched:
         print(f"dtd-batch: {file}: {why} ({name})", file=sys.stderr)
     print(summary.line())

@@ -244,10 +244,11 @@ def open_reader(path: str | os.PathLike) -> Iterator[Any]:
             reader.close()
 
 
-def read_messages(reader: Any, connections: Sequence[Any], path: str) -> Iterator[tuple[Any, int, bytes]]:
-    """``reader.messages`` with a damaged bag turned into one :class:`InputError`."""
+def read_messages(reader: Any, connections: Sequence[Any], path: str, start: int | None = None,
+                  stop: int | None = None) -> Iterator[tuple[Any, int, bytes]]:
+    """``reader.messages`` (bag times ``[start, stop)`` ns) with a damaged bag turned into one :class:`InputError`."""
     errors = read_errors()
-    it = reader.messages(connections=connections)
+    it = reader.messages(connections=connections, start=start, stop=stop)
     while True:
         try:
             item = next(it)

@@ -50,7 +50,7 @@ from dtd_runtime.io.progress import progress_bar
 from dtd_runtime.stereo import DISPARITY_EPS, StereoDepth
 
 
-def _choose_calibration(calibration: StereoCalibration | str | os.PathLike | None, engine: StereoDepth,
+def choose_calibration(calibration: StereoCalibration | str | os.PathLike | None, engine: StereoDepth | None,
                         scan: Scan | None, topics: Topics, path: str) -> StereoCalibration:
     if isinstance(calibration, (str, os.PathLike)):
         calibration = StereoCalibration.from_file(calibration)
@@ -59,7 +59,7 @@ def _choose_calibration(calibration: StereoCalibration | str | os.PathLike | Non
             raise UsageError(f"calibration must be a StereoCalibration or a file path, "
                              f"got {type(calibration).__name__}")
         return calibration
-    if engine.calibration is not None:
+    if engine is not None and engine.calibration is not None:
         return engine.calibration
     assert scan is not None  # camera_info topics were read
     for side in SIDES:
@@ -71,7 +71,7 @@ def _choose_calibration(calibration: StereoCalibration | str | os.PathLike | Non
 
 
 # ---- running ----------------------------------------------------------------------
-class _FatalPair(Exception):
+class FatalPair(Exception):
     """Raised by a pair whose problem applies to the whole bag (sizes): carries the error to raise."""
 
     def __init__(self, error: DTDError) -> None:
@@ -115,7 +115,7 @@ def pair_depth(engine: StereoDepth, calibration: StereoCalibration, rectifier: A
     return result, disparity_to_depth(result.disparity, c.fx, c.baseline, c.doffs, eps=DISPARITY_EPS)
 
 
-def _job(engine: StereoDepth, calibration: StereoCalibration, topics: Topics, types: ros.MessageTypes) -> _Job:
+def make_job(engine: StereoDepth, calibration: StereoCalibration, topics: Topics, types: ros.MessageTypes) -> _Job:
     own = engine.calibration is None and calibration.needs_rectification
     search, delta = disparity_range(engine)
     return _Job(engine, calibration, calibration.rectifier() if own else None, topics, types, search, delta)
@@ -128,10 +128,10 @@ def _run_pair(job: _Job, lmsg: Any, rmsg: Any) -> tuple[Any, np.ndarray, float]:
     right = ros.message_to_numpy(rmsg, names["right"], max_pixels=engine.max_pixels)
     (lh, lw), (rh, rw) = left.shape[:2], right.shape[:2]
     if (lh, lw) != (rh, rw):
-        raise _FatalPair(InputError(f"left {names['left']} is {lw}x{lh} but right {names['right']} is {rw}x{rh}; "
+        raise FatalPair(InputError(f"left {names['left']} is {lw}x{lh} but right {names['right']} is {rw}x{rh}; "
                                     "they must match"))
     if c.image_size is not None and c.image_size != (lw, lh):
-        raise _FatalPair(CalibrationError(f"{c.source}: calibration is for {c.image_size[0]}x{c.image_size[1]} images "
+        raise FatalPair(CalibrationError(f"{c.source}: calibration is for {c.image_size[0]}x{c.image_size[1]} images "
                                           f"but {names['left']} is {lw}x{lh}"))
     t0 = time.perf_counter()
     result, depth = pair_depth(engine, c, job.rectifier, left, right)
@@ -205,7 +205,7 @@ def _publish(job: _Job, sink: _Sink, t_left: int, header: Any, result: Any, dept
 
 
 @dataclass
-class _Stats:
+class PairStats:
     done: int = 0
     skipped: list[SkippedPair] = field(default_factory=list)
     latency: float = 0.0
@@ -215,7 +215,7 @@ class _Stats:
     backends: dict[str, None] = field(default_factory=dict)
 
 
-def _emit_pair(job: _Job, reader: Any, plan: Plan, stats: _Stats, sink: _Sink, left: tuple[int, int, Any, str],
+def emit_pair(job: _Job, reader: Any, plan: Plan, stats: PairStats, sink: _Sink, left: tuple[int, int, Any, str],
                right: tuple[int, int, Any, str]) -> None:
     """Decode and run one pair ((index, bag time, raw, msgtype) per side), queue its output; a bad message skips it."""
     from rosbags.highlevel import AnyReaderError
@@ -240,33 +240,52 @@ def _emit_pair(job: _Job, reader: Any, plan: Plan, stats: _Stats, sink: _Sink, l
     stats.backends.setdefault(backend_label(result.backend, result.provider))
 
 
-def _write(reader: Any, job: _Job, plan: Plan, connections: Sequence[Any], sink: _Sink, copy_input: bool,
-           progress: bool | None, path: str) -> _Stats:
-    """Pass 2 (module docstring): pairs are run as soon as both frames have been read."""
-    stats = _Stats()
-    t0 = time.perf_counter()
+def walk_pairs(reader: Any, plan: Plan, topics: Topics, connections: Sequence[Any], path: str, *,
+               on_pair: Callable[[tuple[int, int, Any, str], tuple[int, int, Any, str]], None],
+               on_message: Callable[[Any, int, Any], None] | None = None, window: tuple[int, int, dict] | None = None,
+               progress: bool | None = False, label: str = "dtd-infer --bag") -> None:
+    """Pass 2's reading order: every message of ``connections`` in bag order goes to ``on_message``, and each
+    planned pair to ``on_pair(left, right)`` ((frame index, bag time, raw, msgtype) per side) as soon as both
+    of its frames have been read. ``window`` ``(start, stop, offsets)``: read bag times ``[start, stop)`` only,
+    ``offsets`` being each side's frames before ``start`` (a part of :mod:`dtd_runtime.ros.parts`)."""
+    start, stop, offsets = window if window is not None else (None, None, {s: 0 for s in SIDES})
     pending: dict[tuple[str, int], tuple[int, int, Any, str]] = {}
-    seen = {s: 0 for s in SIDES}
+    seen = {s: offsets[s] for s in SIDES}
+    total = sum(max(c.msgcount, 0) for c in connections) if window is None else 0
+    with progress_bar(total, label, enabled=progress) as bar:
+        for conn, t, raw in read_messages(reader, connections, path, start=start, stop=stop):
+            bar.update()
+            if on_message is not None:
+                on_message(conn, t, raw)
+            side = topics.role(conn.topic)
+            partner = plan.partner[side].get(seen[side]) if side in SIDES else None
+            if side in SIDES:
+                seen[side] += 1
+            if partner is None:
+                continue
+            other = "right" if side == "left" else "left"
+            mine = (seen[side] - 1, t, raw, conn.msgtype)  # raw stays valid: rosbags hands out immutable buffers
+            if (other, partner) not in pending:
+                pending[(side, mine[0])] = mine
+                continue
+            theirs = pending.pop((other, partner))
+            on_pair(*((mine, theirs) if side == "left" else (theirs, mine)))
+
+
+def _write(reader: Any, job: _Job, plan: Plan, connections: Sequence[Any], sink: _Sink, copy_input: bool,
+           progress: bool | None, path: str) -> PairStats:
+    """Pass 2 (module docstring): pairs are run as soon as both frames have been read."""
+    stats = PairStats()
+    t0 = time.perf_counter()
+
+    def copy(conn: Any, t: int, raw: Any) -> None:
+        sink.copy(conn.id, t, raw)
+        stats.written += 1
+
     try:
-        with progress_bar(sum(max(c.msgcount, 0) for c in connections), "dtd-infer --bag", enabled=progress) as bar:
-            for conn, t, raw in read_messages(reader, connections, path):
-                bar.update()
-                if copy_input:
-                    sink.copy(conn.id, t, raw)
-                    stats.written += 1
-                side = job.topics.role(conn.topic)
-                partner = plan.partner[side].get(seen[side]) if side in SIDES else None
-                if side in SIDES:
-                    seen[side] += 1
-                if partner is None:
-                    continue
-                other = "right" if side == "left" else "left"
-                mine = (seen[side] - 1, t, raw, conn.msgtype)  # raw stays valid: rosbags hands out immutable buffers
-                if (other, partner) not in pending:
-                    pending[(side, mine[0])] = mine
-                    continue
-                theirs = pending.pop((other, partner))
-                _emit_pair(job, reader, plan, stats, sink, *((mine, theirs) if side == "left" else (theirs, mine)))
+        walk_pairs(reader, plan, job.topics, connections, path, progress=progress,
+                   on_message=copy if copy_input else None,
+                   on_pair=lambda left, right: emit_pair(job, reader, plan, stats, sink, left, right))
     except BaseException:
         sink.finish(ok=False)
         raise
@@ -307,11 +326,35 @@ class BagSummary:
         return [head, *(f"  skipped: {s.reason}" for s in self.skipped)]
 
 
-def _check_args(engine: Any, output_ns: str, sync_tolerance_ms: float) -> str:
-    if not isinstance(engine, StereoDepth):
-        raise UsageError(f"engine must be a StereoDepth, got {type(engine).__name__}")
-    if engine.color_order != "rgb":
-        raise UsageError("process_bag decodes messages to RGB: build the StereoDepth with color_order='rgb'")
+def read_plan(reader: Any, src: str, names: tuple[str, str, str | None, str | None], need_info: bool,
+              copy_input: bool, sync_tolerance_ms: float, progress: bool | None) -> tuple[Topics, list, Scan, Plan]:
+    """Pass 1 (module docstring): the topics (left, right, left info, right info ``names``), their connections,
+    the scan and the pair plan; InputError when no left and right frame pair up."""
+    topics = find_topics(reader, src, *names, need_info, copy_input)
+    connections = [c for c in reader.connections if c.topic in topics.names.values()]
+    scan = scan_bag(reader, connections, topics, src, progress)
+    plan = plan_pairs(scan, topics, src, int(round(float(sync_tolerance_ms) * 1e6)), need_info)
+    if not plan.partner["left"]:
+        raise InputError(f"{src}: no left/right frames within {sync_tolerance_ms} ms of each other "
+                         f"({len(scan.frames['left'])} left, {len(scan.frames['right'])} right frames)")
+    return topics, connections, scan, plan
+
+
+def check_some_done(src: str, done: int, skipped: Sequence[SkippedPair]) -> None:
+    """The error of a bag of which no pair ran (its first skip's kind), before anything is written."""
+    if done == 0:
+        first = skipped[0] if skipped else SkippedPair(0, "no pair ran")
+        err = {c.exit_code: c for c in (InputError, CalibrationError)}.get(first.exit_code, InputError)
+        raise err(f"{src}: no pair could be processed, nothing written; first: {first.reason}")
+
+
+def check_args(engine: Any, output_ns: str, sync_tolerance_ms: float, *, need_engine: bool = True) -> str:
+    """The output namespace checked; ``need_engine=False`` (planning the parts of a bag): no engine yet."""
+    if need_engine or engine is not None:
+        if not isinstance(engine, StereoDepth):
+            raise UsageError(f"engine must be a StereoDepth, got {type(engine).__name__}")
+        if engine.color_order != "rgb":
+            raise UsageError("process_bag decodes messages to RGB: build the StereoDepth with color_order='rgb'")
     try:
         tol = float(sync_tolerance_ms)
     except (TypeError, ValueError):
@@ -338,34 +381,26 @@ def process_bag(in_path: str | os.PathLike, out_path: str | os.PathLike, engine:
     at ``out_path``; pairs with an undecodable message are skipped and listed in the summary.
     """
     require_rosbags()
-    ns = _check_args(engine, output_ns, sync_tolerance_ms)
+    ns = check_args(engine, output_ns, sync_tolerance_ms)
     kind, src, out = bag_kind(in_path), str(in_path), Path(out_path)
     check_output(out, kind)
     need_info = calibration is None and engine.calibration is None
     with open_reader(in_path) as reader:
-        topics = find_topics(reader, src, left_topic, right_topic, left_info_topic, right_info_topic, need_info,
-                              copy_input)
-        connections = [c for c in reader.connections if c.topic in topics.names.values()]
-        scan = scan_bag(reader, connections, topics, src, progress)
-        plan = plan_pairs(scan, topics, src, int(round(float(sync_tolerance_ms) * 1e6)), need_info)
-        if not plan.partner["left"]:
-            raise InputError(f"{src}: no left/right frames within {sync_tolerance_ms} ms of each other "
-                             f"({len(scan.frames['left'])} left, {len(scan.frames['right'])} right frames)")
-        calib = _choose_calibration(calibration, engine, scan if need_info else None, topics, src)
-        job = _job(engine, calib, topics, ros.MessageTypes.from_typestore(typestore(kind.ros_version)))
+        topics, connections, scan, plan = read_plan(reader, src, (left_topic, right_topic, left_info_topic,
+                                                                  right_info_topic), need_info, copy_input,
+                                                    sync_tolerance_ms, progress)
+        calib = choose_calibration(calibration, engine, scan if need_info else None, topics, src)
+        job = make_job(engine, calib, topics, ros.MessageTypes.from_typestore(typestore(kind.ros_version)))
         with temporary_bag(out) as tmp:
             try:
                 sink = _Sink(kind, tmp, ns, connections if copy_input else ())
                 stats = _write(reader, job, plan, connections, sink, copy_input, progress, src)
-            except _FatalPair as fatal:
+            except FatalPair as fatal:
                 raise fatal.error from None
             except (OSError, *write_errors()) as exc:
                 raise OutputError(f"cannot write {str(out)!r}: {getattr(exc, 'strerror', None) or exc}") from None
             skipped = (*plan.undecodable, *stats.skipped)
-            if stats.done == 0:
-                first = skipped[0] if skipped else SkippedPair(0, "no pair ran")
-                err = {c.exit_code: c for c in (InputError, CalibrationError)}.get(first.exit_code, InputError)
-                raise err(f"{src}: no pair could be processed, nothing written; first: {first.reason}")
+            check_some_done(src, stats.done, skipped)
     n = stats.done
     return BagSummary(input=src, output=str(out), kind=kind, pairs_done=n, skipped=skipped,
                       unmatched_left=plan.unmatched["left"], unmatched_right=plan.unmatched["right"],

@@ -87,21 +87,34 @@ def test_outputs_are_dtd_infers_bytes(tmp_path, capsys, engine):
     assert "4 pairs done, 0 failed, 0 skipped" in out and "pairs/s" in out
 
 
-def test_a_bag_gives_dtd_infers_bag(tmp_path, capsys):
+@pytest.mark.parametrize("kind", ["ros1", "mcap"])
+def test_a_bag_split_over_two_workers_gives_dtd_infers_bag(tmp_path, capsys, kind):
+    """Five pairs in parts of two on two workers, the input copied: the bag dtd-infer writes, byte for byte."""
     pytest.importorskip("rosbags")
     from dtd_testing.bags import LEFT, RIGHT, camera_infos, scaled_rig, stereo_messages, write_bag
     from dtd_testing import synthetic
 
     rig = scaled_rig(160, 120)
     l, r = synthetic.render_pair(rig)
-    bag = write_bag(tmp_path / "drive", "ros1", stereo_messages(l, r, camera_infos(rig), rig.size,
-                                                                 [10 ** 18 + i * 10 ** 8 for i in range(3)]))
-    args = ["--left-topic", LEFT, "--right-topic", RIGHT, "--backend", "sgm", "--num-disparities", "32"]
-    assert infer_main(["--bag", str(bag), *args, "--out-bag", str(tmp_path / "infer.bag")]) == 0
-    assert batch_main(["--bag", str(bag), *args, "--out-dir", str(tmp_path / "batch")]) == 0, capsys.readouterr()
-    (row,) = _manifest(tmp_path / "batch")
-    assert row["status"] == "done" and row["pairs_done"] == 3
-    assert Path(row["out"]).read_bytes() == (tmp_path / "infer.bag").read_bytes()
+    stamps = [10 ** 18 + i * 10 ** 8 for i in range(5)]
+    right_stamps = [s + (i % 2) * 2 * 10 ** 6 for i, s in enumerate(stamps)]  # every other right frame 2 ms late
+    bag = write_bag(tmp_path / "drive", kind, stereo_messages(l, r, camera_infos(rig), rig.size, stamps, right_stamps))
+    args = ["--left-topic", LEFT, "--right-topic", RIGHT, "--backend", "sgm", "--num-disparities", "32", "--copy-input"]
+    name = "out.bag" if kind == "ros1" else "out"
+    (tmp_path / "infer").mkdir()
+    assert infer_main(["--bag", str(bag), *args, "--out-bag", str(tmp_path / "infer" / name)]) == 0
+    assert batch_main(["--bag", str(bag), *args, "--out-bag", str(tmp_path / name), "--workers", "2", "--threads",
+                       "1", "--part-pairs", "2"]) == 0, capsys.readouterr()
+    *pairs, row = _manifest(tmp_path / f"{name}.batch")
+    assert row["kind"] == "bag" and row["status"] == "done" and row["pairs_done"] == 5
+    def digests(path: Path) -> dict[str, str]:  # a ROS 1 bag is a file, a ROS 2 bag a folder
+        return {path.name: hashlib.sha256(path.read_bytes()).hexdigest()} if path.is_file() else _digests(path)
+
+    assert digests(tmp_path / name) == digests(tmp_path / "infer" / name)
+    assert [p["stamp"] for p in pairs] == [s / 1e9 for s in stamps] and all(p["status"] == "done" for p in pairs)
+    assert len({p["worker"] for p in pairs}) == 2  # three parts on two idle actors: both took one
+    assert not list(tmp_path.glob(".*parts*")) and not list(tmp_path.glob(".*tmp*"))
+    assert "5 pairs done, 0 failed" in capsys.readouterr().out
 
 
 def test_a_second_run_skips_what_is_done_and_redoes_what_is_missing(tmp_path, capsys):
@@ -169,21 +182,17 @@ def test_usage_errors(tmp_path, capsys):
     assert batch_main([str(left), str(right), "--pairs", "x.txt", "--out-dir", str(tmp_path / "o")]) == EXIT_CODES["usage"]
 
 
-def test_a_killed_worker_is_replaced_and_every_pair_is_written_once(tmp_path):
-    """SIGKILL the actor's process while it runs; Ray restarts it and reruns its task."""
-    left, right = _pairs(tmp_path, n=10, size=(240, 480))
-    out = tmp_path / "out"
+def _run_and_kill(argv: list[str], ready, actor: str) -> str:
+    """dtd-batch ``argv`` with one worker of one thread in a subprocess; SIGKILL the process of the ``actor``
+    once ``ready()``; the run must still succeed. Returns its stdout."""
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    proc = subprocess.Popen([sys.executable, "-m", "dtd_runtime.cli.batch", str(left), str(right), *CALIB,
-                             "--backend", "sgm", "--num-disparities", "128", "--out-dir", str(out), "--workers", "1",
-                             "--threads", "1", "--no-progress"], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen([sys.executable, "-m", "dtd_runtime.cli.batch", *argv, "--workers", "1", "--threads", "1",
+                             "--no-progress"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     killed = None
     deadline = time.monotonic() + 240
     while killed is None and time.monotonic() < deadline and proc.poll() is None:
-        done = len((out / "manifest.jsonl").read_text().splitlines()) if (out / "manifest.jsonl").is_file() else 0
-        if done >= 2:
-            pids = subprocess.run(["pgrep", "-f", "MapWorker"], capture_output=True, text=True).stdout.split()
+        if ready():
+            pids = subprocess.run(["pgrep", "-f", actor], capture_output=True, text=True).stdout.split()
             if pids:
                 killed = int(pids[0])
                 os.kill(killed, signal.SIGKILL)
@@ -191,8 +200,41 @@ def test_a_killed_worker_is_replaced_and_every_pair_is_written_once(tmp_path):
     stdout, stderr = proc.communicate(timeout=300)
     assert killed is not None, "no worker process to kill: " + stderr[-2000:]
     assert proc.returncode == 0, stderr[-3000:]
+    return stdout
+
+
+def test_a_killed_worker_is_replaced_and_every_pair_is_written_once(tmp_path):
+    """SIGKILL the actor's process while it runs; Ray restarts it and reruns its task."""
+    left, right = _pairs(tmp_path, n=10, size=(240, 480))
+    out = tmp_path / "out"
+    def two_done() -> bool:
+        return (out / "manifest.jsonl").is_file() and len((out / "manifest.jsonl").read_text().splitlines()) >= 2
+
+    _run_and_kill([str(left), str(right), *CALIB, "--backend", "sgm", "--num-disparities", "128", "--out-dir",
+                   str(out)], two_done, "MapWorker")
     rows = _manifest(out)
     assert sorted(r["stem"] for r in rows) == [f"p{i:02d}" for i in range(10)]  # each pair exactly once
     assert all(r["status"] == "done" for r in rows)
     assert len({r["worker"] for r in rows}) == 2, rows  # the first process and its replacement
     assert len(list(out.glob("*_disparity.npy"))) == 10 and not list(out.glob(".*tmp*"))
+
+
+def test_a_killed_bag_worker_is_replaced_and_every_pair_is_in_the_bag_once(tmp_path):
+    """SIGKILL the actor running a bag's parts once a part is written; Ray restarts it and reruns its part."""
+    pytest.importorskip("rosbags")
+    from dtd_testing.bags import LEFT, RIGHT, camera_infos, scaled_rig, stereo_messages, write_bag
+    from dtd_testing import synthetic
+
+    rig = scaled_rig(480, 240)
+    l, r = synthetic.render_pair(rig)
+    stamps = [10 ** 18 + i * 10 ** 8 for i in range(8)]
+    bag = write_bag(tmp_path / "drive", "ros1", stereo_messages(l, r, camera_infos(rig), rig.size, stamps))
+    args = ["--left-topic", LEFT, "--right-topic", RIGHT, "--backend", "sgm", "--num-disparities", "128"]
+    assert infer_main(["--bag", str(bag), *args, "--out-bag", str(tmp_path / "infer.bag"), "--no-progress"]) == 0
+    stdout = _run_and_kill(["--bag", str(bag), *args, "--out-bag", str(tmp_path / "out.bag"), "--part-pairs", "2"],
+                           lambda: bool(list(tmp_path.glob(".out.bag.parts/part-*.bin"))), "_BagEngine")
+    *pairs, row = _manifest(tmp_path / "out.bag.batch")
+    assert [p["stamp"] for p in pairs] == [s / 1e9 for s in stamps]  # each pair exactly once, in order
+    assert len({p["worker"] for p in pairs}) == 2, pairs  # the first process and its replacement
+    assert (tmp_path / "out.bag").read_bytes() == (tmp_path / "infer.bag").read_bytes()
+    assert "8 pairs done, 0 failed" in stdout
