@@ -1,7 +1,7 @@
 """Stereo calibration: :class:`StereoCalibration` (what depth needs), its file formats and rectification.
 
 ``StereoCalibration.from_file`` reads OpenCV YAML/XML, ROS camera_calibration YAML, Kalibr camchain,
-KITTI, Middlebury/ETH3D and RobotCar files (:mod:`dtd_runtime.calibration.formats`);
+KITTI, Middlebury/ETH3D, RobotCar and MS2 ``calib.npy`` files (:mod:`dtd_runtime.calibration.formats`);
 :class:`Rectifier` undistorts and rectifies raw frames (:mod:`dtd_runtime.calibration.rectify`).
 """
 

@@ -22,6 +22,9 @@ formats read by :meth:`StereoCalibration.from_file`:
   baseline is the distance between the translations of the left and right
   model files; pass either file and its sibling (``*_left.txt`` <->
   ``*_right.txt``) is read from the same folder.
+* KAIST MS2 ``calib.npy`` (an ``np.save`` of a dict; ``K_rgbL``, ``T_rgbR`` in mm:
+  fx = ``K_rgbL[0, 0]``, baseline = ``|T_rgbR[0]| / 1000``), read with a restricted unpickler
+  that admits numpy arrays only (:func:`dtd_runtime.calibration.formats.load_calib_npy`).
 
 :meth:`StereoCalibration.from_camera_info` builds one from ROS ``CameraInfo``-like records.
 
