@@ -12,6 +12,10 @@ Methods (any number, scored in one pass on identical GT pixels):
 Disparity metrics (EPE px, bad-1 %, bad-3 %; :data:`dtd_runtime.evaluation.metrics.DISPARITY_METRIC_NAMES`) are
 scored beside the depth metrics wherever the GT is a disparity map (``n/a`` otherwise).
 
+Datasets (``--data``, layout auto-detected): a folder of cases, KITTI, the authors' RobotCar split and
+KAIST MS2 (``sync_data/`` + ``proj_depth/``; ``--split``, default ``test_night_list.txt``; images and
+GT centre-cropped to 384 x 640): :mod:`dtd_runtime.evaluation.datasets`.
+
 Outputs: the table on stdout, ``--json``, ``--csv``, ``--plot`` (PNG: GT histogram over the bins and
 per-bin error curves per method; needs the ``[plot]`` extra). Errors are one line on stderr with the
 exit code of their class (:mod:`dtd_runtime.errors`); ``--debug`` adds tracebacks. The work is done by
@@ -49,8 +53,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pred", action="append", default=[], metavar="PATH",
                    help="folder of *_depth.npy / *_disparity.npy (with --data), or the authors' disparities .npy (with --gt); repeatable")
     p.add_argument("--gt", metavar="GT.npy", help="GT depths [N, H, W] (.npy): the authors' format, or the RobotCar layout's GT file")
-    p.add_argument("--data", metavar="DIR", help="dataset folder: cases, KITTI or RobotCar layout (auto-detected)")
-    p.add_argument("--split", metavar="FILE", help="RobotCar split file (rows 'timestamp chunk'); default *_test.txt in --data")
+    p.add_argument("--data", metavar="DIR", help="dataset folder: cases, KITTI, RobotCar or MS2 layout (auto-detected)")
+    p.add_argument("--split", metavar="FILE",
+                   help="split file, as given or in --data: RobotCar rows 'timestamp chunk' (default *_test.txt), "
+                   "MS2 sequence names (default test_night_list.txt; without one every sequence)")
     p.add_argument("--scale-factor", type=float, default=AUTHORS_SCALE_FACTOR,
                    help="authors' format: depth = s / (disp + 1e-6) (default %(default)s)")
     p.add_argument("--aggregation", choices=AGGREGATIONS, default="dataset-bins",

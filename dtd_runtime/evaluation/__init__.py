@@ -1,9 +1,9 @@
 """Evaluation: the paper's weighted depth metrics over a dataset folder (``dtd-eval``).
 
 :func:`evaluate` scores one or more :class:`Method` s on the same pixels of a :class:`Dataset`
-(:func:`discover` finds case folders, KITTI and RobotCar layouts); :mod:`.metrics` holds the
+(:func:`discover` finds case folders, KITTI, RobotCar and MS2 layouts); :mod:`.metrics` holds the
 metrics themselves, exact against the authors' code; :mod:`.reporting` writes tables, JSON, CSV
-and plots; :mod:`.robotcar` the authors' RobotCar conventions.
+and plots; :mod:`.robotcar` and :mod:`.ms2` the authors' RobotCar and MS2 conventions.
 """
 
 from dtd_runtime.evaluation.datasets import Case, Dataset, discover

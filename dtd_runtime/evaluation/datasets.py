@@ -18,9 +18,17 @@ Dataset layouts found by :func:`discover`:
   split file ``*_test.txt`` (rows ``timestamp chunk``) and the authors' GT depth file, an ``.npy``
   of depths [N, H, W] in split order. Images keep their top 4/5 (the car bonnet fills the rest;
   :func:`dtd_runtime.evaluation.robotcar.keep_top_rows`).
+- the KAIST MS2 layout (:mod:`dtd_runtime.io.ms2`): ``sync_data/<seq>/rgb/img_left|img_right/<id>.png``,
+  ``sync_data/<seq>/calib.npy`` (fx = ``K_rgbL[0, 0]``, baseline = ``|T_rgbR[0]| / 1000``, read
+  without running its pickle), GT depth ``proj_depth/<seq>/rgb/depth_filtered/<id>.png`` (uint16 /
+  256, metres) and the sequences of a split file (default ``test_night_list.txt``; without one,
+  every sequence in ``sync_data/``, said in a warning). Images, GT and full-frame predictions are
+  centre-cropped to 384 x 640 as the authors do (:mod:`dtd_runtime.evaluation.ms2`); cases are
+  named ``<seq>/<id>``.
 
 A case that cannot be used (no GT, no calibration for a disparity GT, unreadable manifest) is
-skipped with a logged warning naming it, and listed in :attr:`Dataset.skipped`.
+skipped with a logged warning naming it, and listed in :attr:`Dataset.skipped`; an MS2 sequence
+whose ``calib.npy`` is missing or refused is skipped whole, as one entry naming the file.
 """
 
 from __future__ import annotations
@@ -33,10 +41,11 @@ from pathlib import Path
 
 import numpy as np
 
-from dtd_runtime.evaluation import robotcar
-from dtd_runtime.errors import CalibrationError, InputError
+from dtd_runtime.evaluation import ms2, robotcar
+from dtd_runtime.errors import CalibrationError, InputError, UsageError
 from dtd_runtime.geometry import disparity_to_depth
 from dtd_runtime.io.gt import as_map, open_depth_stack, read_gt
+from dtd_runtime.io import ms2 as ms2_layout
 from dtd_runtime.io.files import checked_path
 
 LOG = logging.getLogger(__name__)
@@ -69,6 +78,8 @@ class Case:
     baseline_m: float | None = None
     doffs_px: float = 0.0
     keep_rows: float = 1.0  # fraction of image rows kept from the top (RobotCar: robotcar.KEEP_FRACTION)
+    #: (h, w) centre crop of the images, the GT and full-frame predictions (MS2: ms2.CROP_SIZE); None: no crop
+    crop: tuple[int, int] | None = None
 
 
 @dataclass(frozen=True)
@@ -76,7 +87,7 @@ class Dataset:
     """What :func:`discover` found: usable cases and the skipped ones as (name, reason)."""
 
     root: Path
-    layout: str  # "cases" | "kitti" | "robotcar"
+    layout: str  # "cases" | "kitti" | "robotcar" | "ms2"
     cases: tuple = ()
     skipped: tuple = field(default_factory=tuple)
 
@@ -103,10 +114,23 @@ def load_gt_depth(case: Case) -> np.ndarray:
     return load_gt_maps(case)[0]
 
 
-def load_gt_maps(case: Case) -> tuple[np.ndarray, np.ndarray | None]:
+def load_gt_maps(case: Case, *, crop: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
     """The GT of a case read once: depth in metres, float32 (H, W), 0 where invalid, and the GT
     disparity (float32 px, positive, left-referenced, 0 where invalid) when the GT is a disparity
-    map, else None (depth GT: ``depth_gt.npy``, RobotCar)."""
+    map, else None (depth GT: ``depth_gt.npy``, RobotCar, MS2). Centre-cropped to ``case.crop``
+    unless ``crop`` is False (:func:`crop_maps`)."""
+    depth, disparity = _read_gt_maps(case)
+    return crop_maps(case, depth, disparity) if crop else (depth, disparity)
+
+
+def crop_maps(case: Case, *maps: np.ndarray | None) -> tuple:
+    """``maps`` (images or maps of the case's frame, None passed through) centre-cropped to ``case.crop``."""
+    if case.crop is None:
+        return maps
+    return tuple(None if m is None else ms2.centre_crop(m, case.crop) for m in maps)
+
+
+def _read_gt_maps(case: Case) -> tuple[np.ndarray, np.ndarray | None]:
     if case.gt is None:
         raise InputError(f"case {case.name!r}: no ground truth")
     if case.gt_index is not None:
@@ -230,16 +254,24 @@ def _discover_kitti(root: Path, left_dir: str, right_dir: str) -> Dataset:
     return Dataset(root, "kitti", tuple(cases), tuple(skipped))
 
 
+def _split_rows(root: Path, split_file: Path) -> list[str]:
+    """The first word of each non-blank, non-# line of a split file, found as given or in ``root``."""
+    path = split_file if split_file.is_file() or split_file.is_absolute() else root / split_file
+    if not path.is_file():
+        raise InputError(f"split file {str(split_file)!r}: no such file (looked in the current folder and in {root})")
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read split file {str(path)!r}: {exc}") from None
+    return [line.split()[0] for line in lines if line.strip() and not line.lstrip().startswith("#")]
+
+
 def _discover_robotcar(root: Path, gt_file: Path | None, split_file: Path | None) -> Dataset:
     if split_file is None:
         splits = sorted(root.glob("*_test.txt"))
         split_file = splits[0] if splits else None
     if split_file is not None:
-        try:
-            rows = [line.split() for line in split_file.read_text().splitlines() if line.strip()]
-        except (OSError, UnicodeDecodeError) as exc:
-            raise InputError(f"cannot read split file {str(split_file)!r}: {exc}") from None
-        stamps = [row[0] for row in rows]
+        stamps = _split_rows(root, split_file)
     else:
         stamps = sorted(p.stem for p in (root / "left").glob("*.png"))
     if gt_file is None:
@@ -260,15 +292,66 @@ def _discover_robotcar(root: Path, gt_file: Path | None, split_file: Path | None
     return Dataset(root, "robotcar", tuple(cases), tuple(skipped))
 
 
+def _ms2_sequences(root: Path, split_file: Path | None) -> list[str]:
+    """The sequences of the split file (as given, or the first of ms2.DEFAULT_SPLITS in ``root``), in its
+    order, each once; without a split file every folder of ``sync_data/``, said in a warning."""
+    if split_file is None:
+        split_file = next((Path(n) for n in ms2.DEFAULT_SPLITS if (root / n).is_file()), None)
+    if split_file is None:
+        sequences = sorted(p.name for p in (root / ms2_layout.SYNC_DATA).iterdir() if p.is_dir() and not p.name.startswith("."))
+        LOG.warning("%s: no %s: evaluating every sequence in %s/ (%d); give --split FILE for a split",
+                    root, ms2.DEFAULT_SPLITS[0], ms2_layout.SYNC_DATA, len(sequences))
+        return sequences
+    sequences = list(dict.fromkeys(_split_rows(root, split_file)))
+    if not sequences:
+        raise InputError(f"split file {str(split_file)!r} lists no sequence")
+    return sequences
+
+
+def _discover_ms2(root: Path, split_file: Path | None) -> Dataset:
+    from dtd_runtime.calibration.formats import read_ms2  # lazy: the runtime owns calibration parsing
+
+    cases, skipped = [], []
+    for seq in _ms2_sequences(root, split_file):
+        seq_dir = root / ms2_layout.SYNC_DATA / seq
+        if not ms2_layout.is_sequence(seq_dir):
+            _skip(skipped, seq, f"no sequence folder {seq_dir} (with rgb/img_left and rgb/img_right)")
+            continue
+        left_dir, right_dir = ms2_layout.image_dirs(seq_dir)
+        lefts = sorted(left_dir.glob("*.png"))
+        try:
+            calib = read_ms2(seq_dir / ms2_layout.CALIB_FILE)
+        except CalibrationError as exc:
+            _skip(skipped, seq, f"{exc}; its {len(lefts)} frames skipped")
+            continue
+        gt_dir = ms2_layout.gt_dir(root, seq)
+        for left in lefts:
+            name, right, gt = f"{seq}/{left.stem}", right_dir / left.name, gt_dir / left.name
+            if not right.is_file():
+                _skip(skipped, name, f"no right image {right}")
+            elif not gt.is_file():
+                _skip(skipped, name, f"no GT depth {gt}")
+            else:
+                cases.append(Case(name, left, right, gt, "png_u16_depth_div256", None, None, calib["fx"],
+                                  calib["baseline"], 0.0, 1.0, ms2.CROP_SIZE))
+    return Dataset(root, "ms2", tuple(cases), tuple(skipped))
+
+
 def discover(root: str | Path, *, gt_file: str | Path | None = None, split_file: str | Path | None = None) -> Dataset:
     """Find the evaluation cases under ``root`` (layout auto-detected, see the module docstring).
 
-    ``gt_file`` / ``split_file`` are for the RobotCar layout. Raises :class:`InputError` when
-    ``root`` is not a folder or holds no usable case; bad single cases are skipped, not raised.
+    ``split_file`` is for the RobotCar and MS2 layouts (a relative path not found as given is looked
+    up in ``root``), ``gt_file`` for RobotCar. Raises :class:`InputError` when ``root`` is not a
+    folder or holds no usable case; bad single cases are skipped, not raised.
     """
     root = checked_path(root, "dataset", InputError)
     if not root.is_dir():
         raise InputError(f"dataset {str(root)!r} is not a folder")
+    if ms2_layout.is_root(root):
+        if gt_file is not None:
+            raise UsageError(f"--gt is for the RobotCar layout; the MS2 layout in {root} has its GT in proj_depth/")
+        dataset = _discover_ms2(root, Path(split_file) if split_file else None)
+        return _require_cases(root, dataset)
     for left_dir, right_dir in KITTI_IMAGE_DIRS:
         if (root / left_dir).is_dir() and (root / right_dir).is_dir():
             dataset = _discover_kitti(root, left_dir, right_dir)
@@ -278,6 +361,10 @@ def discover(root: str | Path, *, gt_file: str | Path | None = None, split_file:
             dataset = _discover_robotcar(root, Path(gt_file) if gt_file else None, Path(split_file) if split_file else None)
         else:
             dataset = _discover_cases(root)
+    return _require_cases(root, dataset)
+
+
+def _require_cases(root: Path, dataset: Dataset) -> Dataset:
     if not dataset.cases:
         detail = "; ".join(f"{n}: {r}" for n, r in dataset.skipped[:3])
         raise InputError(f"{root}: no usable evaluation case found ({dataset.layout} layout){': ' + detail if detail else ''}")

@@ -10,7 +10,8 @@ Methods (:class:`Method`), all scored in one pass on identical GT pixels:
   (one instance per distinct calibration);
 - a folder of precomputed predictions per case: ``<case>_depth.npy`` (metres) or
   ``<case>_disparity.npy`` (px, positive, left-referenced, of the prediction's own width), also
-  ``<case>/<left stem>_<kind>.npy`` and ``<case>/<kind>.npy``.
+  ``<case>/<left stem>_<kind>.npy`` and ``<case>/<kind>.npy`` (MS2 cases are ``<seq>/<id>``; a
+  whole-frame prediction is centre-cropped like the GT, :func:`prediction_maps`).
 
 :func:`evaluate_authors_files` scores the authors' format instead: disparities [N, h, w] in their
 units (depth = ``scale_factor`` / (disp + 1e-6)) against GT depths [N, H, W].
@@ -31,7 +32,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from dtd_runtime.evaluation.datasets import Case, Dataset, case_focal_baseline, discover, load_gt_maps
+from dtd_runtime.evaluation.datasets import Case, Dataset, case_focal_baseline, crop_maps, discover, load_gt_maps
 from dtd_runtime.errors import DTDError, InputError, ModelError, UsageError
 from dtd_runtime.geometry import depth_to_disparity, disparity_to_depth
 from dtd_runtime.io.gt import check_npy_header
@@ -175,13 +176,17 @@ def find_prediction(folder: Path, case: Case) -> tuple[Path, str] | None:
 
 
 def prediction_maps(path: Path, kind: str, case: Case, gt_shape: tuple[int, int],
-                    need_disparity: bool) -> tuple[np.ndarray, np.ndarray | None]:
+                    need_disparity: bool, frame_shape: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray | None]:
     """A saved prediction as depth (m, its own size or the GT's) and, when ``need_disparity``,
-    disparity (px at the GT size; a depth is resized, values kept, then d = fx * B / Z - doffs)."""
+    disparity (px at the GT size; a depth is resized, values kept, then d = fx * B / Z - doffs).
+    With a ``case.crop`` (MS2), a prediction of the uncropped GT's ``frame_shape`` (dtd-infer on the
+    whole frame) is centre-cropped like the GT; one of any other size is taken to be of the crop."""
     arr = load_array(path, "prediction")
     arr = arr[0] if arr.ndim == 3 and arr.shape[0] == 1 else arr
     if arr.ndim != 2:
         raise InputError(f"{path}: prediction must be a 2-D map, got shape {arr.shape}")
+    if case.crop is not None and arr.shape == frame_shape:
+        (arr,) = crop_maps(case, arr)
     arr = arr.astype(np.float32)
     if kind == "depth":
         disp = depth_to_disparity(resize_bilinear(arr, gt_shape), *case_focal_baseline(case)) if need_disparity else None
@@ -220,12 +225,13 @@ class _Runner:
 
 
 def read_pair(case: Case) -> tuple[np.ndarray, np.ndarray]:
-    """The case's images, cropped to their top ``case.keep_rows`` (RobotCar: the authors' top 4/5)."""
+    """The case's images, cropped to their top ``case.keep_rows`` (RobotCar: the authors' top 4/5) and
+    to the centre ``case.crop`` (MS2: 384 x 640)."""
     left, right = read_image(case.left), read_image(case.right)
     if case.keep_rows < 1.0:
         rows = keep_top_rows(left.shape[0]) if case.keep_rows == KEEP_FRACTION else int(left.shape[0] * case.keep_rows)
         left, right = left[:rows], right[:rows]
-    return left, right
+    return crop_maps(case, left, right)
 
 
 # --------------------------------------------------------------------------- evaluation
@@ -241,7 +247,8 @@ def _check_methods(methods: Sequence[Method]) -> dict[str, _Runner]:
 
 
 def _score_case(case: Case, methods: Sequence[Method], runners: Mapping[str, _Runner], evaluator: DepthEvaluator) -> None:
-    gt, gt_disp = load_gt_maps(case)
+    gt_frame, gt_disp_frame = load_gt_maps(case, crop=False)
+    gt, gt_disp = crop_maps(case, gt_frame, gt_disp_frame)
     preds, disps = {}, {}
     pair = None
     for m in methods:
@@ -249,7 +256,8 @@ def _score_case(case: Case, methods: Sequence[Method], runners: Mapping[str, _Ru
             found = find_prediction(Path(m.predictions), case)
             if found is None:
                 raise InputError(f"no prediction for it in {m.predictions}")
-            preds[m.name], disps[m.name] = prediction_maps(found[0], found[1], case, gt.shape, gt_disp is not None)
+            preds[m.name], disps[m.name] = prediction_maps(found[0], found[1], case, gt.shape, gt_disp is not None,
+                                                           gt_frame.shape)
         else:
             pair = pair or read_pair(case)
             result = runners[m.name].predict(case, *pair)

@@ -2,8 +2,9 @@
 
 :mod:`~dtd_runtime.io.files` (atomic writes, PFM, path checks), :mod:`~dtd_runtime.io.image`
 (decoding and preparing stereo images), :mod:`~dtd_runtime.io.gt` (ground-truth depth and
-disparity files), :mod:`~dtd_runtime.io.outputs` (disparity/depth/mask/PLY encoders) and
-:mod:`~dtd_runtime.io.progress` (tqdm bars on stderr).
+disparity files), :mod:`~dtd_runtime.io.outputs` (disparity/depth/mask/PLY encoders),
+:mod:`~dtd_runtime.io.pairs` (the stereo pairs of dtd-infer's inputs), :mod:`~dtd_runtime.io.ms2` (the
+KAIST MS2 folder layout) and :mod:`~dtd_runtime.io.progress` (tqdm bars on stderr).
 """
 
 from dtd_runtime.io.files import (atomic_output, checked_path, decode_pfm, read_pfm, write_bytes_atomic,

@@ -3,6 +3,7 @@
 Encodings:
 
 - ``png_u16_div256`` (KITTI, Oxford): ``d = uint16 / 256``, 0 invalid;
+- ``png_u16_depth_div256`` (MS2 ``depth_filtered``): depth in metres ``= uint16 / 256``, 0 invalid;
 - ``png_u8_div<N>`` (Middlebury 2001-2006, PNG or PGM): ``d = uint8 / N``, 0 invalid;
 - ``pfm_float32`` (Middlebury 2014, ETH3D): read with :func:`dtd_runtime.io.decode_pfm`, inf invalid;
 - ``npz_skimage``: ``np.load(f)["arr_0"]`` (``skimage.data.stereo_motorcycle``), NaN/inf invalid;
@@ -28,7 +29,7 @@ from dtd_runtime.io.files import checked_path, decode_pfm
 from dtd_runtime.limits import MAX_GT_FILE_BYTES, MAX_GT_PIXELS
 
 #: the encodings :func:`decode_gt` understands (``png_u8_div<N>`` for any integer N >= 1)
-ENCODINGS = ("png_u16_div256", "png_u8_div<N>", "pfm_float32", "npz_skimage", "npy_depth")
+ENCODINGS = ("png_u16_div256", "png_u16_depth_div256", "png_u8_div<N>", "pfm_float32", "npz_skimage", "npy_depth")
 _U8_DIV = re.compile(r"^png_u8_div([1-9][0-9]{0,5})$")
 
 
@@ -125,11 +126,11 @@ def decode_gt(data: bytes, encoding: str, *, source: str = "GT") -> GroundTruth:
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise InputError(f"{source}: expected bytes, got {type(data).__name__}")
     data = bytes(data)
-    if encoding == "png_u16_div256":
+    if encoding in ("png_u16_div256", "png_u16_depth_div256"):
         image = _decode_image(data, source)
         if image.dtype != np.uint16:
-            raise InputError(f"{source}: png_u16_div256 needs a 16-bit image, got {image.dtype}")
-        return GroundTruth(image.astype(np.float32) / 256.0, "disparity")
+            raise InputError(f"{source}: {encoding} needs a 16-bit image, got {image.dtype}")
+        return GroundTruth(image.astype(np.float32) / 256.0, "disparity" if encoding == "png_u16_div256" else "depth")
     match = _U8_DIV.match(encoding) if isinstance(encoding, str) else None
     if match is not None:
         image = _decode_image(data, source)

@@ -1,4 +1,4 @@
-"""KAIST MS2: the calib.npy reader, safe against a pickle with code.
+"""KAIST MS2: the safe calib.npy reader and the dtd-eval layout (split, crop, units, bad files, SGM by hand).
 
 The fixture (:func:`dtd_testing.ms2.write_ms2`) is a ray-cast rectified pair: fx 600 px, baseline
 0.3 m (stored as T_rgbR = -300 mm), planes at 3, 8 and 20 m, sparse GT (30 % of the pixels).
@@ -6,18 +6,54 @@ The fixture (:func:`dtd_testing.ms2.write_ms2`) is a ray-cast rectified pair: fx
 
 from __future__ import annotations
 
+import dataclasses
 import io
+import json
 import pickle
+import shutil
+from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
 from dtd_runtime.calibration import StereoCalibration
 from dtd_runtime.calibration.formats import load_calib_npy, read_ms2
-from dtd_runtime.errors import CalibrationError
+from dtd_runtime.cli.eval import main as eval_main
+from dtd_runtime.errors import EXIT_CODES, CalibrationError
+from dtd_runtime.evaluation import Method, discover, evaluate
 from dtd_testing import ms2 as fixture
 
-FX = fixture.FX_PX
+FX, B = fixture.FX_PX, fixture.BASELINE_M
+CROP = slice(48, 432)  # the centre 384 of 480 rows
+
+
+@pytest.fixture(scope="module")
+def ms2_root(tmp_path_factory) -> Path:
+    """night_a (in test_night_list.txt) and day_b (only in all_list.txt), two frames each."""
+    root = tmp_path_factory.mktemp("ms2")
+    return fixture.write_ms2(root, splits={"test_night_list.txt": ["night_a"], "all_list.txt": ["night_a", "day_b"]})
+
+
+@pytest.fixture()
+def root_copy(ms2_root, tmp_path) -> Path:
+    """A copy of the fixture a test may damage."""
+    return Path(shutil.copytree(ms2_root, tmp_path / "ms2"))
+
+
+def _gt(root: Path, seq: str, frame: str = "000000") -> np.ndarray:
+    return cv2.imread(str(root / "proj_depth" / seq / "rgb" / "depth_filtered" / f"{frame}.png"), cv2.IMREAD_UNCHANGED) / 256.0
+
+
+def _true_depth_predictions(folder: Path, sequences=("night_a", "day_b"), kind="depth", rows=slice(None)) -> Path:
+    """<seq>/<id>_<kind>.npy of the rendered scene's true depth (or its disparity fx * B / Z), rows ``rows``."""
+    _, _, depth = fixture.render_frame()
+    values = depth if kind == "depth" else FX * B / depth
+    for seq in sequences:
+        (folder / seq).mkdir(parents=True, exist_ok=True)
+        for frame in ("000000", "000001"):
+            np.save(folder / seq / f"{frame}_{kind}.npy", values[rows].astype(np.float32))
+    return folder
 
 
 # --------------------------------------------------------------------------- the calib.npy reader
@@ -118,3 +154,166 @@ def test_bad_calib_files_name_the_file(tmp_path):
         with pytest.raises(CalibrationError, match=message) as err:
             read_ms2(tmp_path / name)
         assert name in str(err.value)
+
+
+# --------------------------------------------------------------------------- dtd-eval: layout, split, units, crop
+
+
+def test_the_layout_names_match_the_fixture(ms2_root):
+    from dtd_runtime.io import ms2 as layout
+
+    assert layout.is_root(ms2_root) and not layout.is_root(ms2_root / "sync_data")
+    assert layout.is_sequence(ms2_root / "sync_data" / "night_a") and not layout.is_sequence(ms2_root)
+    assert layout.gt_dir(ms2_root, "night_a").is_dir()
+    assert (ms2_root / "sync_data" / "night_a" / layout.CALIB_FILE).is_file()
+
+
+def test_the_default_split_is_test_night_list(ms2_root):
+    dataset = discover(ms2_root)
+    assert dataset.layout == "ms2"
+    assert [c.name for c in dataset.cases] == ["night_a/000000", "night_a/000001"]
+    case = dataset.cases[0]
+    assert (case.focal_px, case.baseline_m, case.crop) == (FX, pytest.approx(0.3, rel=1e-12), (384, 640))
+    both = discover(ms2_root, split_file="all_list.txt")  # a name in the root
+    assert [c.name for c in both.cases] == ["night_a/000000", "night_a/000001", "day_b/000000", "day_b/000001"]
+    assert len(discover(ms2_root, split_file=ms2_root / "all_list.txt").cases) == 4
+
+
+def test_without_a_split_file_every_sequence_is_evaluated_and_said(root_copy, caplog):
+    (root_copy / "test_night_list.txt").unlink()
+    with caplog.at_level("WARNING"):
+        dataset = discover(root_copy)
+    assert sorted({c.name.split("/")[0] for c in dataset.cases}) == ["day_b", "night_a"]
+    assert "no test_night_list.txt: evaluating every sequence in sync_data/ (2)" in caplog.text
+
+
+def test_a_split_sequence_that_is_missing_is_skipped(root_copy):
+    (root_copy / "s.txt").write_text("night_a\n# a comment\nnope\n\n")
+    dataset = discover(root_copy, split_file="s.txt")
+    assert len(dataset.cases) == 2 and [n for n, _ in dataset.skipped] == ["nope"]
+    with pytest.raises(Exception, match="no such file"):
+        discover(root_copy, split_file="absent.txt")
+
+
+def test_disparity_predictions_give_the_true_depth_with_the_baseline_in_metres(ms2_root, tmp_path):
+    preds = _true_depth_predictions(tmp_path / "disp", kind="disparity")  # fx * B / Z with B = 0.3 m
+    result = evaluate([Method.from_predictions(preds)], ms2_root)
+    u = result.report.methods[0].unweighted
+    assert u["abs_rel"] < 5e-4 and u["a1"] == 1.0  # only the GT's 1/256 m steps remain
+    # by hand: the depth dtd-eval scored is 600 * 0.3 / d; with B read as 300 (mm) it would be 1000x, clipped to 50 m
+    gt = _gt(ms2_root, "night_a")[CROP]
+    mask = (gt > 1e-3) & (gt < 50)
+    d = np.load(preds / "night_a" / "000000_disparity.npy")[CROP][mask].astype(np.float64)
+    assert np.abs(FX * 0.3 / d - gt[mask]).max() < 1 / 256
+    assert np.mean(np.abs(np.minimum(FX * 300 / d, 50) - gt[mask]) / gt[mask]) > 1
+
+
+def test_the_crop_keeps_wrong_gt_rows_out_of_the_scores(root_copy, tmp_path):
+    for seq in ("night_a", "day_b"):
+        for frame in ("000000", "000001"):
+            path = root_copy / "proj_depth" / seq / "rgb" / "depth_filtered" / f"{frame}.png"
+            gt = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+            gt[:48] = gt[432:] = 40 * 256  # 40 m everywhere in the 48 rows off the top and off the bottom: wrong
+            cv2.imwrite(str(path), gt)
+    full = _true_depth_predictions(tmp_path / "full")  # whole 480 x 640 frames, as dtd-infer writes them
+    cropped = _true_depth_predictions(tmp_path / "cropped", rows=CROP)  # already 384 x 640
+    dataset = discover(root_copy)
+    scored = [evaluate([Method.from_predictions(p)], dataset).report.methods[0] for p in (full, cropped)]
+    for m in scored:
+        assert m.unweighted["abs_rel"] < 5e-4 and m.unweighted["a1"] == 1.0  # the wrong rows are not scored
+    assert scored[0].unweighted == scored[1].unweighted
+    uncropped = dataclasses.replace(dataset, cases=tuple(dataclasses.replace(c, crop=None) for c in dataset.cases))
+    without = evaluate([Method.from_predictions(full)], uncropped).report.methods[0].unweighted
+    # by hand: 96 of 480 rows at 40 m against true depths of 3-20 m, per image, then the mean
+    _, _, depth = fixture.render_frame()
+    expected = []
+    for frame in ("000000", "000001"):
+        gt = _gt(root_copy, "night_a", frame)
+        mask = (gt > 1e-3) & (gt < 50)
+        pred = depth[mask].astype(np.float32).astype(np.float64)
+        expected.append(np.mean(np.abs(gt[mask] - pred) / gt[mask]))
+    assert without["abs_rel"] == pytest.approx(np.mean(expected), rel=1e-9) and without["abs_rel"] > 0.05
+
+
+def test_bad_frames_and_sequences_are_skipped_naming_the_file(root_copy, tmp_path, capsys):
+    gt_dir = root_copy / "proj_depth" / "night_a" / "rgb" / "depth_filtered"
+    data = (gt_dir / "000000.png").read_bytes()
+    (gt_dir / "000000.png").write_bytes(data[: len(data) // 2])  # truncated: skipped when read
+    (root_copy / "proj_depth" / "day_b" / "rgb" / "depth_filtered" / "000001.png").unlink()  # no GT: at discovery
+    preds = _true_depth_predictions(tmp_path / "p")
+    out = tmp_path / "r.json"
+    assert eval_main(["--data", str(root_copy), "--split", "all_list.txt", "--pred", str(preds), "--json", str(out)]) == 0
+    err = capsys.readouterr().err
+    report = json.loads(out.read_text())
+    assert report["images"] == 2 and [p["image"] for p in report["methods"][0]["per_image"]] == ["night_a/000001", "day_b/000000"]
+    reasons = {s["image"]: s["reason"] for s in report["skipped"]}
+    assert "truncated" in reasons["night_a/000000"] and str(gt_dir / "000000.png") in reasons["night_a/000000"]
+    assert "no GT depth" in reasons["day_b/000001"] and "000001.png" in reasons["day_b/000001"]
+    assert "skipping case night_a/000000" in err and "skipping case day_b/000001" in err
+
+
+@pytest.mark.parametrize("damage", ["missing", "truncated", "malicious"])
+def test_a_bad_calib_npy_skips_its_sequence_and_alone_is_an_input_error(root_copy, tmp_path, capsys, damage):
+    calib = root_copy / "sync_data" / "day_b" / "calib.npy"
+    marker = tmp_path / "marker"
+    if damage == "missing":
+        calib.unlink()
+    elif damage == "truncated":
+        calib.write_bytes(calib.read_bytes()[:100])
+    else:
+        np.save(calib, {"K_rgbL": _Payload(open, (str(marker), "w"))}, allow_pickle=True)
+    preds = _true_depth_predictions(tmp_path / "p")
+    out = tmp_path / "r.json"
+    assert eval_main(["--data", str(root_copy), "--split", "all_list.txt", "--pred", str(preds), "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report["images"] == 2 and [s["image"] for s in report["skipped"]] == ["day_b"]
+    assert str(calib) in report["skipped"][0]["reason"] and "its 2 frames skipped" in report["skipped"][0]["reason"]
+    capsys.readouterr()
+    (root_copy / "day.txt").write_text("day_b\n")
+    assert eval_main(["--data", str(root_copy), "--split", "day.txt", "--pred", str(preds)]) == EXIT_CODES["input"]
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert "no usable evaluation case found (ms2 layout)" in lines[-1] and str(calib) in lines[-1]
+    assert not marker.exists()
+
+
+def test_dtd_eval_sgm_matches_the_figures_computed_by_hand(ms2_root, tmp_path, capsys):
+    from dtd_runtime.io import read_image
+    from dtd_runtime.stereo import StereoDepth
+
+    out = tmp_path / "r.json"
+    assert eval_main(["--data", str(ms2_root), "--backend", "sgm", "--json", str(out), "--no-progress"]) == 0, capsys.readouterr().err
+    got = json.loads(out.read_text())["methods"][0]
+    engine = StereoDepth(backend="sgm", calibration=StereoCalibration.from_focal_baseline(FX, 0.3))
+    per_image = []
+    for frame in ("000000", "000001"):
+        seq = ms2_root / "sync_data" / "night_a" / "rgb"
+        left = read_image(seq / "img_left" / f"{frame}.png")[CROP]  # the centre 384 x 640
+        right = read_image(seq / "img_right" / f"{frame}.png")[CROP]
+        pred = engine.predict(left, right).depth.astype(np.float64)
+        gt = _gt(ms2_root, "night_a", frame)[CROP]
+        mask = (gt > 1e-3) & (gt < 50.0)
+        g, p = gt[mask], pred[mask]
+        p[~np.isfinite(p) | (p <= 0)] = 50.0  # invalid: infinitely far, clipped to 50 m
+        p = np.clip(p, 1e-3, 50.0)
+        ratio = np.maximum(g / p, p / g)
+        per_image.append([np.mean(np.abs(g - p) / g), np.sqrt(np.mean((g - p) ** 2)), np.mean(ratio < 1.25),
+                          np.mean(ratio < 1.25 ** 3)])
+    expected = np.mean(per_image, axis=0)
+    np.testing.assert_allclose([got["unweighted"][k] for k in ("abs_rel", "rmse", "a1", "a3")], expected, rtol=1e-9)
+    assert got["images"] == 2 and 0.5 < got["coverage"] < 1.0
+
+
+def test_the_authors_cx_override_changes_no_depth_only_points(ms2_root):
+    from dtd_runtime.evaluation.ms2 import AUTHORS_CX_PX
+    from dtd_runtime.io import point_cloud, read_image
+    from dtd_runtime.stereo import StereoDepth
+
+    fields = read_ms2(ms2_root / "sync_data" / "night_a" / "calib.npy")
+    seq = ms2_root / "sync_data" / "night_a" / "rgb"
+    pair = [read_image(seq / d / "000000.png")[CROP] for d in ("img_left", "img_right")]
+    depths = [StereoDepth(backend="sgm", calibration=StereoCalibration(**{**fields, "cx": cx})).predict(*pair).depth
+              for cx in (fields["cx"], AUTHORS_CX_PX)]
+    np.testing.assert_array_equal(depths[0], depths[1])  # Z = fx * B / d: no cx in it
+    points = [point_cloud(depths[0], fields["fx"], cx, fields["cy"])[0] for cx in (fields["cx"], AUTHORS_CX_PX)]
+    shift = (fields["cx"] - AUTHORS_CX_PX) * points[0][:, 2] / fields["fx"]  # x = (u - cx) * Z / fx
+    np.testing.assert_allclose(points[1][:, 0] - points[0][:, 0], shift, rtol=1e-4, atol=1e-4)
