@@ -1,8 +1,9 @@
 """What ``dtd-batch`` runs: its inputs expanded to one task per stereo pair (or per bag), and the manifest.
 
-An input is what ``dtd-infer`` takes: ``LEFT RIGHT`` (files or folders), a pair list, or a bag. With
-``--inputs FILE`` every line is one input, written as its dtd-infer arguments (``left.png right.png``,
-``image_2/ image_3/``, ``--pairs list.txt``, ``--bag drive.bag``), and its outputs go to a subfolder
+An input is what ``dtd-infer`` takes: ``LEFT RIGHT`` (files or folders), an MS2 sequence folder, a pair
+list, or a bag. With ``--inputs FILE`` every line is one input, written as its dtd-infer arguments
+(``left.png right.png``, ``image_2/ image_3/``, ``sync_data/<seq>``, ``--pairs list.txt``,
+``--bag drive.bag``), and its outputs go to a subfolder
 named after it (:func:`input_name`). The manifest (``manifest.jsonl`` in the output folder) holds
 one JSON line per pair done or failed; a second run skips the pairs it records as done.
 """
@@ -42,7 +43,7 @@ class BatchInput:
             return f"--bag {self.bag}"
         if self.pairs is not None:
             return f"--pairs {self.pairs}"
-        return f"{self.left} {self.right}"
+        return f"{self.left} {self.right}" if self.right is not None else str(self.left)
 
 
 def parse_inputs_file(path: str | os.PathLike) -> list[BatchInput]:
@@ -68,8 +69,11 @@ def parse_inputs_file(path: str | os.PathLike) -> list[BatchInput]:
             out.append(BatchInput(**{words[0][2:]: rel(words[1])}))
         elif len(words) == 2 and not any(w.startswith("--") for w in words):
             out.append(BatchInput(left=rel(words[0]), right=rel(words[1])))
+        elif len(words) == 1 and not words[0].startswith("--"):
+            out.append(BatchInput(left=rel(words[0])))  # an MS2 sequence folder (input_pairs checks it)
         else:
-            raise InputError(f"{path}:{n}: expected 'LEFT RIGHT', '--pairs LIST' or '--bag BAG', got {line.strip()!r}")
+            raise InputError(f"{path}:{n}: expected 'LEFT RIGHT', 'SEQ_DIR' (MS2), '--pairs LIST' or '--bag BAG', "
+                             f"got {line.strip()!r}")
     if not out:
         raise InputError(f"--inputs {str(path)!r} holds no input")
     return out

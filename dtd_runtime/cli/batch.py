@@ -1,9 +1,10 @@
 """``dtd-batch``: dtd-infer over many inputs on Ray (extra ``[ray]``), resumable, one engine per actor.
 
     dtd-batch LEFT RIGHT --out-dir DIR [dtd-infer options] [--workers N --threads T] [--address auto]
+    dtd-batch SEQ_DIR --out-dir DIR ...            an MS2 sequence folder, calibrated by its calib.npy
     dtd-batch --pairs LIST --out-dir DIR ...
     dtd-batch --bag IN --left-topic T --right-topic T --out-bag OUT ...
-    dtd-batch --inputs FILE --out-dir DIR ...      one input per line: 'LEFT RIGHT', '--pairs LIST', '--bag BAG'
+    dtd-batch --inputs FILE --out-dir DIR ...      one input per line: 'LEFT RIGHT', 'SEQ_DIR', '--pairs LIST', '--bag BAG'
 
 With one input, DIR holds what dtd-infer writes for it, byte for byte, and ``manifest.jsonl`` (one
 line per pair: input, left, right, files, status, error, latency, worker). With ``--inputs``, each
@@ -30,7 +31,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.prog = "dtd-batch"
     p.description = __doc__.split("\n\n")[0].strip("`")
     g = p.add_argument_group("batch (extra [ray])")
-    g.add_argument("--inputs", metavar="FILE", help="one input per line: 'LEFT RIGHT', '--pairs LIST' or '--bag BAG'")
+    g.add_argument("--inputs", metavar="FILE",
+                   help="one input per line: 'LEFT RIGHT', 'SEQ_DIR' (MS2), '--pairs LIST' or '--bag BAG'")
     g.add_argument("--workers", type=int, default=1, help="actors, each with its own StereoDepth (default 1)")
     g.add_argument("--address", help="an existing Ray cluster: auto or ray://HOST:PORT (default: start a local one)")
     return p
@@ -41,7 +43,7 @@ def _inputs(args: argparse.Namespace):
 
     given = [args.inputs is not None, args.bag is not None, args.pairs is not None, bool(args.left or args.right)]
     if sum(given) != 1:
-        raise UsageError("give one of LEFT RIGHT, --pairs LIST, --bag BAG or --inputs FILE")
+        raise UsageError("give one of LEFT RIGHT, SEQ_DIR (MS2), --pairs LIST, --bag BAG or --inputs FILE")
     if args.inputs is not None:
         return parse_inputs_file(args.inputs), True
     if args.bag is not None:
@@ -70,7 +72,8 @@ def run(args: argparse.Namespace) -> int:
     if not args.out_dir and not (args.out_bag and not several):
         raise UsageError("dtd-batch needs --out-dir DIR (the outputs and manifest.jsonl)")
     require_ray()
-    calibration = infer.calibration_from_args(args)
+    image_inputs = [(i.left, i.right) for i in inputs if i.bag is None]  # a bag is calibrated by its camera_info
+    calibration = infer.calibration_from_args(args, image_inputs, prog="dtd-batch")
     save = parse_save(args.save, calibration is not None)
     out_dir = Path(args.out_dir) if args.out_dir else Path(args.out_bag).parent / (Path(args.out_bag).name + ".batch")
     plan = expand(inputs, out_dir, subfolders=several, out_bag=args.out_bag)

@@ -2,6 +2,8 @@
 
     dtd-infer LEFT RIGHT [options]            one pair
     dtd-infer LEFT_DIR RIGHT_DIR [options]    every file name present in both folders
+    dtd-infer SEQ_DIR [options]               an MS2 sequence folder (sync_data/<seq>): rgb/img_left and
+                                              rgb/img_right matched by id, calibrated by its calib.npy
     dtd-infer --pairs LIST [options]          one "LEFT RIGHT" pair per line (tab or
                                               shell quoting for spaces; relative to LIST)
     dtd-infer --demo [options]                scikit-image's Middlebury motorcycle, offline
@@ -23,6 +25,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import math
 import os
 import sys
 import traceback
@@ -37,11 +40,11 @@ from dtd_runtime.cli.bag import add_bag_arguments, check_bag_arguments, run_bag
 from dtd_runtime.cli.common import (ArgumentParser, add_backend_arguments, check_fast_arguments, fast_choice_line,
                                     providers_from_args, run_cli)
 from dtd_runtime.model.contract import FAST
-from dtd_runtime.errors import DTDError, InputError, OutputError, UsageError, require_extra
+from dtd_runtime.errors import CalibrationError, DTDError, InputError, OutputError, UsageError, require_extra
 from dtd_runtime.io.image import read_image
 from dtd_runtime.limits import DEFAULT_MAX_PIXELS
 from dtd_runtime.io.outputs import DEFAULT_SAVE, SAVE_CHOICES, encode_outputs, parse_save  # noqa: F401 (re-exported)
-from dtd_runtime.io.pairs import Pair, check_stems, input_pairs
+from dtd_runtime.io.pairs import Pair, check_stems, input_pairs, sequence_calibration
 from dtd_runtime.io.files import write_files_atomic
 from dtd_runtime.io.progress import progress_bar, progress_write
 from dtd_runtime.sgm import SGMParams
@@ -57,7 +60,7 @@ DEMO_NUM_DISPARITIES = 80
 
 def build_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(prog="dtd-infer", description="Stereo depth (DTD ONNX model or SGM) for rectified or calibrated pairs.")
-    p.add_argument("left", nargs="?", help="left image, or folder of left images")
+    p.add_argument("left", nargs="?", help="left image, folder of left images, or an MS2 sequence folder (sync_data/<seq>) alone")
     p.add_argument("right", nargs="?", help="right image, or folder of right images")
     p.add_argument("--pairs", metavar="LIST", help="text file, one 'LEFT RIGHT' pair per line")
     p.add_argument("--demo", action="store_true", help="run offline on scikit-image's motorcycle pair and print its error")
@@ -86,8 +89,12 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def calibration_from_args(args: argparse.Namespace) -> StereoCalibration | None:
-    """The calibration the options give (--calib [--calib-right] or --focal/--baseline), or None."""
+def calibration_from_args(args: argparse.Namespace,
+                          inputs: Sequence[tuple[str | None, str | None]] | None = None,
+                          prog: str = "dtd-infer") -> StereoCalibration | None:
+    """The calibration the options give (--calib [--calib-right] or --focal/--baseline); without them the
+    ``calib.npy`` of MS2 sequence inputs (``inputs``: the (left, right) of each image input, default the
+    positional LEFT RIGHT; :func:`sequences_calibration`); else None."""
     if args.calib and (args.focal is not None or args.baseline is not None):
         raise UsageError("give --calib FILE or --focal/--baseline, not both")
     if args.calib_right and not args.calib:
@@ -100,7 +107,35 @@ def calibration_from_args(args: argparse.Namespace) -> StereoCalibration | None:
         raise UsageError("--focal and --baseline must be given together")
     if args.focal is not None:
         return StereoCalibration.from_focal_baseline(args.focal, args.baseline, args.doffs)
-    return None
+    return sequences_calibration([(args.left, args.right)] if inputs is None else inputs, prog)
+
+
+def sequences_calibration(inputs: Sequence[tuple[str | None, str | None]], prog: str = "dtd-infer") -> StereoCalibration | None:
+    """The calibration of image inputs that are all MS2 sequence folders: their ``calib.npy`` (rgb), one
+    for all of them (said on stderr); None when none is a sequence. A mix of sequences and other inputs,
+    or sequences that disagree, is a :class:`UsageError` (one run has one calibration); a missing
+    ``calib.npy`` a :class:`CalibrationError`."""
+    files = [sequence_calibration(left, right) for left, right in inputs]
+    found = [f for f in files if f is not None]
+    if not found:
+        return None
+    if len(found) != len(files):
+        raise UsageError("some inputs are MS2 sequence folders (calibrated by their calib.npy) and some are not; "
+                         "one run has one calibration: give --calib FILE or --focal/--baseline, or run them apart")
+    calibrations = []
+    for path in found:
+        if not path.is_file():
+            raise CalibrationError(f"{path}: no such file; an MS2 sequence folder carries its calibration there "
+                                   "(or give --calib FILE or --focal F --baseline B)")
+        calibrations.append(StereoCalibration.from_file(path))
+    first = calibrations[0]
+    for path, c in zip(found[1:], calibrations[1:]):
+        if not (math.isclose(c.fx, first.fx, rel_tol=1e-9) and math.isclose(c.baseline, first.baseline, rel_tol=1e-9)):
+            raise UsageError(f"{found[0]} (fx {first.fx:g} px, baseline {first.baseline:g} m) and {path} (fx {c.fx:g} px, "
+                             f"baseline {c.baseline:g} m) differ; one run has one calibration: run them apart")
+    print(f"{prog}: calibration from {found[0]}{' and the other sequences' if len(found) > 1 else ''}: "
+          f"fx {first.fx:g} px, baseline {first.baseline:g} m", file=sys.stderr)
+    return first
 
 
 def _pairs(args: argparse.Namespace) -> tuple[list[Pair], list[tuple[str, str]]]:

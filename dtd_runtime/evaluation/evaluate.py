@@ -10,8 +10,9 @@ Methods (:class:`Method`), all scored in one pass on identical GT pixels:
   (one instance per distinct calibration);
 - a folder of precomputed predictions per case: ``<case>_depth.npy`` (metres) or
   ``<case>_disparity.npy`` (px, positive, left-referenced, of the prediction's own width), also
-  ``<case>/<left stem>_<kind>.npy`` and ``<case>/<kind>.npy`` (MS2 cases are ``<seq>/<id>``; a
-  whole-frame prediction is centre-cropped like the GT, :func:`prediction_maps`).
+  ``<case>/<left stem>_<kind>.npy`` and ``<case>/<kind>.npy`` (MS2 cases are ``<seq>/<id>``: what
+  ``dtd-infer sync_data/<seq> --out-dir DIR/<seq>`` writes; a whole-frame prediction is centre-cropped
+  like the GT, :func:`prediction_maps`).
 
 :func:`evaluate_authors_files` scores the authors' format instead: disparities [N, h, w] in their
 units (depth = ``scale_factor`` / (disp + 1e-6)) against GT depths [N, H, W].

@@ -16,7 +16,8 @@ resizes it back to 384 x 640, so depth is fx * B / d with fx of the full-resolut
 in full-resolution pixels: the same depth as fx/2 * B / (d/2) at half resolution. SGM matches the
 crop at full resolution. Neither scaling K by 0.5 nor the cx override changes any depth: depth from
 disparity uses fx and the baseline only, never cx. The override would matter only where cx is used
-(a point cloud, a warp); the evaluation uses neither.
+(a point cloud, a warp); the evaluation uses neither, and ``dtd-infer`` on a sequence keeps the
+file's own cx (and the whole uncropped frame).
 """
 
 from __future__ import annotations

@@ -1,8 +1,10 @@
 """Stereo pairs of image files: a pair list, two folders, the stems their outputs are named by.
 
 ``dtd-infer`` and ``dtd-batch`` take the same inputs: LEFT RIGHT files, LEFT_DIR RIGHT_DIR folders
-(every file name present in both) or a ``--pairs`` list (one "LEFT RIGHT" pair per line, tab or
-shell quoting for spaces, paths relative to the list).
+(every file name present in both), an MS2 sequence folder ``sync_data/<seq>`` alone (its
+``rgb/img_left`` and ``rgb/img_right``, matched by id, :mod:`dtd_runtime.io.ms2`; its ``calib.npy``:
+:func:`sequence_calibration`) or a ``--pairs`` list (one "LEFT RIGHT" pair per line, tab or shell
+quoting for spaces, paths relative to the list).
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from dtd_runtime.errors import InputError, UsageError
+from dtd_runtime.io import ms2
 
 IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".bmp", ".pgm", ".ppm", ".pnm", ".tif", ".tiff", ".webp"}
 
@@ -56,8 +59,13 @@ def input_pairs(left: str | None, right: str | None, pair_list: str | None) -> t
         if left or right:
             raise UsageError("give LEFT RIGHT or --pairs LIST, not both")
         return read_pair_list(pair_list), []
+    if left and not right:
+        if not ms2.is_sequence(left):
+            raise UsageError(f"{left!r} alone is not an MS2 sequence folder (expected rgb/img_left and rgb/img_right "
+                             "in it); give LEFT RIGHT images (or folders) or --pairs LIST")
+        left, right = (str(d) for d in ms2.image_dirs(left))
     if not left or not right:
-        raise UsageError("give LEFT RIGHT images (or folders), --pairs LIST or --demo")
+        raise UsageError("give LEFT RIGHT images (or folders), an MS2 sequence folder, --pairs LIST or --demo")
     lp, rp = Path(left), Path(right)
     if lp.is_dir() != rp.is_dir():
         raise UsageError(f"{left!r} and {right!r} must both be files or both be folders")
@@ -70,6 +78,13 @@ def input_pairs(left: str | None, right: str | None, pair_list: str | None) -> t
     unmatched = [(str(lefts.get(n) or rights[n]), "no image of that name in the other folder")
                  for n in sorted(set(lefts) ^ set(rights))]
     return [Pair(lefts[n], rights[n]) for n in names], unmatched
+
+
+def sequence_calibration(left: str | None, right: str | None) -> Path | None:
+    """The ``calib.npy`` path of an input that is an MS2 sequence folder alone (it need not exist), else None."""
+    if left and not right and ms2.is_sequence(left):
+        return Path(left) / ms2.CALIB_FILE
+    return None
 
 
 def check_stems(pairs: list[Pair]) -> None:

@@ -1,4 +1,5 @@
-"""KAIST MS2: the safe calib.npy reader and the dtd-eval layout (split, crop, units, bad files, SGM by hand).
+"""KAIST MS2: the safe calib.npy reader, the dtd-eval layout (split, crop, units, bad files, SGM by hand),
+and dtd-infer / dtd-batch on a sequence folder.
 
 The fixture (:func:`dtd_testing.ms2.write_ms2`) is a ray-cast rectified pair: fx 600 px, baseline
 0.3 m (stored as T_rgbR = -300 mm), planes at 3, 8 and 20 m, sparse GT (30 % of the pixels).
@@ -20,7 +21,8 @@ import pytest
 from dtd_runtime.calibration import StereoCalibration
 from dtd_runtime.calibration.formats import load_calib_npy, read_ms2
 from dtd_runtime.cli.eval import main as eval_main
-from dtd_runtime.errors import EXIT_CODES, CalibrationError
+from dtd_runtime.cli.infer import main as infer_main
+from dtd_runtime.errors import EXIT_CODES, CalibrationError, UsageError
 from dtd_runtime.evaluation import Method, discover, evaluate
 from dtd_testing import ms2 as fixture
 
@@ -317,3 +319,105 @@ def test_the_authors_cx_override_changes_no_depth_only_points(ms2_root):
     points = [point_cloud(depths[0], fields["fx"], cx, fields["cy"])[0] for cx in (fields["cx"], AUTHORS_CX_PX)]
     shift = (fields["cx"] - AUTHORS_CX_PX) * points[0][:, 2] / fields["fx"]  # x = (u - cx) * Z / fx
     np.testing.assert_allclose(points[1][:, 0] - points[0][:, 0], shift, rtol=1e-4, atol=1e-4)
+
+
+# --------------------------------------------------------------------------- dtd-infer / dtd-batch on a sequence
+
+
+@pytest.fixture()
+def no_model(monkeypatch, tmp_path):
+    monkeypatch.delenv("DTD_MODEL", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "empty-cache"))
+
+
+def test_dtd_infer_runs_a_sequence_folder_with_its_calib_npy(ms2_root, tmp_path, capsys, no_model):
+    seq = ms2_root / "sync_data" / "night_a"
+    out = tmp_path / "out"
+    assert infer_main([str(seq), "--backend", "sgm", "--out-dir", str(out), "--no-progress"]) == 0
+    captured = capsys.readouterr()
+    assert f"calibration from {seq / 'calib.npy'}: fx 600 px, baseline 0.3 m" in captured.err
+    assert captured.out.count("640x480") == 2  # the whole frame: dtd-infer does not crop
+    for frame in ("000000", "000001"):
+        disp, depth = np.load(out / f"{frame}_disparity.npy"), np.load(out / f"{frame}_depth.npy")
+        valid = disp > 0
+        assert disp.shape == (480, 640) and valid.mean() > 0.5
+        np.testing.assert_allclose(depth[valid], FX * 0.3 / disp[valid], rtol=1e-5)
+    assert infer_main([str(seq), "--backend", "sgm", "--focal", "100", "--baseline", "1", "--out-dir", str(tmp_path / "o2"),
+                       "--no-progress", "--save", "npy,depth"]) == 0  # the options win over calib.npy
+    disp, depth = np.load(tmp_path / "o2" / "000000_disparity.npy"), np.load(tmp_path / "o2" / "000000_depth.npy")
+    np.testing.assert_allclose(depth[disp > 0], 100.0 / disp[disp > 0], rtol=1e-5)
+    assert "calibration from" not in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("damage, code, message", [
+    ("missing", "calibration", "calib.npy: no such file"),
+    ("malicious", "calibration", "is not allowed"),
+    ("not_a_sequence", "usage", "is not an MS2 sequence folder"),
+])
+def test_dtd_infer_on_a_bad_sequence_is_one_line(root_copy, tmp_path, capsys, no_model, damage, code, message):
+    seq = root_copy / "sync_data" / "night_a"
+    marker = tmp_path / "marker"
+    if damage == "missing":
+        (seq / "calib.npy").unlink()
+    elif damage == "malicious":
+        np.save(seq / "calib.npy", {"K_rgbL": _Payload(open, (str(marker), "w"))}, allow_pickle=True)
+    else:
+        seq = seq / "rgb"
+    out = tmp_path / "out"
+    assert infer_main([str(seq), "--backend", "sgm", "--out-dir", str(out)]) == EXIT_CODES[code]
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0] and "Traceback" not in err[0]
+    assert damage == "not_a_sequence" or str(seq / "calib.npy") in err[0]
+    assert not out.exists() and not marker.exists()
+
+
+def test_dtd_batch_plans_a_sequence_and_its_calibration(ms2_root, tmp_path, capsys):
+    from dtd_runtime.batch import BatchInput, expand, parse_inputs_file
+    from dtd_runtime.cli import batch, infer
+
+    seq_a, seq_b = ms2_root / "sync_data" / "night_a", ms2_root / "sync_data" / "day_b"
+    lst = tmp_path / "inputs.txt"
+    lst.write_text(f"{seq_a}\n{seq_b}\n")
+    inputs = parse_inputs_file(lst)
+    assert inputs == [BatchInput(left=str(seq_a)), BatchInput(left=str(seq_b))]
+    plan = expand(inputs, tmp_path / "out", subfolders=True)
+    assert [(Path(t.left).parent.name, Path(t.right).parent.name, t.stem) for t in plan.pairs] == \
+        [("img_left", "img_right", "000000"), ("img_left", "img_right", "000001")] * 2
+    args = batch.build_parser().parse_args(["--inputs", str(lst), "--out-dir", str(tmp_path / "out")])
+    calib = infer.calibration_from_args(args, [(i.left, i.right) for i in inputs], prog="dtd-batch")
+    assert (calib.fx, calib.baseline) == (FX, pytest.approx(0.3))
+    assert "dtd-batch: calibration from" in capsys.readouterr().err
+    with pytest.raises(UsageError, match="some inputs are MS2 sequence folders"):
+        infer.calibration_from_args(args, [(str(seq_a), None), (str(seq_a / "rgb" / "img_left"), str(seq_a / "rgb" / "img_right"))])
+
+
+def test_dtd_batch_refuses_sequences_with_different_calibrations(root_copy):
+    from dtd_runtime.cli import infer
+
+    seqs = [root_copy / "sync_data" / s for s in ("night_a", "day_b")]
+    np.save(seqs[1] / "calib.npy", fixture.calib_dict(baseline_m=0.25), allow_pickle=True)
+    args = infer.build_parser().parse_args([])
+    with pytest.raises(UsageError, match="differ; one run has one calibration"):
+        infer.calibration_from_args(args, [(str(s), None) for s in seqs])
+
+
+def test_dtd_batch_on_a_sequence_writes_dtd_infers_bytes(ms2_root, tmp_path, capsys, no_model):
+    pytest.importorskip("ray")
+    import ray
+
+    from dtd_runtime.batch.run import init_ray
+    from dtd_runtime.cli.batch import main as batch_main
+
+    seq = ms2_root / "sync_data" / "night_a"
+    common = [str(seq), "--backend", "sgm", "--save", "npy,depth", "--no-progress"]
+    assert infer_main([*common, "--out-dir", str(tmp_path / "infer")]) == 0
+    init_ray(None, num_cpus=3)
+    try:
+        assert batch_main([*common, "--out-dir", str(tmp_path / "batch"), "--threads", "1"]) == 0
+    finally:
+        ray.shutdown()
+    names = sorted(p.name for p in (tmp_path / "infer").iterdir())
+    assert names == ["000000_depth.npy", "000000_disparity.npy", "000001_depth.npy", "000001_disparity.npy"]
+    for name in names:
+        assert (tmp_path / "batch" / name).read_bytes() == (tmp_path / "infer" / name).read_bytes()
+    assert "2 pairs done, 0 failed" in capsys.readouterr().out
