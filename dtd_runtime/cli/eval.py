@@ -17,7 +17,9 @@ KAIST MS2 (``sync_data/`` + ``proj_depth/``; ``--split``, default ``test_night_l
 GT centre-cropped to 384 x 640): :mod:`dtd_runtime.evaluation.datasets`.
 
 Outputs: the table on stdout, ``--json``, ``--csv``, ``--plot`` (PNG: GT histogram over the bins and
-per-bin error curves per method; needs the ``[plot]`` extra). Errors are one line on stderr with the
+per-bin error curves per method; needs the ``[plot]`` extra). ``--paper robotcar|ms2`` adds the
+paper's published Table I / II rows under ours, labelled "published" (in the JSON under
+``published``; :mod:`dtd_runtime.evaluation.paper`); alone, it prints just those. Errors are one line on stderr with the
 exit code of their class (:mod:`dtd_runtime.errors`); ``--debug`` adds tracebacks. The work is done by
 :mod:`dtd_runtime.evaluation` and :mod:`dtd_runtime.evaluation.reporting`.
 """
@@ -39,7 +41,8 @@ from dtd_runtime.model.contract import FAST, PRECISIONS
 from dtd_runtime.errors import UsageError
 from dtd_runtime.evaluation.evaluate import EvaluationResult, Method, evaluate, evaluate_authors_files, unique_names
 from dtd_runtime.evaluation.metrics import AGGREGATIONS, AUTHORS_SCALE_FACTOR, EvalSettings
-from dtd_runtime.evaluation.reporting import check_plot_path, format_table, write_reports
+from dtd_runtime.evaluation.paper import TABLES, published_table
+from dtd_runtime.evaluation.reporting import check_plot_path, format_published, format_table, write_reports
 
 LOG = logging.getLogger("dtd_runtime.cli.eval")
 #: precisions only OpenVINO runs: ``--precision bf16`` evaluates the model on OpenVINO
@@ -69,6 +72,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=2, help="CPU threads for --model / --backend (default %(default)s)")
     add_precision_arguments(p)
     add_provider_arguments(p)
+    p.add_argument("--paper", choices=TABLES,
+                   help="also print the paper's published rows (Table I: robotcar, Table II: ms2), labelled, "
+                   "under ours; alone: only those")
     p.add_argument("--json", metavar="OUT.json", help="write every number as JSON")
     p.add_argument("--csv", metavar="OUT.csv", help="write the U/W rows and the per-bin rows as CSV")
     p.add_argument("--plot", metavar="OUT.png", help='write the GT histogram and per-bin error curves (PNG; pip install "dtd-runtime[plot]")')
@@ -131,12 +137,18 @@ def run(args: argparse.Namespace) -> int:
     EvalSettings(min_depth=args.min_depth, max_depth=args.max_depth, bins=args.bins)  # bad ranges before anything else
     if args.threads < 1:
         raise UsageError(f"--threads must be >= 1, got {args.threads}")
+    published = published_table(args.paper) if args.paper else None
+    if published is not None and not (args.data or args.pred or args.model or args.backend or args.gt):
+        if args.json or args.csv or args.plot:
+            raise UsageError("--paper alone prints the published rows; --json, --csv and --plot need an evaluation")
+        print(format_published(published))
+        return 0
     if args.plot:
         check_plot_path(args.plot)  # before a long evaluation, not after
     started = time.perf_counter()
     result = _evaluate(args)
-    print(format_table(result.report))
-    write_reports(result, json_path=args.json, csv_path=args.csv, plot_path=args.plot)
+    print(format_table(result.report, published))
+    write_reports(result, json_path=args.json, csv_path=args.csv, plot_path=args.plot, published=published)
     LOG.debug("done in %.1f s", time.perf_counter() - started)
     return 0
 

@@ -3,7 +3,8 @@
 :func:`evaluate` scores one or more :class:`Method` s on the same pixels of a :class:`Dataset`
 (:func:`discover` finds case folders, KITTI, RobotCar and MS2 layouts); :mod:`.metrics` holds the
 metrics themselves, exact against the authors' code; :mod:`.reporting` writes tables, JSON, CSV
-and plots; :mod:`.robotcar` and :mod:`.ms2` the authors' RobotCar and MS2 conventions.
+and plots; :mod:`.robotcar` and :mod:`.ms2` the authors' RobotCar and MS2 conventions;
+:mod:`.paper` the paper's published Tables I and II (``dtd-eval --paper``).
 """
 
 from dtd_runtime.evaluation.datasets import Case, Dataset, discover

@@ -1,7 +1,10 @@
 """Reports of an evaluation: the text table, JSON, CSV and the plot (matplotlib, optional extra ``[plot]``).
 
-- :func:`format_table`: what ``dtd-eval`` prints;
-- :func:`report_dict`: every number as plain JSON types (no NaN: empty bins are null);
+- :func:`format_table`: what ``dtd-eval`` prints; with a published table of the paper
+  (:mod:`dtd_runtime.evaluation.paper`, ``--paper``) its rows follow ours, in a block of their own
+  labelled "published" (:func:`format_published`);
+- :func:`report_dict`: every number as plain JSON types (no NaN: empty bins are null); the published
+  rows, when given, under their own key ``published``;
 - :func:`format_csv`: U, W and per-bin rows, with the disparity metrics on the U row;
 - :func:`render_plot`: PNG bytes of (a) the share of GT pixels per depth bin and per-bin curves of
   ``abs_rel`` and ``rmse`` per method (Figure 3 of the paper); needs matplotlib (imported on use,
@@ -23,6 +26,7 @@ import numpy as np
 from dtd_runtime.errors import UsageError, require_extra
 from dtd_runtime.io.files import write_bytes_atomic
 from dtd_runtime.evaluation.metrics import DISPARITY_METRIC_NAMES, METRIC_NAMES, EvalSettings, EvaluationReport, MethodResult
+from dtd_runtime.evaluation.paper import CITATION, PAPER_SETTINGS, PublishedTable
 
 if TYPE_CHECKING:
     from dtd_runtime.evaluation.evaluate import EvaluationResult
@@ -45,12 +49,22 @@ def _disparity_cells(m: MethodResult, row: str) -> str:
     return " ".join(f"{m.disparity[k]:8.4f}" for k in DISPARITY_METRIC_NAMES)
 
 
-def format_table(report: EvaluationReport) -> str:
-    """The text table: one U and one W row per method, then notes (disparity metrics, empty bins, skipped)."""
+#: what follows a published method's name in the table
+PUBLISHED_SUFFIX = " (published)"
+
+
+def _metric_head(width: int) -> str:
+    return f"{'':2} {'method':<{width}} | " + " ".join(f"{x:>8}" for x in METRIC_LABELS[:4]) + " | " + \
+        " ".join(f"{x:>9}" for x in METRIC_LABELS[4:])
+
+
+def format_table(report: EvaluationReport, published: PublishedTable | None = None) -> str:
+    """The text table: one U and one W row per method, then notes (disparity metrics, empty bins, skipped);
+    then, with ``published``, the paper's rows in the same columns (:func:`format_published`)."""
     s = report.settings
-    width = max([len(m.method) for m in report.methods] + [6])
-    head = f"{'':2} {'method':<{width}} | " + " ".join(f"{x:>8}" for x in METRIC_LABELS[:4]) + " | " + \
-        " ".join(f"{x:>9}" for x in METRIC_LABELS[4:]) + " | coverage | " + " ".join(f"{x:>8}" for x in DISPARITY_LABELS)
+    width = max([len(m.method) for m in report.methods] + [6] +
+                [len(r.method) + len(PUBLISHED_SUFFIX) for r in (published.rows if published else ())])
+    head = _metric_head(width) + " | coverage | " + " ".join(f"{x:>8}" for x in DISPARITY_LABELS)
     lines = [
         f"dtd-eval: {report.images} images, GT depth in ({s.min_depth:g}, {s.max_depth:g}) m, "
         f"{s.bins} bins of {s.max_depth / s.bins:g} m, W aggregation: {report.aggregation}, invalid predictions: "
@@ -70,14 +84,40 @@ def format_table(report: EvaluationReport) -> str:
         lines.append("empty bins, left out of W: " + ", ".join(_bin_label(s, b) for b in empty))
     if report.skipped:
         lines.append(f"skipped: {len(report.skipped)} (" + "; ".join(n for n, _ in report.skipped) + ")")
+    if published is not None:
+        lines += ["", format_published(published, width, report)]
+    return "\n".join(lines)
+
+
+def format_published(table: PublishedTable, width: int = 0, report: EvaluationReport | None = None) -> str:
+    """The paper's rows of ``table`` in :func:`format_table`'s columns (method column ``width`` wide at
+    least), under a line saying where they come from; "-" where the paper printed no value. With
+    ``report``: a note when its settings are not the paper's (the rows then do not compare)."""
+    width = max([width, 6] + [len(r.method) + len(PUBLISHED_SUFFIX) for r in table.rows])
+    head = _metric_head(width)
+    lines = [f"published: {table.caption} As printed in {CITATION}, not computed here.", head, "-" * len(head)]
+    for r in table.rows:
+        cells = [f"{'-':>{w}}" if r.values[k] is None else f"{r.values[k]:{w}.3f}"
+                 for k, w in zip(METRIC_NAMES, (8, 8, 8, 8, 9, 9, 9))]
+        lines.append(f"{r.metric:2} {r.method + PUBLISHED_SUFFIX:<{width}} | " + " ".join(cells[:4]) + " | " + " ".join(cells[4:]))
+    if report is not None:
+        s = report.settings
+        ours = {"min_depth": s.min_depth, "max_depth": s.max_depth, "bins": s.bins, "aggregation": report.aggregation}
+        differ = [f"{k} {ours[k]:g}" if not isinstance(ours[k], str) else f"{k} {ours[k]}"
+                  for k in PAPER_SETTINGS if ours[k] != PAPER_SETTINGS[k]]
+        if differ:
+            lines.append(f"note: this run's {', '.join(differ)} differ from the paper's (1e-3 < depth < 50 m, 10 bins, "
+                         "W by dataset-bins): the published rows do not compare with the rows above")
     return "\n".join(lines)
 
 
 def report_dict(report: EvaluationReport, other: EvaluationReport | None = None,
-                runs: Mapping[str, Mapping] | None = None) -> dict:
+                runs: Mapping[str, Mapping] | None = None, published: PublishedTable | None = None) -> dict:
     """Every number of the report as plain JSON types (no NaN: empty bins are null); ``runs``
     (``EvaluationResult.runs``): what each method ran, its ``run`` entry (with ``fast``: the
-    configuration ``precision="fast"`` chose and its contract figures)."""
+    configuration ``precision="fast"`` chose and its contract figures); ``published``: the paper's
+    rows, under the key ``published`` (:meth:`~dtd_runtime.evaluation.paper.PublishedTable.to_dict`),
+    never in ``methods``."""
     s = report.settings
     by_method = {m.method: m for m in other.methods} if other is not None else {}
     methods = []
@@ -112,6 +152,7 @@ def report_dict(report: EvaluationReport, other: EvaluationReport | None = None,
         "gt_histogram": [int(c) for c in report.gt_histogram],
         "skipped": [{"image": n, "reason": r} for n, r in report.skipped],
         "methods": methods,
+        **({"published": published.to_dict()} if published is not None else {}),
     }
 
 
@@ -175,12 +216,14 @@ def check_plot_path(path: str | os.PathLike) -> None:
 
 
 def write_reports(result: "EvaluationResult", *, json_path: str | os.PathLike | None = None,
-                  csv_path: str | os.PathLike | None = None, plot_path: str | os.PathLike | None = None) -> None:
-    """Write the requested reports of ``result`` (JSON with both aggregations); each file atomically,
-    all encoded before the first is written."""
+                  csv_path: str | os.PathLike | None = None, plot_path: str | os.PathLike | None = None,
+                  published: PublishedTable | None = None) -> None:
+    """Write the requested reports of ``result`` (JSON with both aggregations, and ``published`` under its
+    own key); each file atomically, all encoded before the first is written."""
     outputs = []
     if json_path:
-        outputs.append((json_path, json.dumps(report_dict(result.report, result.other, result.runs), indent=1, allow_nan=False).encode() + b"\n"))
+        body = report_dict(result.report, result.other, result.runs, published)
+        outputs.append((json_path, json.dumps(body, indent=1, allow_nan=False).encode() + b"\n"))
     if csv_path:
         outputs.append((csv_path, format_csv(result.report).encode()))
     if plot_path:

@@ -1,5 +1,5 @@
 """KAIST MS2: the safe calib.npy reader, the dtd-eval layout (split, crop, units, bad files, SGM by hand),
-and dtd-infer / dtd-batch on a sequence folder.
+``--paper``, and dtd-infer / dtd-batch on a sequence folder.
 
 The fixture (:func:`dtd_testing.ms2.write_ms2`) is a ray-cast rectified pair: fx 600 px, baseline
 0.3 m (stored as T_rgbR = -300 mm), planes at 3, 8 and 20 m, sparse GT (30 % of the pixels).
@@ -24,8 +24,12 @@ from dtd_runtime.cli.eval import main as eval_main
 from dtd_runtime.cli.infer import main as infer_main
 from dtd_runtime.errors import EXIT_CODES, CalibrationError, UsageError
 from dtd_runtime.evaluation import Method, discover, evaluate
+from dtd_runtime.evaluation.metrics import METRIC_NAMES
+from dtd_runtime.evaluation.paper import PAPER_TABLES_FILE, TABLES, published_table
 from dtd_testing import ms2 as fixture
+from tests.fixtures import SHARED
 
+REPO = Path(__file__).resolve().parents[2]
 FX, B = fixture.FX_PX, fixture.BASELINE_M
 CROP = slice(48, 432)  # the centre 384 of 480 rows
 
@@ -319,6 +323,64 @@ def test_the_authors_cx_override_changes_no_depth_only_points(ms2_root):
     points = [point_cloud(depths[0], fields["fx"], cx, fields["cy"])[0] for cx in (fields["cx"], AUTHORS_CX_PX)]
     shift = (fields["cx"] - AUTHORS_CX_PX) * points[0][:, 2] / fields["fx"]  # x = (u - cx) * Z / fx
     np.testing.assert_allclose(points[1][:, 0] - points[0][:, 0], shift, rtol=1e-4, atol=1e-4)
+
+
+# --------------------------------------------------------------------------- --paper
+
+
+def test_the_published_columns_are_our_metric_names():
+    assert TABLES == ("robotcar", "ms2")
+    robotcar, ms2 = (published_table(t) for t in TABLES)
+    assert robotcar.columns == METRIC_NAMES
+    assert ms2.columns == ("abs_rel", "rmse", "a1", "a3")
+    sgm_u = next(r for r in ms2.rows if r.metric == "U" and r.method == "SGM")
+    assert sgm_u.values["abs_rel"] == 0.185 and sgm_u.values["a3"] == 0.968 and sgm_u.values["sq_rel"] is None
+    assert [r.metric for r in robotcar.rows] == ["U"] * 5 + ["W"] * 5
+    with pytest.raises(UsageError, match="expected one of robotcar, ms2"):
+        published_table("kitti")
+
+
+def test_the_package_carries_the_shared_tables():
+    assert '"dtd_runtime.evaluation" = ["paper_tables.json"]' in (REPO / "pyproject.toml").read_text()
+    shared = SHARED / "paper" / "dtd_icra2024_tables.json"
+    if not shared.is_file():
+        pytest.skip(f"no {shared} to compare with")
+    assert json.loads(PAPER_TABLES_FILE.read_text()) == json.loads(shared.read_text())
+
+
+def test_paper_ms2_prints_the_published_rows_apart_from_ours(ms2_root, tmp_path, capsys):
+    preds = _true_depth_predictions(tmp_path / "dtd")
+    out = tmp_path / "r.json"
+    assert eval_main(["--data", str(ms2_root), "--pred", str(preds), "--paper", "ms2", "--json", str(out)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    ours = [i for i, line in enumerate(lines) if line.startswith(("U  dtd ", "W  dtd "))]
+    head = next(i for i, line in enumerate(lines) if line.startswith("published: Table II"))
+    published = [line for line in lines[head:] if line.startswith(("U ", "W "))]
+    assert len(ours) == 2 and max(ours) < head
+    assert len(published) == 10 and all("(published)" in line for line in published)
+    sgm = next(line for line in published if line.startswith("U  SGM (published)")).split("|")
+    assert sgm[1].split() == ["0.185", "-", "6.106", "-"] and sgm[2].split() == ["0.773", "-", "0.968"]
+    assert "As printed in Vankadari et al., ICRA 2024, not computed here." in lines[head]
+    assert not any(line.startswith("note:") for line in lines)  # the paper's settings
+    report = json.loads(out.read_text())
+    assert [m["method"] for m in report["methods"]] == ["dtd"]  # never mixed into ours
+    table = report["published"]
+    assert table["table"] == "ms2" and table["label"] == "published" and "@inproceedings" in table["bibtex"]
+    row = table["rows"][0]
+    assert row == {"metric": "U", "method": "SGM", "values": {"abs_rel": 0.185, "sq_rel": None, "rmse": 6.106,
+                                                               "rmse_log": None, "a1": 0.773, "a2": None, "a3": 0.968}}
+
+
+def test_paper_alone_and_with_other_settings(ms2_root, tmp_path, capsys):
+    assert eval_main(["--paper", "robotcar"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("published: Table I") and out.count("(published)") == 10 and "dtd-eval:" not in out
+    assert eval_main(["--paper", "ms2", "--json", str(tmp_path / "r.json")]) == EXIT_CODES["usage"]
+    assert not (tmp_path / "r.json").exists()
+    capsys.readouterr()
+    preds = _true_depth_predictions(tmp_path / "dtd")
+    assert eval_main(["--data", str(ms2_root), "--pred", str(preds), "--paper", "ms2", "--max-depth", "40"]) == 0
+    assert "note: this run's max_depth 40 differ from the paper's" in capsys.readouterr().out
 
 
 # --------------------------------------------------------------------------- dtd-infer / dtd-batch on a sequence
