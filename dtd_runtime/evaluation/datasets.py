@@ -309,32 +309,39 @@ def _ms2_sequences(root: Path, split_file: Path | None) -> list[str]:
 
 
 def _discover_ms2(root: Path, split_file: Path | None) -> Dataset:
-    from dtd_runtime.calibration.formats import read_ms2  # lazy: the runtime owns calibration parsing
-
     cases, skipped = [], []
     for seq in _ms2_sequences(root, split_file):
         seq_dir = root / ms2_layout.SYNC_DATA / seq
-        if not ms2_layout.is_sequence(seq_dir):
+        if Path(seq).name != seq or seq in (".", ".."):
+            _skip(skipped, seq, "not a sequence name (a folder name in sync_data/, no path)")
+        elif not ms2_layout.is_sequence(seq_dir):
             _skip(skipped, seq, f"no sequence folder {seq_dir} (with rgb/img_left and rgb/img_right)")
-            continue
-        left_dir, right_dir = ms2_layout.image_dirs(seq_dir)
-        lefts = sorted(left_dir.glob("*.png"))
-        try:
-            calib = read_ms2(seq_dir / ms2_layout.CALIB_FILE)
-        except CalibrationError as exc:
-            _skip(skipped, seq, f"{exc}; its {len(lefts)} frames skipped")
-            continue
-        gt_dir = ms2_layout.gt_dir(root, seq)
-        for left in lefts:
-            name, right, gt = f"{seq}/{left.stem}", right_dir / left.name, gt_dir / left.name
-            if not right.is_file():
-                _skip(skipped, name, f"no right image {right}")
-            elif not gt.is_file():
-                _skip(skipped, name, f"no GT depth {gt}")
-            else:
-                cases.append(Case(name, left, right, gt, "png_u16_depth_div256", None, None, calib["fx"],
-                                  calib["baseline"], 0.0, 1.0, ms2.CROP_SIZE))
+        else:
+            _add_sequence(root, seq, seq_dir, cases, skipped)
     return Dataset(root, "ms2", tuple(cases), tuple(skipped))
+
+
+def _add_sequence(root: Path, seq: str, seq_dir: Path, cases: list, skipped: list) -> None:
+    """The frames of one MS2 sequence appended to ``cases`` as cases, or to ``skipped``."""
+    from dtd_runtime.calibration.formats import read_ms2  # lazy: the runtime owns calibration parsing
+
+    left_dir, right_dir = ms2_layout.image_dirs(seq_dir)
+    lefts = sorted(left_dir.glob("*.png"))
+    try:
+        calib = read_ms2(seq_dir / ms2_layout.CALIB_FILE)
+    except CalibrationError as exc:
+        _skip(skipped, seq, f"{exc}; its {len(lefts)} frames skipped")
+        return
+    gt_dir = ms2_layout.gt_dir(root, seq)
+    for left in lefts:
+        name, right, gt = f"{seq}/{left.stem}", right_dir / left.name, gt_dir / left.name
+        if not right.is_file():
+            _skip(skipped, name, f"no right image {right}")
+        elif not gt.is_file():
+            _skip(skipped, name, f"no GT depth {gt}")
+        else:
+            cases.append(Case(name, left, right, gt, "png_u16_depth_div256", None, None, calib["fx"],
+                              calib["baseline"], 0.0, 1.0, ms2.CROP_SIZE))
 
 
 def discover(root: str | Path, *, gt_file: str | Path | None = None, split_file: str | Path | None = None) -> Dataset:

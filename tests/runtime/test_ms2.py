@@ -193,10 +193,11 @@ def test_without_a_split_file_every_sequence_is_evaluated_and_said(root_copy, ca
     assert "no test_night_list.txt: evaluating every sequence in sync_data/ (2)" in caplog.text
 
 
-def test_a_split_sequence_that_is_missing_is_skipped(root_copy):
-    (root_copy / "s.txt").write_text("night_a\n# a comment\nnope\n\n")
+def test_a_split_sequence_that_is_missing_or_a_path_is_skipped(root_copy):
+    (root_copy / "s.txt").write_text("night_a\n# a comment\nnope\n\n../sync_data/day_b\n")
     dataset = discover(root_copy, split_file="s.txt")
-    assert len(dataset.cases) == 2 and [n for n, _ in dataset.skipped] == ["nope"]
+    assert len(dataset.cases) == 2 and [n for n, _ in dataset.skipped] == ["nope", "../sync_data/day_b"]
+    assert "not a sequence name" in dataset.skipped[1][1]
     with pytest.raises(Exception, match="no such file"):
         discover(root_copy, split_file="absent.txt")
 
