@@ -2,7 +2,8 @@
 
 Pairs go through three stages, one Ray Data dataset:
 
-1. ``map`` tasks read and decode both images (:func:`_decode`);
+1. ``map`` tasks read and decode both images (:func:`_decode`), fused by Ray Data into the actors of stage 2
+   (the same remote arguments), so that decoded images stay in the actor's process;
 2. an actor pool of ``workers`` actors runs StereoDepth, one engine per actor, the model loaded
    once per actor, ``threads`` CPUs each (:class:`_Predict`);
 3. ``map`` tasks encode the outputs (the bytes ``dtd-infer`` writes for that pair) and write them
@@ -35,7 +36,8 @@ from dtd_runtime.errors import DTDError, InputError, OutputError, UsageError, re
 
 log = logging.getLogger(__name__)
 
-#: logical CPUs of a decode or write task: they must fit beside engines that hold every CPU of a machine
+#: logical CPUs of a write task (or a bag's planning and merging): they must fit beside engines that hold
+#: every CPU of a machine
 IO_CPUS = 0.25
 
 
@@ -291,6 +293,22 @@ def _run_bags(ray: Any, bags: Sequence[Any], plans: Mapping[str, Any], engine: M
 
 
 # ---- the driver
+def pair_dataset(rows: Sequence[Mapping[str, Any]], *, engine: Mapping[str, Any], save: Sequence[str],
+                 calibration: Any, workers: int, threads: int, max_pixels: int, ply_binary: bool) -> Any:
+    """The Ray Data dataset of the three stages (module docstring) over pair ``rows`` (:func:`task_row`)."""
+    import ray
+
+    ds = ray.data.from_items(list(rows), override_num_blocks=max(1, len(rows)))
+    # the actors' CPUs: Ray Data fuses the decode into the actor stage (remote arguments alike), so the
+    # decoded images never cross the object store
+    ds = ds.map(_decode, fn_kwargs={"max_pixels": max_pixels}, num_cpus=threads)
+    ds = ds.map_batches(_Predict, batch_size=1, compute=ray.data.ActorPoolStrategy(size=workers),
+                        num_cpus=threads, fn_constructor_kwargs={"engine": engine, "keep_rgb": "ply" in save},
+                        batch_format="numpy")
+    return ds.map(_write, fn_kwargs={"save": tuple(save), "calibration": calibration, "ply_binary": ply_binary},
+                  num_cpus=IO_CPUS)
+
+
 def run_plan(plan: Plan, out_dir: Path, *, engine: Mapping[str, Any], save: Sequence[str], calibration: Any = None,
              workers: int = 1, threads: int = 2, address: str | None = None, max_pixels: int,
              ply_binary: bool = True, bag_options: Mapping[str, Any] | None = None, part_pairs: int | None = None,
@@ -345,13 +363,8 @@ def run_plan(plan: Plan, out_dir: Path, *, engine: Mapping[str, Any], save: Sequ
         plans = {t.key: ray.remote(num_cpus=IO_CPUS, max_retries=3)(_plan_bag).remote(
             task_row(t), bag_options or {}, part_pairs, workers) for t in bags}
         if pairs:
-            ds = ray.data.from_items([task_row(t) for t in pairs], override_num_blocks=max(1, len(pairs)))
-            ds = ds.map(_decode, fn_kwargs={"max_pixels": max_pixels}, num_cpus=IO_CPUS)
-            ds = ds.map_batches(_Predict, batch_size=1, compute=ray.data.ActorPoolStrategy(size=workers),
-                                num_cpus=threads, fn_constructor_kwargs={"engine": engine, "keep_rgb": "ply" in save},
-                                batch_format="numpy")
-            ds = ds.map(_write, fn_kwargs={"save": tuple(save), "calibration": calibration, "ply_binary": ply_binary},
-                        num_cpus=IO_CPUS)
+            ds = pair_dataset([task_row(t) for t in pairs], engine=engine, save=save, calibration=calibration,
+                              workers=workers, threads=threads, max_pixels=max_pixels, ply_binary=ply_binary)
             for row in ds.iter_rows():
                 record(dict(row))
         _run_bags(ray, bags, plans, engine, workers, threads, record, on_progress)

@@ -182,9 +182,9 @@ def test_usage_errors(tmp_path, capsys):
     assert batch_main([str(left), str(right), "--pairs", "x.txt", "--out-dir", str(tmp_path / "o")]) == EXIT_CODES["usage"]
 
 
-def _run_and_kill(argv: list[str], ready, actor: str) -> str:
-    """dtd-batch ``argv`` with one worker of one thread in a subprocess; SIGKILL the process of the ``actor``
-    once ``ready()``; the run must still succeed. Returns its stdout."""
+def _run_and_kill(argv: list[str], ready, actor: str) -> tuple[str, int]:
+    """dtd-batch ``argv`` with one worker of one thread in a subprocess; SIGKILL the process whose command line
+    matches the regex ``actor`` once ``ready()``; the run must still succeed. Returns (its stdout, the pid killed)."""
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     proc = subprocess.Popen([sys.executable, "-m", "dtd_runtime.cli.batch", *argv, "--workers", "1", "--threads", "1",
                              "--no-progress"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -200,22 +200,24 @@ def _run_and_kill(argv: list[str], ready, actor: str) -> str:
     stdout, stderr = proc.communicate(timeout=300)
     assert killed is not None, "no worker process to kill: " + stderr[-2000:]
     assert proc.returncode == 0, stderr[-3000:]
-    return stdout
+    return stdout, killed
+
+
+def _pid(worker: str) -> int:
+    return int(worker.rsplit(":", 1)[1])
 
 
 def test_a_killed_worker_is_replaced_and_every_pair_is_written_once(tmp_path):
     """SIGKILL the actor's process while it runs; Ray restarts it and reruns its task."""
     left, right = _pairs(tmp_path, n=10, size=(240, 480))
     out = tmp_path / "out"
-    def two_done() -> bool:
-        return (out / "manifest.jsonl").is_file() and len((out / "manifest.jsonl").read_text().splitlines()) >= 2
-
-    _run_and_kill([str(left), str(right), *CALIB, "--backend", "sgm", "--num-disparities", "128", "--out-dir",
-                   str(out)], two_done, "MapWorker")
+    # killed while it runs a pair (the actor runs ahead of the writes: the manifest is no signal)
+    _, killed = _run_and_kill([str(left), str(right), *CALIB, "--backend", "sgm", "--num-disparities", "128",
+                               "--out-dir", str(out)], lambda: True, r"MapWorker.*\.submit")
     rows = _manifest(out)
     assert sorted(r["stem"] for r in rows) == [f"p{i:02d}" for i in range(10)]  # each pair exactly once
     assert all(r["status"] == "done" for r in rows)
-    assert len({r["worker"] for r in rows}) == 2, rows  # the first process and its replacement
+    assert any(_pid(r["worker"]) != killed for r in rows), rows  # the replacement ran pairs
     assert len(list(out.glob("*_disparity.npy"))) == 10 and not list(out.glob(".*tmp*"))
 
 
@@ -231,10 +233,25 @@ def test_a_killed_bag_worker_is_replaced_and_every_pair_is_in_the_bag_once(tmp_p
     bag = write_bag(tmp_path / "drive", "ros1", stereo_messages(l, r, camera_infos(rig), rig.size, stamps))
     args = ["--left-topic", LEFT, "--right-topic", RIGHT, "--backend", "sgm", "--num-disparities", "128"]
     assert infer_main(["--bag", str(bag), *args, "--out-bag", str(tmp_path / "infer.bag"), "--no-progress"]) == 0
-    stdout = _run_and_kill(["--bag", str(bag), *args, "--out-bag", str(tmp_path / "out.bag"), "--part-pairs", "2"],
-                           lambda: bool(list(tmp_path.glob(".out.bag.parts/part-*.bin"))), "_BagEngine")
+    stdout, killed = _run_and_kill(["--bag", str(bag), *args, "--out-bag", str(tmp_path / "out.bag"), "--part-pairs",
+                                    "2"], lambda: bool(list(tmp_path.glob(".out.bag.parts/part-*.bin"))), "_BagEngine")
     *pairs, row = _manifest(tmp_path / "out.bag.batch")
     assert [p["stamp"] for p in pairs] == [s / 1e9 for s in stamps]  # each pair exactly once, in order
-    assert len({p["worker"] for p in pairs}) == 2, pairs  # the first process and its replacement
+    assert {_pid(p["worker"]) for p in pairs} - {killed}, pairs  # the replacement ran parts
     assert (tmp_path / "out.bag").read_bytes() == (tmp_path / "infer.bag").read_bytes()
     assert "8 pairs done, 0 failed" in stdout
+
+
+def test_the_decode_runs_in_the_actors_process(tmp_path):
+    """Ray Data fuses the decode map into the actor stage: one operator, so decoded images never cross the object
+    store (the run's stats name the fused operator)."""
+    from dtd_runtime.batch.plan import BatchInput, expand, task_row
+    from dtd_runtime.batch.run import pair_dataset
+
+    left, right = _pairs(tmp_path, n=2)
+    plan = expand([BatchInput(left=str(left), right=str(right))], tmp_path / "out", subfolders=False)
+    ds = pair_dataset([task_row(t) for t in plan.pairs], engine={"backend": "sgm", "threads": 1}, save=("npy",),
+                      calibration=None, workers=1, threads=1, max_pixels=10 ** 7, ply_binary=True)
+    rows = list(ds.iter_rows())
+    assert [r["status"] for r in rows] == ["done", "done"]
+    assert "Map(_decode)->MapBatches(_Predict)" in ds.stats()
