@@ -19,6 +19,7 @@ chose. Users measure their own model and pass the table (``fast_contract=``, ``-
 from __future__ import annotations
 
 import logging
+import math
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -29,7 +30,7 @@ from dtd_runtime.backends import new_backend
 from dtd_runtime.backends import capabilities as cpu
 from dtd_runtime.backends.capabilities import CpuCapabilities
 from dtd_runtime.errors import DTDError, UsageError
-from dtd_runtime.fast.table import FastContract, FastMode, load_contract
+from dtd_runtime.fast.table import FastContract, FastMode, input_pixels, load_contract, shipped_contracts
 from dtd_runtime.model.contract import ENCODER_OUTPUTS, ModelContract, parse_contract, quantization_matches
 from dtd_runtime.model.siblings import int8_path
 
@@ -61,6 +62,9 @@ class FastChoice:
     contract: str  # path of the contract table
     #: (mode, why not) for each faster mode of the order that was not chosen
     skipped: tuple[tuple[str, str], ...] = ()
+    #: the input size the verdicts were measured at, and the model's when they differ ("" when they match)
+    measured_input: str = ""
+    size_note: str = ""
 
     @property
     def label(self) -> str:
@@ -76,7 +80,8 @@ class FastChoice:
         src = self.measurement
         where = ", ".join(str(src[k]).split(" ")[0] if k == "weights" else str(src[k])[:10] if k == "date" else str(src[k])
                           for k in ("weights", "input", "machine", "date") if src.get(k))
-        return line + f"); contract: {self.figures}" + (f" (measured: {where})" if where else "")
+        line += f"); contract: {self.figures}" + (f" (measured: {where})" if where else "")
+        return line + (f"; {self.size_note}" if self.size_note else "")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -141,13 +146,40 @@ def _runnable(mode: FastMode, model: Path, own: ModelContract, caps: CpuCapabili
     return path, ""
 
 
+def contract_for(size: str, contract: FastContract | str | os.PathLike | None = None) -> tuple[FastContract, str]:
+    """(the table whose verdicts were measured at the model's input ``size`` "HxW", "") or, when there is none,
+    (the nearest size's table, a note saying so), logged as one warning. ``contract``: one table (a parsed
+    table or a file), else the package's (:func:`dtd_runtime.fast.shipped_contracts`)."""
+    if isinstance(contract, FastContract):
+        tables = [contract]
+    elif contract is not None:
+        tables = [load_contract(contract)]
+    else:
+        tables = list(shipped_contracts().values()) or [load_contract()]
+    for table in tables:
+        if table.input == size:
+            return table, ""
+    want = input_pixels(size) or 1
+
+    def distance(t: FastContract) -> float:  # in scale: 96x160 is as far below 192x320 as 384x640 is above
+        have = input_pixels(t.input)
+        return abs(math.log(have / want)) if have else math.inf
+
+    table = min(tables, key=distance)
+    note = (f"no verdicts measured at the model's input {size}: those measured at {table.input or 'an unknown size'} "
+            f"decide ({table.path})")
+    log.warning("precision=fast: %s", note)
+    return table, note
+
+
 def resolve_fast(model: str | os.PathLike, *, backend: str | None = None,
                  contract: FastContract | str | os.PathLike | None = None,
                  capabilities: CpuCapabilities | None = None) -> FastChoice:
     """The configuration ``precision="fast"`` runs for ``model`` on this CPU (see the module docstring).
 
     ``backend``: keep to that backend's modes (None: any); ``contract``: a parsed table or a
-    contract file (default :data:`DEFAULT_CONTRACT`); ``capabilities``: default
+    contract file (default: the package's table measured at the model's input size, or the nearest
+    size's with a warning, :func:`contract_for`); ``capabilities``: default
     :func:`dtd_runtime.backends.capabilities.cpu_capabilities`. Loads no model; reads the
     model's metadata (and an int8 file's beside it). Logs one INFO line. Raises
     FastContractError for a bad table, ModelError for a bad model, UsageError when no mode of
@@ -155,12 +187,12 @@ def resolve_fast(model: str | os.PathLike, *, backend: str | None = None,
     """
     if backend is not None and backend not in _BACKENDS:
         raise UsageError(f"precision='fast' runs a model on {' or '.join(map(repr, _BACKENDS))}, not backend={backend!r}")
-    table = contract if isinstance(contract, FastContract) else load_contract(contract)
     caps = capabilities if capabilities is not None else cpu.cpu_capabilities()
     if model is None or not isinstance(model, (str, os.PathLike)):
         raise UsageError(f"precision='fast' needs a model path (an exported DTD .onnx), got {type(model).__name__}")
     model = Path(model)
     own = _model_contract(model)
+    table, size_note = contract_for(f"{own.input_height}x{own.input_width}", contract)
     order_class, order = table.order_for(caps.cpu_class)
     skipped: list[tuple[str, str]] = []
     for name in order.modes:
@@ -183,7 +215,7 @@ def resolve_fast(model: str | os.PathLike, *, backend: str | None = None,
                             order_class=order_class, order_basis=basis, figures=mode.figures(), task=mode.task,
                             deviation_px=mode.deviation_px, limits=table.limits,
                             measurement=dict(table.measurements.get(mode.measurement, {})), contract=table.path,
-                            skipped=tuple(skipped))
+                            skipped=tuple(skipped), measured_input=table.input, size_note=size_note)
         log.info("precision=fast: %s", choice.summary())
         return choice
     raise UsageError(f"precision='fast': no mode of the {order_class} speed order of {table.path} passes the contract "

@@ -14,6 +14,12 @@ figures (EPE change, bad-3 change, mean deviation from fp32) with the measuremen
 recomputes from the figures and the limits (a table whose verdict disagrees is refused). Per CPU
 class (:data:`dtd_runtime.backends.capabilities.CPU_CLASSES`) it holds a speed order, fastest
 first, with its basis (the latency files it was measured from, or "assumed" and why).
+
+**One table per input size**: every measurement of a table is at one network input size
+(:attr:`FastContract.input`, e.g. ``"192x320"``; a table mixing sizes is refused), since a mode's
+error depends on it (four times the tokens per view at 192x320 as at 96x160). The package ships one
+table per measured size (:data:`SHIPPED_CONTRACTS`, :func:`shipped_contracts`); ``precision="fast"``
+uses the one of the model's own input size (:func:`dtd_runtime.fast.resolve_fast`).
 """
 
 
@@ -32,8 +38,11 @@ from dtd_runtime.errors import UsageError
 from dtd_runtime.model.contract import PRECISIONS
 from dtd_runtime.model.siblings import MODEL_FILES
 
-#: the contract table shipped with the package (measured on the stand-in model)
+#: the contract table shipped with the package (measured on the stand-in model at 96x160)
 DEFAULT_CONTRACT = Path(__file__).with_name("fast_contract.json")
+#: every table shipped with the package (package data): fast_contract.json and one fast_contract_<H>x<W>.json
+#: per other measured input size
+SHIPPED_CONTRACTS = tuple(sorted(Path(__file__).parent.glob("fast_contract*.json")))
 CONTRACT_FORMAT = "dtd-fast-contract"
 CONTRACT_FORMAT_VERSION = 1
 #: the issue's limits: EPE at most 2 % above fp32 (relative), bad-3 at most 0.5 points above
@@ -106,6 +115,8 @@ class FastContract:
     modes: Mapping[str, FastMode]
     speed_orders: Mapping[str, SpeedOrder]
     note: str = ""
+    #: the network input size of its measurements ("HxW"; "" when they do not say)
+    input: str = ""
 
     def order_for(self, cpu_class: str) -> tuple[str, SpeedOrder]:
         """(class used, its speed order): the class's own, else ``"default"``; FastContractError if neither."""
@@ -235,8 +246,28 @@ def parse_contract_table(table: Any, path: str = "<table>") -> FastContract:
                                  p50_s={k: _number(v, path, f"speed_order.{cls}.p50_s.{k}") for k, v in p50.items()})
     if not orders:
         raise _err(path, "speed_order is empty")
+    used = sorted({m.measurement for m in modes.values() if m.measurement})
+    inputs = sorted({str(_obj(measurements[u], path, f"measurements.{u}").get("input", "")) for u in used})
+    if len(inputs) > 1:
+        raise _err(path, f"its modes were measured at several input sizes ({', '.join(inputs)}): a mode's error "
+                         "depends on the size, so a table holds one (write one table per size)")
     return FastContract(path=path, limits=limits, task_sets={str(k): str(v) for k, v in task_sets.items()},
-                        measurements=measurements, modes=modes, speed_orders=orders, note=str(table.get("note", "")))
+                        measurements=measurements, modes=modes, speed_orders=orders, note=str(table.get("note", "")),
+                        input=inputs[0] if inputs else "")
+
+
+def shipped_contracts() -> dict[str, FastContract]:
+    """The package's tables (:data:`SHIPPED_CONTRACTS`) by input size ("96x160", "192x320")."""
+    return {t.input: t for t in map(load_contract, SHIPPED_CONTRACTS) if t.input}
+
+
+def input_pixels(size: str) -> int | None:
+    """Pixels of an ``"HxW"`` size, None when it is not one."""
+    try:
+        h, w = (int(v) for v in size.split("x"))
+    except ValueError:
+        return None
+    return h * w if h > 0 and w > 0 else None
 
 
 def load_contract(path: str | os.PathLike | None = None) -> FastContract:

@@ -479,3 +479,50 @@ def test_fast_imports_no_torch(tmp_path):
     proc = subprocess.run([sys.executable, "-c", code, str(model)], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == resolve_fast(model).mode
+
+
+# ------------------------------------------------------------------ one table per input size
+
+def test_a_table_holds_one_input_size():
+    t = table()
+    t["measurements"]["m2"] = {**t["measurements"]["m1"], "input": "192x320"}
+    t["modes"]["openvino-fp32"]["measurement"] = "m2"
+    with pytest.raises(FastContractError, match=r"measured at several input sizes \(192x320, 48x96\)"):
+        parse_contract_table(t, "c.json")
+    assert parse_contract_table(table()).input == "48x96"
+
+
+def test_fast_takes_the_verdicts_of_the_models_own_input_size(tmp_path, caplog):
+    """Two tables, 48x96 and 96x160, that disagree on onnx-int8: the model's size decides; with only the other
+    size's table, it decides with one warning naming both sizes."""
+    model = write_fp32(tmp_path / "m.onnx")  # 48x96
+    write_int8(tmp_path / "m.int8.onnx")
+    own = table()
+    other = table()
+    other["measurements"]["m1"]["input"] = "96x160"
+    other["modes"]["onnx-int8"]["task"]["held-back"]["epe_relative"] = 0.05  # fails at the other size
+    own_t, other_t = parse_contract_table(own, "own.json"), parse_contract_table(other, "other.json")
+    with caplog.at_level("WARNING", logger="dtd_runtime.fast.resolve"):
+        assert fast.contract_for("48x96", None)[0].input in {t.input for t in fast.shipped_contracts().values()}
+        caplog.clear()
+        choice = resolve_fast(model, contract=own_t, capabilities=AVX2)
+    assert choice.mode == "onnx-int8" and choice.measured_input == "48x96" and not choice.size_note
+    assert not [r for r in caplog.records if r.levelname == "WARNING"]
+    with caplog.at_level("WARNING", logger="dtd_runtime.fast.resolve"):
+        choice = resolve_fast(model, contract=other_t, capabilities=AVX2)
+    assert choice.mode == "openvino-fp32" if HAS_OV else "onnx-fp32"
+    assert choice.measured_input == "96x160" and "48x96" in choice.size_note and "96x160" in choice.size_note
+    (warning,) = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert "no verdicts measured at the model's input 48x96: those measured at 96x160 decide" in warning
+    assert choice.size_note in choice.summary()
+
+
+def test_the_nearest_size_decides_in_scale(monkeypatch):
+    """Without the model's size among the package's tables, the nearest in scale (log of the pixel ratio) decides."""
+    tables = {size: parse_contract_table(table(measurements={"m1": {"input": size}}), f"{size}.json")
+              for size in ("96x160", "192x320", "384x640")}
+    monkeypatch.setattr(fast.resolve, "shipped_contracts", lambda: tables)
+    for size, want, note in (("192x320", "192x320", False), ("120x200", "96x160", True), ("160x256", "192x320", True),
+                             ("48x80", "96x160", True), ("300x500", "384x640", True)):
+        picked, size_note = fast.contract_for(size)
+        assert (picked.input, bool(size_note)) == (want, note), size
