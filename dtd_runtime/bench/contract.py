@@ -101,15 +101,19 @@ def task_label(folder: str) -> str:
 
 def file_quantization(path: str | os.PathLike) -> dict:
     """What the fast mode requires of an int8 file: its ``dtd.quantization_deviation`` mode's first word
-    and, for an NNCF file, the whole tool line (another preset or scope is another configuration)."""
-    from dtd_runtime.model.contract import parse_contract
+    and, for an NNCF file, the whole tool line (another preset or scope is another configuration); for
+    an export.quantize file its scope and the options it records with other than their default values
+    (:data:`~dtd_runtime.model.contract.QUANTIZATION_OPTIONS`: the defaults go unnamed, so the entry
+    of a default file also matches one written before the options existed)."""
+    from dtd_runtime.model.contract import QUANTIZATION_OPTIONS, parse_contract
     from dtd_runtime.model.file import read_model_file
 
     q = parse_contract(read_model_file(path, 1)[1], source=str(path)).quantization_deviation
     mode = str(q.get("mode", "")).replace(":", " ").split(" ")[0]
     if "tool" in q:  # an NNCF file (export.nncf_quantize)
         return {"mode": mode, "tool": str(q["tool"])}
-    return {"mode": mode, "scope": str(q.get("scope", ""))}  # export.quantize: dynamic or static, its scope
+    options = {k: str(q[k]) for k, default in QUANTIZATION_OPTIONS.items() if str(q.get(k, default)) != default}
+    return {"mode": mode, "scope": str(q.get("scope", "")), **options}  # export.quantize: dynamic or static
 
 
 # ---------------------------------------------------------------- measuring

@@ -30,7 +30,8 @@ from dtd_runtime.backends import capabilities as cpu
 from dtd_runtime.backends.capabilities import CpuCapabilities
 from dtd_runtime.errors import DTDError, UsageError
 from dtd_runtime.fast.table import FastContract, FastMode, load_contract
-from dtd_runtime.model.contract import ENCODER_OUTPUTS, ModelContract, parse_contract, quantization_matches
+from dtd_runtime.model.contract import (ENCODER_OUTPUTS, ModelContract, parse_contract, quantization_differences,
+                                        quantization_matches)
 from dtd_runtime.model.siblings import int8_path
 
 if TYPE_CHECKING:
@@ -111,11 +112,8 @@ def _int8_file(mode: FastMode, model: Path, own: ModelContract) -> tuple[Path | 
         q = own
     want = mode.quantization or {}
     if not quantization_matches(q.quantization_deviation, want):
-        def shown(key: str) -> str:  # the file's field, as much of it as the contract's value names
-            field = str(q.quantization_deviation.get(key, "")) or "?"
-            return field if " " in want[key] else field.replace(":", " ").split(" ")[0] or "?"
-        have = "/".join(shown(k) for k in want)
-        return None, f"{path.name} is quantized {have}, the contract measured {'/'.join(want.values())}"
+        have, measured = quantization_differences(q.quantization_deviation, want)
+        return None, f"{path.name} is quantized {have}, the contract measured {measured}"
     return path, ""
 
 

@@ -267,12 +267,36 @@ def parse_contract(meta: Mapping[str, str], *, source: str = "model",
     )
 
 
+#: the options of an onnxruntime dynamic int8 file (export.quantize) that its ``dtd.quantization_deviation``
+#: records -> the value of today's default file (and of a file written before the option existed)
+QUANTIZATION_OPTIONS = {"reduce_range": "false", "per_channel": "false", "weight_type": "s8"}
+
+
 def quantization_matches(have: Mapping[str, Any], want: Mapping[str, str]) -> bool:
     """Whether an int8 file's ``dtd.quantization_deviation`` is what ``want`` asks: each value of ``want``
     is the field's value or its first word ("dynamic" matches "dynamic: encoder weight MatMuls ...",
-    "nncf" matches "nncf 3.4.0 post-training ...")."""
+    "nncf" matches "nncf 3.4.0 post-training ..."); a field the file lacks matches nothing.
+
+    An option of :data:`QUANTIZATION_OPTIONS` that ``want`` does not name must be absent from the file
+    or hold its default: ``{"mode": "dynamic", "scope": "encoder"}`` matches today's default file and
+    one written before the options existed, not a file quantized with ``reduce_range``; an entry that
+    names an option matches only a file that records it (so never a file older than the option)."""
     for key, value in want.items():
         field = str(have.get(key, ""))
         if field != value and field.replace(":", " ").split(" ")[0] != value:
             return False
-    return True
+    return all(str(have.get(key, default)) == default for key, default in QUANTIZATION_OPTIONS.items()
+               if key not in want)
+
+
+def quantization_differences(have: Mapping[str, Any], want: Mapping[str, str]) -> tuple[str, str]:
+    """(what the file says, what ``want`` asks) in words for a skip reason, "/"-joined: the fields ``want``
+    names (as much of each field as its value names: "static/nncf"), then ``key=value`` for each option of
+    :data:`QUANTIZATION_OPTIONS` whose unnamed default the file does not hold."""
+    def shown(key: str) -> str:
+        field = str(have.get(key, "")) or "?"
+        return field if " " in want[key] else field.replace(":", " ").split(" ")[0] or "?"
+
+    extra = [k for k, default in QUANTIZATION_OPTIONS.items() if k not in want and str(have.get(k, default)) != default]
+    return ("/".join([shown(k) for k in want] + [f"{k}={have[k]}" for k in extra]),
+            "/".join([*want.values()] + [f"{k}={QUANTIZATION_OPTIONS[k]}" for k in extra]))

@@ -45,11 +45,12 @@ def write_fp32(path: Path, *, encoder_outputs: bool = False, scale: float = 10.0
 
 
 def write_int8(path: Path, *, mode: str = "dynamic", scope: str = "encoder", height: int = H, width: int = W,
-               sha: str | None = None, scale: float = 11.0) -> Path:
+               sha: str | None = None, scale: float = 11.0, options: dict[str, str] | None = None) -> Path:
     """A tiny file with int8 metadata, as ``dtd-export --quantize int8`` labels its output (scale 11: it
-    answers differently from the fp32 file, so a test sees which one ran)."""
+    answers differently from the fp32 file, so a test sees which one ran); ``options``: the dynamic
+    options it records (export.quantize.DynamicOptions.metadata(); default: none, a file of before them)."""
     over: dict[str, Any] = {KEY_PRECISION: "int8", KEY_QUANT_DEVIATION: json.dumps(
-        {"mode": f"{mode}: encoder weight MatMuls u8s8", "scope": scope, "mean_abs_px": 0.02})}
+        {"mode": f"{mode}: encoder weight MatMuls u8s8", "scope": scope, "mean_abs_px": 0.02, **(options or {})})}
     return _write_int8(path, over, height, width, sha, scale)
 
 

@@ -249,6 +249,41 @@ def test_an_int8_file_that_is_not_what_the_contract_measured_is_skipped(tmp_path
     assert choice.mode == "openvino-fp32" and dict(choice.skipped) == {"onnx-int8": reason}
 
 
+RR_PC = {"reduce_range": "true", "per_channel": "true", "weight_type": "s8"}
+DEFAULTS = {"reduce_range": "false", "per_channel": "false", "weight_type": "s8"}
+
+
+@pytest.mark.parametrize("file_options,entry_options,reason", [
+    # a file of before the options, and today's default file: today's entry takes both
+    (None, {}, None),
+    (DEFAULTS, {}, None),
+    # an entry naming the options takes the file made with them only
+    (RR_PC, RR_PC, None),
+    (RR_PC, {"reduce_range": "true", "per_channel": "true"}, None),
+    (RR_PC, {}, "m.int8.onnx is quantized dynamic/encoder/reduce_range=true/per_channel=true, the contract "
+                "measured dynamic/encoder/reduce_range=false/per_channel=false"),
+    ({**RR_PC, "per_channel": "false"}, RR_PC,
+     "m.int8.onnx is quantized dynamic/encoder/true/false/s8, the contract measured dynamic/encoder/true/true/s8"),
+    ({**DEFAULTS, "weight_type": "u8"}, {"reduce_range": "true"},
+     "m.int8.onnx is quantized dynamic/encoder/false/weight_type=u8, the contract measured "
+     "dynamic/encoder/true/weight_type=s8"),
+    # an entry naming an option never takes a file that does not record it (written before the option)
+    (None, RR_PC, "m.int8.onnx is quantized dynamic/encoder/?/?/?, the contract measured dynamic/encoder/true/true/s8"),
+    (None, DEFAULTS, "m.int8.onnx is quantized dynamic/encoder/?/?/?, the contract measured "
+                     "dynamic/encoder/false/false/s8"),
+])
+def test_an_int8_file_is_taken_by_the_entry_of_its_dynamic_options(tmp_path, file_options, entry_options, reason):
+    """export.quantize's dynamic options (dtd.quantization_deviation's reduce_range, per_channel, weight_type):
+    an entry takes the file made with the options it names and the defaults of those it does not name."""
+    model = write_fp32(tmp_path / "m.onnx")
+    write_int8(tmp_path / "m.int8.onnx", options=file_options)
+    t = table()
+    t["modes"]["onnx-int8"]["quantization"].update(entry_options)
+    choice = resolve_fast(model, contract=parse_contract_table(t), capabilities=AVX2)
+    assert (choice.mode, dict(choice.skipped).get("onnx-int8")) == (("onnx-int8", None) if reason is None else
+                                                                  ("openvino-fp32" if HAS_OV else "onnx-fp32", reason))
+
+
 @pytest.mark.parametrize("tool,want,reason", [
     ("nncf 3.4.0 post-training quantization", "openvino-nncf-int8", None),
     ("other-quantizer 1.0", "onnx-int8", "m.nncf_int8.onnx is quantized static/other-quantizer, the contract "
