@@ -3,6 +3,8 @@
     dtd-export --dino-weights PATH [--checkpoint PATH] [--encoder dino_vits8|dinov2_vits14]
                [--height H --width W] [--zeta Z] [--normalization none|imagenet]
                [--quantize int8|nncf-int8 ... [--calibration-images DIR] [--eval-pairs DIR]]
+               [--int8-scope encoder|all|encoder-late|mlp] [--int8-reduce-range] [--int8-per-channel]
+               [--int8-weight-type s8|u8]
                [--random-init] [--check] [--debug] -o model.onnx
 
 The architecture comes from the checkpoint when it carries a config (package checkpoints);
@@ -19,10 +21,12 @@ files used and their sha256 are recorded either way. The checkpoint is read once
 ``--check`` loads the written file in the runtime's onnx backend and compares it with torch.
 With ``--quantize int8`` the int8 model is written next to the fp32 one as
 ``<name>.int8.onnx`` (onnxruntime quantization: dynamic, or static with ``--calibration-images``;
-its deviation from fp32 on ``--eval-pairs`` is recorded). With ``--quantize nncf-int8`` (extra
-``[nncf]``) the static int8 file of NNCF is written as ``<name>.nncf_int8.onnx``, calibrated on
-``--calibration-images`` plus 4 synthetic pairs, with the recipe the fast mode's contract
-measured (:mod:`export.nncf_quantize`): ``precision="fast"`` takes it from beside the model.
+its deviation from fp32 on ``--eval-pairs`` is recorded; ``--int8-scope`` picks its MatMuls,
+``--int8-reduce-range`` / ``--int8-per-channel`` / ``--int8-weight-type u8`` are the dynamic mode's
+options for CPUs without VNNI, :class:`export.quantize.DynamicOptions`, recorded in its metadata).
+With ``--quantize nncf-int8`` (extra ``[nncf]``) the static int8 file of NNCF is written as
+``<name>.nncf_int8.onnx``, calibrated on ``--calibration-images`` plus 4 synthetic pairs, with the
+recipe the fast mode's contract measured (:mod:`export.nncf_quantize`): ``precision="fast"`` takes it from beside the model.
 ``--quantize`` may be given twice for both. All files appear or none does.
 
 Progress goes to stderr; the written paths are printed on stdout. Errors: one line on stderr,
@@ -45,6 +49,10 @@ log = logging.getLogger("export.cli")
 PROG = "dtd-export"
 #: --quantize kind -> the suffix of its file beside the fp32 one (dtd_runtime.fast.MODEL_FILES)
 QUANTIZED = {"int8": ".int8", "nncf-int8": ".nncf_int8"}
+#: --int8-scope and --int8-weight-type choices: export.quantize's SCOPES and WEIGHT_TYPES, spelled out so
+#: that the parser does not import onnx (a test holds them equal)
+INT8_SCOPES = ("encoder", "all", "encoder-late", "mlp")
+INT8_WEIGHT_TYPES = ("s8", "u8")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -66,6 +74,15 @@ def build_parser() -> argparse.ArgumentParser:
                         "calibrated on them (default: dynamic); nncf-int8 calibrates on them plus 4 synthetic pairs")
     p.add_argument("--eval-pairs", type=Path,
                    help="folder of pair folders for the int8 deviation (default: synthetic pairs)")
+    p.add_argument("--int8-scope", choices=INT8_SCOPES,
+                   help="the MatMuls --quantize int8 quantizes: the encoder's (default), all, those of the second "
+                        "half of the encoder's blocks (encoder-late) or of the blocks' MLPs (mlp)")
+    p.add_argument("--int8-reduce-range", action="store_true",
+                   help="dynamic int8 with 7-bit weights (no int16 saturation in the u8s8 kernel of CPUs without VNNI)")
+    p.add_argument("--int8-per-channel", action="store_true",
+                   help="dynamic int8 with one weight scale per output column (default: per tensor)")
+    p.add_argument("--int8-weight-type", choices=INT8_WEIGHT_TYPES,
+                   help="dynamic int8 weights: s8 (default, u8s8 kernels) or u8 (u8u8)")
     p.add_argument("--random-init", action="store_true", help="untrained head (explicit; metadata says random)")
     p.add_argument("--check", action="store_true",
                    help="load the file in the runtime's onnx backend and compare it with torch on a synthetic pair; "
@@ -114,6 +131,13 @@ def _check_args(args: argparse.Namespace) -> tuple[Path, dict[str, Path]]:
     if args.eval_pairs is not None and "int8" not in kinds:
         raise UsageError("--eval-pairs measures the deviation of --quantize int8; nncf-int8 does not measure one "
                          "(judge it with dtd-eval)")
+    dynamic = [f"--int8-{name.replace('_', '-')}" for name in ("reduce_range", "per_channel", "weight_type")
+               if getattr(args, f"int8_{name}") not in (None, False)]
+    if "int8" not in kinds and (dynamic or args.int8_scope is not None):
+        raise UsageError(f"{(dynamic or ['--int8-scope'])[0]} only makes sense with --quantize int8")
+    if dynamic and args.calibration_images is not None:
+        raise UsageError(f"{dynamic[0]} is an option of dynamic int8; with --calibration-images int8 is static "
+                         "(weights per channel, 8 bits)")
     for flag in ("height", "width"):
         value = getattr(args, flag)
         if value is not None and value <= 0:
@@ -190,10 +214,13 @@ def _quantized(args: argparse.Namespace, tmp: Path, out: Path, derived: dict[str
     path to ``written`` once it is written."""
     for kind, path in derived.items():
         if kind == "int8":
-            from export.quantize import quantize_int8
+            from export.quantize import DynamicOptions, quantize_int8
 
+            options = DynamicOptions(reduce_range=args.int8_reduce_range, per_channel=args.int8_per_channel,
+                                     weight_type=args.int8_weight_type or "s8")
             written.append(quantize_int8(tmp, path, calibration_images=args.calibration_images,
-                                         eval_pairs=args.eval_pairs, source_name=out.name).path)
+                                         eval_pairs=args.eval_pairs, scope=args.int8_scope or "encoder",
+                                         options=options, source_name=out.name).path)
         else:
             from export.nncf_quantize import quantize_nncf
 

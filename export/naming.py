@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 
 import onnx
 
@@ -27,6 +28,23 @@ def in_scope(node: onnx.NodeProto, scope: str) -> bool | None:
     for p in node.metadata_props:
         if p.key == NAME_SCOPES_KEY:
             return f"'{scope}'" in p.value
+    return None
+
+
+#: a ViT block's name scope in the exporter's list, and the module path inside the block
+_BLOCK_SCOPE = re.compile(r"'net\.encoder\.blocks\.(\d+)((?:\.[\w.]+)?)'")
+
+
+def encoder_block(node: onnx.NodeProto) -> tuple[int, str] | None:
+    """(index, module path inside the block) of the encoder block the exporter put ``node`` under, from
+    its innermost ``net.encoder.blocks.N...`` name scope: ``(0, "mlp.fc1")`` for block 0's first MLP
+    MatMul, ``(3, "attn")`` for block 3's attention; None outside the blocks or without name scopes."""
+    for p in node.metadata_props:
+        if p.key == NAME_SCOPES_KEY:
+            hits = _BLOCK_SCOPE.findall(p.value)
+            if hits:
+                index, inside = hits[-1]
+                return int(index), inside.lstrip(".")
     return None
 
 

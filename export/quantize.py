@@ -5,12 +5,21 @@ MatMuls stay fp32 behind Identity nodes):
 
 * ``dynamic`` (default, no calibration images): weight MatMuls (constant B) quantized u8s8
   (activations uint8 quantized per call, weights int8 per tensor); Convs, attention
-  MatMuls, softmax and the matching stay fp32;
+  MatMuls, softmax and the matching stay fp32. Its options (:class:`DynamicOptions`, the levers
+  for CPUs without VNNI, whose u8s8 kernel (AVX2's VPMADDUBSW) sums pairs of u8*s8 products in
+  saturating int16): ``reduce_range`` (7-bit weights, onnxruntime's remedy), ``per_channel``
+  (one weight scale per output column) and ``weight_type`` "u8" (u8u8, another kernel);
 * ``static`` (``calibration_images`` given): QDQ, every MatMul of the scope with uint8
   activations whose ranges come from running the fp32 model on the calibration pairs: the
   weight MatMuls, and attention's products only in an export without fused attention
   (``--no-fuse-attention``; the default export's attention nodes hold no MatMul). The mode
   string in the metadata counts both (:func:`quantized_ops`).
+
+Scopes (:data:`SCOPES`): the encoder's MatMuls (default), all MatMuls, those of the second half
+of the encoder's blocks (``encoder-late``: blocks 7-12 of ViT-S's 12) or those of the blocks' MLPs
+(``mlp``: fc1 and fc2), as the exporter's name scopes place them (:func:`export.naming.encoder_block`).
+The scope and a dynamic file's options are recorded in its metadata (``scope``, and
+:data:`~dtd_runtime.model.contract.QUANTIZATION_OPTIONS` as strings), which the fast contract matches.
 
 The deviation (mean |disparity_int8 - disparity_fp32| in input pixels, share of pixels off by
 more than 1 px, per pair and overall) is measured on ``eval_pairs`` (pair folders, resized to
@@ -31,10 +40,10 @@ from typing import Any, Sequence
 import numpy as np
 import onnx
 
-from dtd_runtime.model.contract import build_metadata, parse_contract
+from dtd_runtime.model.contract import QUANTIZATION_OPTIONS, build_metadata, parse_contract
 from dtd_runtime.errors import InputError, ModelError, UsageError, first_line
 from dtd_runtime.io.files import write_bytes_atomic
-from export.naming import in_scope
+from export.naming import encoder_block, in_scope
 from export.onnx_export import check_output_path, finalize, ort_session, read_metadata, run_session
 
 log = logging.getLogger(__name__)
@@ -148,18 +157,65 @@ class _PairReader:
         raise NotImplementedError
 
 
-SCOPES = ("encoder", "all")
+#: which MatMuls a scope quantizes (see the module docstring)
+SCOPES = ("encoder", "all", "encoder-late", "mlp")
+#: DynamicOptions.weight_type -> onnxruntime's QuantType member, and the words of the mode string
+WEIGHT_TYPES = {"s8": ("QInt8", "int8"), "u8": ("QUInt8", "uint8")}
+
+
+@dataclass(frozen=True)
+class DynamicOptions:
+    """The knobs of onnxruntime's ``quantize_dynamic`` a dynamic int8 file is made with; the defaults
+    are the file ``dtd-export --quantize int8`` has always written."""
+
+    #: 7-bit weights ([-64, 64] int8, [0, 127] uint8): no int16 saturation in AVX2's u8s8 kernel
+    reduce_range: bool = False
+    #: one weight scale (and zero point) per output column instead of one per tensor
+    per_channel: bool = False
+    #: "s8" (u8s8, int8 weights) or "u8" (u8u8, uint8 weights)
+    weight_type: str = "s8"
+
+    def __post_init__(self) -> None:
+        if self.weight_type not in WEIGHT_TYPES:
+            raise UsageError(f"weight_type={self.weight_type!r}, expected one of {', '.join(map(repr, WEIGHT_TYPES))}")
+        for name in ("reduce_range", "per_channel"):
+            if not isinstance(getattr(self, name), bool):
+                raise UsageError(f"{name}={getattr(self, name)!r}, expected True or False")
+
+    def metadata(self) -> dict[str, str]:
+        """The options as ``dtd.quantization_deviation`` records them (strings, the keys of
+        :data:`~dtd_runtime.model.contract.QUANTIZATION_OPTIONS`)."""
+        meta = {"reduce_range": str(self.reduce_range).lower(), "per_channel": str(self.per_channel).lower(),
+                "weight_type": self.weight_type}
+        assert set(meta) == set(QUANTIZATION_OPTIONS)
+        return meta
+
+    def words(self) -> str:
+        """``u8s8 (weights int8 per tensor, activations uint8 per call)`` and so on, for the mode string."""
+        bits = ", 7-bit" if self.reduce_range else ""
+        return (f"u8{self.weight_type} (weights {WEIGHT_TYPES[self.weight_type][1]}{bits} per "
+                f"{'channel' if self.per_channel else 'tensor'}, activations uint8 per call)")
+
+
+def _in_matmul_scope(node, scope: str, late_from: int) -> bool:
+    if scope == "all":
+        return True
+    if scope == "encoder":
+        return bool(in_scope(node, "net.encoder"))
+    block = encoder_block(node)
+    if block is None:
+        return False
+    return block[0] >= late_from if scope == "encoder-late" else block[1].split(".")[0] == "mlp"
 
 
 def _scoped_matmuls(model_path: Path, scope: str) -> list[str]:
-    """Names of the MatMul nodes in ``scope`` ("encoder": those the exporter scoped under net.encoder)."""
+    """Names of the MatMul nodes in ``scope`` (:data:`SCOPES`; "encoder": those the exporter scoped under
+    net.encoder, "encoder-late": those of blocks depth // 2 and later, "mlp": those of the blocks' MLPs)."""
     model = onnx.load(str(model_path))
-    names = []
-    for node in model.graph.node:
-        if node.op_type != "MatMul":
-            continue
-        if scope == "all" or in_scope(node, "net.encoder"):
-            names.append(node.name)
+    blocks = [b[0] for b in map(encoder_block, model.graph.node) if b is not None]
+    late_from = (max(blocks) + 1) // 2 if blocks else 0
+    names = [node.name for node in model.graph.node
+             if node.op_type == "MatMul" and _in_matmul_scope(node, scope, late_from)]
     if not names:
         raise ModelError(f"no MatMul nodes in scope {scope!r} in {str(model_path)!r} (not a dtd-export model?)")
     return names
@@ -201,7 +257,8 @@ def quantized_ops(model) -> dict[str, int]:
             "attention": len(mha), "attention_quantized": sum(any(dequantized(i) for i in n.input) for n in mha)}
 
 
-def _quantize(fp32_path: Path, work: Path, mode: str, calibration: Sequence | None, scope: str) -> Path:
+def _quantize(fp32_path: Path, work: Path, mode: str, calibration: Sequence | None, scope: str,
+              options: DynamicOptions) -> Path:
     from onnxruntime.quantization import QuantFormat, QuantType, quantize_dynamic, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
@@ -218,7 +275,9 @@ def _quantize(fp32_path: Path, work: Path, mode: str, calibration: Sequence | No
     t = time.perf_counter()
     if mode == "dynamic":
         quantize_dynamic(str(pre), str(out), op_types_to_quantize=["MatMul"], nodes_to_quantize=nodes,
-                         weight_type=QuantType.QInt8, per_channel=False, extra_options={"MatMulConstBOnly": True})
+                         weight_type=getattr(QuantType, WEIGHT_TYPES[options.weight_type][0]),
+                         per_channel=options.per_channel, reduce_range=options.reduce_range,
+                         extra_options={"MatMulConstBOnly": True})
     else:
         quantize_static(str(pre), str(out), _PairReader(calibration or []), quant_format=QuantFormat.QDQ,
                         op_types_to_quantize=["MatMul"], nodes_to_quantize=nodes, activation_type=QuantType.QUInt8,
@@ -232,7 +291,7 @@ def quantize_int8(fp32_path: str | os.PathLike, out_path: str | os.PathLike, *,
                   calibration_images: str | os.PathLike | Sequence[tuple[str, np.ndarray, np.ndarray]] | None = None,
                   eval_pairs: str | os.PathLike | Sequence[tuple[str, np.ndarray, np.ndarray]] | None = None,
                   calibration_limit: int | None = 8, scope: str = "encoder",
-                  source_name: str | None = None) -> QuantReport:
+                  options: DynamicOptions | None = None, source_name: str | None = None) -> QuantReport:
     """Quantize an exported fp32 DTD model to int8 and record its deviation from fp32.
 
     Args:
@@ -243,12 +302,19 @@ def quantize_int8(fp32_path: str | os.PathLike, out_path: str | os.PathLike, *,
         eval_pairs: folder of pair folders, or loaded (name, left, right) pairs of shape
             (1, 3, H, W), for the deviation; default: synthetic pairs.
         scope: "encoder" (default: the ViT's MatMuls only; the head's matching features stay
-            fp32) or "all" MatMuls.
+            fp32), "all" MatMuls, "encoder-late" (the second half of the ViT's blocks) or "mlp"
+            (the ViT blocks' MLPs).
+        options: the dynamic mode's :class:`DynamicOptions` (default: today's file); the static
+            mode takes none (UsageError).
         source_name: the fp32 model's name in the int8 model's description (default: the
             name of ``fp32_path``; ``dtd-export`` passes the final name of its temporary file).
     """
     if scope not in SCOPES:
         raise UsageError(f"scope={scope!r}, expected one of {SCOPES}")
+    if calibration_images is not None and options not in (None, DynamicOptions()):
+        raise UsageError(f"{options} are options of dynamic int8; static int8 (calibration images given) "
+                         "quantizes its weights per channel to 8 bits")
+    options = options or DynamicOptions()
     start = time.perf_counter()
     fp32_path = Path(fp32_path)
     target = check_output_path(out_path)
@@ -272,14 +338,14 @@ def quantize_int8(fp32_path: str | os.PathLike, out_path: str | os.PathLike, *,
         pairs, data = list(eval_pairs), f"{len(eval_pairs)} given pairs"
     with tempfile.TemporaryDirectory(prefix="dtd-quant-") as tmp:
         try:
-            qpath = _quantize(fp32_path, Path(tmp), mode, calibration, scope)
+            qpath = _quantize(fp32_path, Path(tmp), mode, calibration, scope, options)
         except (OSError, RuntimeError, ValueError, TypeError, onnx.checker.ValidationError) as exc:
             raise ModelError(f"int8 quantization of {str(fp32_path)!r} failed: {first_line(exc)}") from exc
         deviation = measure_deviation(fp32_path, qpath, pairs, data=data)
         proto = onnx.load(str(qpath))
         if mode == "dynamic":
-            deviation["mode"] = (f"{mode}: {scope} weight MatMuls u8s8 (weights int8 per tensor, activations uint8 "
-                                 "per call), Conv fp32")
+            deviation["mode"] = f"{mode}: {scope} weight MatMuls {options.words()}, Conv fp32"
+            deviation.update(options.metadata())
         else:
             ops = quantized_ops(proto)
             deviation["mode"] = (f"{mode}: QDQ, {ops['matmul_quantized']} {scope} MatMuls u8s8 "

@@ -150,12 +150,38 @@ def test_quantize_nncf_writes_the_file_fast_takes(files, tmp_path, capsys):
 @pytest.mark.parametrize("argv, match", [
     (["--quantize", "nncf-int8", "--eval-pairs", "."], "--eval-pairs measures the deviation of --quantize int8"),
     (["--calibration-images", "."], "only make sense with --quantize int8 or nncf-int8"),
+    (["--int8-reduce-range"], "--int8-reduce-range only makes sense with --quantize int8"),
+    (["--quantize", "nncf-int8", "--int8-scope", "mlp"], "--int8-scope only makes sense with --quantize int8"),
+    (["--quantize", "int8", "--calibration-images", ".", "--int8-per-channel"],
+     "--int8-per-channel is an option of dynamic int8"),
+    (["--quantize", "int8", "--calibration-images", ".", "--int8-weight-type", "u8"],
+     "--int8-weight-type is an option of dynamic int8"),
 ])
 def test_quantize_flag_combinations_are_usage_errors(files, tmp_path, capsys, argv, match):
     base = ["--dino-weights", str(files["dino"]), "--checkpoint", str(files["untrained"]), "--random-init"]
     assert cli_main(base + argv + ["-o", str(tmp_path / "m.onnx")]) == 2
     assert match in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_int8_flags_choose_the_scope_and_the_dynamic_options(files, tmp_path, capsys):
+    """--int8-scope / --int8-reduce-range / --int8-per-channel / --int8-weight-type: the int8 file beside the
+    fp32 one is quantized so and says so in its metadata; the fp32 file is the same as without them."""
+    from dtd_runtime.model.contract import quantization_matches
+    from export.onnx_export import read_metadata
+
+    out = tmp_path / "r.onnx"
+    argv = ["--dino-weights", str(files["dino"]), "--checkpoint", str(files["untrained"]), "--random-init",
+            "--quantize", "int8", "--int8-scope", "mlp", "--int8-reduce-range", "--int8-per-channel",
+            "--int8-weight-type", "u8", "-o", str(out)]
+    assert cli_main(argv) == 0
+    assert capsys.readouterr().out.split() == [str(out), str(tmp_path / "r.int8.onnx")]
+    q = parse_contract(read_metadata(tmp_path / "r.int8.onnx")).quantization_deviation
+    assert {k: q[k] for k in ("scope", "reduce_range", "per_channel", "weight_type")} == {
+        "scope": "mlp", "reduce_range": "true", "per_channel": "true", "weight_type": "u8"}
+    assert q["mode"].startswith("dynamic: mlp weight MatMuls u8u8 (weights uint8, 7-bit per channel")
+    assert not quantization_matches(q, {"mode": "dynamic", "scope": "mlp"})
+    assert parse_contract(read_metadata(out)).precision == "fp32"
 
 
 def test_a_failing_nncf_step_leaves_no_file(files, tmp_path, monkeypatch, capsys):
