@@ -1,7 +1,8 @@
 """int8 / bf16 vs fp32 disparity deviation of the exported DTD model on the real pairs in ../shared/data/stereo.
 
 Exports (or takes) the fp32 model with the reference fixture weights at 192x320, quantizes it
-(``--variants``: dynamic and static QDQ calibrated on every other case, encoder or all MatMuls) or
+(``--variants``: dynamic and static QDQ calibrated on every other case, encoder or all MatMuls, or
+those of the encoder's late blocks or MLPs; dynamic with the options of :func:`parse_variant`) or
 runs the same file on OpenVINO (``openvino:fp32``, ``openvino:bf16``; extra ``[openvino]``), and
 measures fp32's own sensitivity (``noise:0.5``: inputs + uniform noise of +-0.5/255), runs each
 on all real pairs (resized to 192x320) and reports the mean abs disparity difference (input
@@ -14,6 +15,8 @@ Run from the repository root:
     python -m benchmarks.standin.int8_deviation --fp32 standin.onnx --weights standin \
         --task-data HELD_BACK_DIR --task-data ../shared/data/stereo --variants dynamic:encoder,openvino:bf16
     python -m benchmarks.standin.int8_deviation --fp32 standin.onnx --nncf standin.nncf_int8.onnx --variants nncf:openvino ...
+    python -m benchmarks.standin.int8_deviation --fp32 standin.onnx --weights standin --task-data HELD_BACK_DIR \
+        --variants dynamic:encoder,dynamic:encoder+rr,dynamic:encoder+rr+pc,dynamic:encoder+u8,dynamic:encoder-late+rr,dynamic:mlp+rr
 
 With ``--task-data`` (folders of cases with GT) each mode also gets its task error (EPE, bad-1,
 bad-3 against GT, :func:`task_errors`) and its change against fp32, beside the deviation: with a
@@ -46,6 +49,7 @@ import os
 import statistics
 import sys
 import tempfile
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -54,6 +58,7 @@ import numpy as np
 from dtd_runtime.bench.contract import (build_contract, contract_markdown, file_quantization, latency_files,
                                         write_contract as write_table)
 from dtd_runtime.bench.latency import machine_slug
+from dtd_runtime.errors import UsageError
 
 REPO = Path(__file__).resolve().parents[2]
 SHARED = Path(os.environ.get("DTD_SHARED", REPO.parent / "shared"))
@@ -67,6 +72,50 @@ def time_session(session, left, right, runs: int) -> float:
     from export.onnx_export import run_session
 
     return time_calls(lambda: run_session(session, left, right), runs=runs, warmup=1).p50
+
+
+#: +TAG of a dynamic variant -> the export.quantize.DynamicOptions field it sets, in mode-name order
+OPTION_TAGS = {"rr": ("reduce_range", True), "pc": ("per_channel", True), "u8": ("weight_type", "u8")}
+#: scope -> its part of the mode name of a dynamic variant with options or a scope added with them
+SCOPE_TAGS = {"encoder": "", "encoder-late": "-late", "mlp": "-mlp", "all": "-dynamic-all"}
+
+
+@dataclass(frozen=True)
+class Int8Variant:
+    """One ``--variants`` entry quantized with export.quantize: ``key`` names it in the results (and,
+    through :func:`dtd_runtime.bench.contract.mode_name`, in the contract table)."""
+
+    mode: str  # "dynamic" or "static"
+    scope: str  # one of export.quantize.SCOPES
+    options: dict  # export.quantize.DynamicOptions keyword arguments ({} for the defaults)
+    key: str
+
+
+def parse_variant(mode: str, spec: str) -> Int8Variant:
+    """``dynamic:SCOPE[+rr][+pc][+u8]`` or ``static:SCOPE`` (SCOPE encoder|all|encoder-late|mlp; rr:
+    7-bit weights, pc: per-channel weight scales, u8: u8u8) -> the variant; UsageError naming a bad part.
+
+    The variants that existed before the options keep their results keys (``int8_dynamic_encoder``,
+    the contract's ``onnx-int8``; ``int8_dynamic_all``, ``int8_static_<scope>``); the others are keyed by
+    their mode name, ``onnx-int8`` + the scope's tag + ``-TAG`` per option in the order rr, pc, u8:
+    ``dynamic:encoder+rr+pc`` is ``onnx-int8-rr-pc``, ``dynamic:mlp+rr`` is ``onnx-int8-mlp-rr``."""
+    scope, *tags = spec.split("+")
+    if mode not in ("dynamic", "static"):
+        raise UsageError(f"variant {mode}:{spec}: mode {mode!r}, expected dynamic, static, openvino, nncf or noise")
+    if scope not in SCOPE_TAGS:
+        raise UsageError(f"variant {mode}:{spec}: scope {scope!r}, expected one of {', '.join(SCOPE_TAGS)}")
+    bad = [t for t in tags if t not in OPTION_TAGS or tags.count(t) > 1]
+    if bad:
+        raise UsageError(f"variant {mode}:{spec}: option {bad[0]!r} unknown or repeated, expected "
+                         f"+{', +'.join(OPTION_TAGS)} once each")
+    if tags and mode != "dynamic":
+        raise UsageError(f"variant {mode}:{spec}: +{tags[0]} is an option of dynamic int8 only")
+    tags = [t for t in OPTION_TAGS if t in tags]
+    if mode == "static" or (not tags and scope in ("encoder", "all")):
+        key = f"int8_{mode}_{scope}"
+    else:
+        key = "onnx-int8" + SCOPE_TAGS[scope] + "".join(f"-{t}" for t in tags)
+    return Int8Variant(mode=mode, scope=scope, options=dict(OPTION_TAGS[t] for t in tags), key=key)
 
 
 class OpenVinoSession:
@@ -200,8 +249,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--fp32", type=Path, help="exported fp32 model (default: export the fixture weights)")
     parser.add_argument("--variants", default="dynamic:encoder,dynamic:all,static:encoder",
-                        help="comma-separated mode:scope list (mode dynamic|static, scope encoder|all; "
-                             "or openvino:fp32|bf16, or noise:A for fp32 on inputs + uniform noise of +-A/255)")
+                        help="comma-separated mode:scope list (mode dynamic|static, scope encoder|all|encoder-late|"
+                             "mlp, dynamic with options +rr (7-bit weights), +pc (per-channel), +u8 (u8u8), e.g. "
+                             "dynamic:encoder+rr+pc; or openvino:fp32|bf16, or noise:A for fp32 on inputs + uniform "
+                             "noise of +-A/255)")
     parser.add_argument("--stereo", type=Path, default=SHARED / "data" / "stereo")
     parser.add_argument("--reference", type=Path, default=SHARED / "reference")
     parser.add_argument("--timing-runs", type=int, default=3, help="timed runs per model (0: skip timing)")
@@ -233,6 +284,14 @@ def main(argv: list[str] | None = None) -> int:
         write_contract(args.write_contract, [(_rel(f), json.loads(f.read_text())) for f in args.contract_from],
                        args.latency)
         return 0
+    variants = [tuple(v.split(":", 1)) if ":" in v else (v, "") for v in args.variants.split(",")]
+    try:
+        int8_variants = {v: parse_variant(*v) for v in variants if v[0] not in ("nncf", "openvino", "noise")}
+    except UsageError as exc:
+        parser.error(str(exc))
+    keys = [v.key for v in int8_variants.values()]
+    if len(set(keys)) != len(keys):
+        parser.error(f"--variants {args.variants!r} names one int8 variant twice ({', '.join(keys)})")
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="%(name)s: %(message)s")
     for name in ("export", "benchmarks"):
         logging.getLogger(name).setLevel(logging.INFO)
@@ -244,7 +303,7 @@ def main(argv: list[str] | None = None) -> int:
     from dtd_runtime import __version__
     from export.config import DTDConfig
     from export.onnx_export import export_onnx, ort_session
-    from export.quantize import load_pairs, measure_deviation, quantize_int8
+    from export.quantize import DynamicOptions, load_pairs, measure_deviation, quantize_int8
 
     torch.set_num_threads(args.threads)
     work_ctx = tempfile.TemporaryDirectory(prefix="dtd-int8-")
@@ -267,7 +326,6 @@ def main(argv: list[str] | None = None) -> int:
     calibration = [p for i, p in enumerate(pairs) if i % 2 == 1]
     held_out = {n for i, n in enumerate(names) if i % 2 == 0}
     result["cases"] = names
-    variants = [tuple(v.split(":")) for v in args.variants.split(",")]
     sessions = {"fp32": ort_session(fp32, args.threads)}
     result["models"] = {"fp32": {"size_bytes": fp32.stat().st_size}}
     for mode, scope in variants:
@@ -294,14 +352,15 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{key}: mean abs diff {dev['mean_abs_px']:.4f} px, share > 1 px {100 * dev['share_gt_1px']:.3f}%, "
                   f"max {dev['max_abs_px']:.3f} px over {dev['pairs']} pairs")
             continue
-        key = f"int8_{mode}_{scope}"
+        variant = int8_variants[(mode, scope)]
+        key = variant.key
         path = work / f"dtd_{key}.onnx"
         rep = quantize_int8(fp32, path, eval_pairs=pairs, calibration_images=calibration if mode == "static" else None,
-                            calibration_limit=None, scope=scope)
+                            calibration_limit=None, scope=variant.scope, options=DynamicOptions(**variant.options))
         dev = rep.deviation
         dev["held_out_mean_abs_px"] = float(np.mean([dev["per_case"][n]["mean_abs_px"] for n in held_out]))
         result["models"][key] = {"size_bytes": rep.size_bytes, "quantize_seconds": rep.seconds,
-                                            "deviation": dev}
+                                 "deviation": dev, "quantization": file_quantization(path)}
         sessions[key] = ort_session(path, args.threads)
         print(f"{key}: mean abs diff {dev['mean_abs_px']:.4f} px, share > 1 px {100 * dev['share_gt_1px']:.3f}%, "
               f"max {dev['max_abs_px']:.3f} px over {dev['pairs']} pairs")

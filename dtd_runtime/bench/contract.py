@@ -68,6 +68,8 @@ def mode_name(key: str) -> str | None:
     if key.startswith("int8_"):  # an old int8_<mode>_<scope> variant of int8_deviation
         _, mode, scope = key.split("_", 2)
         return f"onnx-int8-{mode}-{scope}"
+    if key.startswith("onnx-int8-"):  # an int8 file on onnxruntime named by its options (int8_deviation)
+        return key
     return None
 
 
@@ -85,9 +87,11 @@ def mode_entry(key: str) -> dict | None:
         if name == "onnx-int8" and key.startswith("int8_"):
             entry["quantization"] = {"mode": "dynamic", "scope": "encoder"}
         return entry
-    _, mode, scope = key.split("_", 2)  # onnx-int8-<mode>-<scope>
-    return {"name": name, "backend": "onnx", "precision": "fp32", "model_file": "int8", "needs": [],
-            "quantization": {"mode": mode, "scope": scope}}
+    entry = {"name": name, "backend": "onnx", "precision": "fp32", "model_file": "int8", "needs": []}
+    if key.startswith("int8_"):  # onnx-int8-<mode>-<scope>
+        _, mode, scope = key.split("_", 2)
+        entry["quantization"] = {"mode": mode, "scope": scope}
+    return entry  # a variant named by its options: its results record says how it was quantized
 
 
 def task_label(folder: str) -> str:
