@@ -68,6 +68,8 @@ def mode_name(key: str) -> str | None:
     if key.startswith("int8_"):  # an old int8_<mode>_<scope> variant of int8_deviation
         _, mode, scope = key.split("_", 2)
         return f"onnx-int8-{mode}-{scope}"
+    if key.startswith("onnx-int8-"):  # an int8 file on onnxruntime named by its options (int8_deviation)
+        return key
     return None
 
 
@@ -85,9 +87,11 @@ def mode_entry(key: str) -> dict | None:
         if name == "onnx-int8" and key.startswith("int8_"):
             entry["quantization"] = {"mode": "dynamic", "scope": "encoder"}
         return entry
-    _, mode, scope = key.split("_", 2)  # onnx-int8-<mode>-<scope>
-    return {"name": name, "backend": "onnx", "precision": "fp32", "model_file": "int8", "needs": [],
-            "quantization": {"mode": mode, "scope": scope}}
+    entry = {"name": name, "backend": "onnx", "precision": "fp32", "model_file": "int8", "needs": []}
+    if key.startswith("int8_"):  # onnx-int8-<mode>-<scope>
+        _, mode, scope = key.split("_", 2)
+        entry["quantization"] = {"mode": mode, "scope": scope}
+    return entry  # a variant named by its options: its results record says how it was quantized
 
 
 def task_label(folder: str) -> str:
@@ -101,15 +105,19 @@ def task_label(folder: str) -> str:
 
 def file_quantization(path: str | os.PathLike) -> dict:
     """What the fast mode requires of an int8 file: its ``dtd.quantization_deviation`` mode's first word
-    and, for an NNCF file, the whole tool line (another preset or scope is another configuration)."""
-    from dtd_runtime.model.contract import parse_contract
+    and, for an NNCF file, the whole tool line (another preset or scope is another configuration); for
+    an export.quantize file its scope and the options it records with other than their default values
+    (:data:`~dtd_runtime.model.contract.QUANTIZATION_OPTIONS`: the defaults go unnamed, so the entry
+    of a default file also matches one written before the options existed)."""
+    from dtd_runtime.model.contract import QUANTIZATION_OPTIONS, parse_contract
     from dtd_runtime.model.file import read_model_file
 
     q = parse_contract(read_model_file(path, 1)[1], source=str(path)).quantization_deviation
     mode = str(q.get("mode", "")).replace(":", " ").split(" ")[0]
     if "tool" in q:  # an NNCF file (export.nncf_quantize)
         return {"mode": mode, "tool": str(q["tool"])}
-    return {"mode": mode, "scope": str(q.get("scope", ""))}  # export.quantize: dynamic or static, its scope
+    options = {k: str(q[k]) for k, default in QUANTIZATION_OPTIONS.items() if str(q.get(k, default)) != default}
+    return {"mode": mode, "scope": str(q.get("scope", "")), **options}  # export.quantize: dynamic or static
 
 
 # ---------------------------------------------------------------- measuring
