@@ -1,4 +1,4 @@
-"""Every mode side by side at 192x320 on N CPU threads, interleaved in one run on one machine.
+"""Every mode side by side at 192x320 (the model's size) on N CPU threads, interleaved in one run on one machine.
 
     python benchmarks/latency.py --model plain.onnx [--int8 plain.int8.onnx] [--ov-int8 dtd.nncf_int8.onnx]
                                  [--modes a,b] [--runs 5] [--label all] [--out benchmarks/results]
@@ -12,10 +12,15 @@ BiasGelu; export/optimize.py) on onnxruntime and on OpenVINO fp32; OpenVINO bf16
 bf16-encoder where the CPU has native bf16 (else listed as not run, with why); int8 (dynamic,
 the dtd-export kind) plain and fused; a static int8 file on OpenVINO (``--ov-int8``; also with the
 bf16 hint for its other ops, ``openvino-nncf-int8-bf16``, where the CPU has native bf16); the same
-weights in torch eager fp32 (and bf16 autocast with native bf16); OpenCV SGBM. The network
-modes run through the runtime's backends (dtd_runtime.backends). Cold start: constructing the
-backend to the first result, each process loading alone. Input: the recorded Oxford night pair
-of ../shared/reference (or a synthetic pair); deviations are vs the baseline in input pixels.
+weights in torch eager fp32 (and bf16 autocast with native bf16) and through ``torch.compile``
+(inductor, default mode, fp32; needs a C++ compiler, else listed as not run); OpenCV SGBM. The
+network modes run through the runtime's backends (dtd_runtime.backends). Cold start: constructing
+the backend to the first result, each process loading alone. For torch-compile the call(s) that
+compile are timed apart (``compile_s``: tracing + inductor's codegen and C++ build from a fresh
+cache, plus that call's run) and left out of its cold start (load + the first compiled call) and of
+its timed rounds. Input: at the baseline model's size; the recorded Oxford night pair of
+../shared/reference at 192x320 (else a synthetic pair); deviations are vs the baseline in input
+pixels.
 Writes ``latency_<machine>_run-<label>_<date>.json`` and prints its markdown table
 (``render_table``), which benchmarks/README.md shows.
 """
@@ -25,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -49,6 +55,46 @@ def reference_feeds(height: int, width: int) -> dict[str, np.ndarray]:
     return {k: rng.random((1, 3, height, width), dtype=np.float32) for k in ("left", "right")}
 
 
+class ModeUnavailable(RuntimeError):
+    """A mode that cannot run on this machine (its worker reports it as not run, with this reason)."""
+
+
+def compiler_missing() -> str | None:
+    """Why torch.compile's inductor cannot build CPU kernels here (no C++ compiler), else None."""
+    cxx = os.environ.get("CXX", "g++")  # what torch._inductor.config.cpp.cxx looks for
+    if shutil.which(cxx):
+        return None
+    return (f"no C++ compiler {cxx!r} on PATH (inductor builds its CPU kernels with it; "
+            "apt-get install g++, or set CXX)")
+
+
+def compiled_first_call(fn, max_calls: int = 4):
+    """Call a ``torch.compile``'d ``fn`` until a call compiles no new graph (dynamo recompiles when
+    a guard fails): (seconds of the calls that compiled, each with its run; seconds of the first
+    call that did not; its output). Raises :class:`ModeUnavailable` when compiling fails or never
+    settles."""
+    import time
+
+    import torch
+    from torch._dynamo.utils import counters
+
+    compile_s = 0.0
+    for _ in range(max_calls):
+        graphs = counters["stats"]["unique_graphs"]
+        t = time.perf_counter()
+        try:
+            out = fn()
+        except torch._dynamo.exc.TorchDynamoException as e:
+            cause = getattr(e, "inner_exception", None) or e  # what the backend (inductor) raised
+            first = (str(cause).strip().splitlines() or [""])[0]
+            raise ModeUnavailable(f"torch.compile failed: {type(cause).__name__}: {first}") from e
+        dt = time.perf_counter() - t
+        if counters["stats"]["unique_graphs"] == graphs:
+            return compile_s, dt, out
+        compile_s += dt
+    raise ModeUnavailable(f"torch.compile still compiled new graphs on call {max_calls}")
+
+
 def _runner(kind: str, path: str, threads: int, left: np.ndarray, right: np.ndarray, dino: str | None,
             checkpoint: str | None):
     """() -> disparity of shape (1, 1, H, W) for one mode, loaded (the load is part of the cold start)."""
@@ -70,6 +116,8 @@ def _runner(kind: str, path: str, threads: int, left: np.ndarray, right: np.ndar
 
         torch.set_num_threads(threads)
         model = export.load_model(dino, checkpoint).model
+        if kind == "torch-compile":  # lazy: the first call traces and compiles (compiled_first_call)
+            model = torch.compile(model, backend="inductor")
         lt, rt = torch.from_numpy(left), torch.from_numpy(right)
 
         def fn():
@@ -91,8 +139,10 @@ def serve(kind: str, path: str, threads: int, pair_file: str, dino: str | None, 
     """Runs in a fresh process per mode: load, answer the coordinator's commands on stdin/stdout.
 
     Prints {"cold_start_s", "load_s"} once loaded (cold start: constructing the backend to the first
-    result); then per line: "run" -> {"t": seconds of one call}; "save FILE" -> the last disparity
-    to FILE.npy and {"peak_rss_mb"}; "quit".
+    result; torch-compile adds "compile_s", the calls that compiled, which its cold start leaves out),
+    or {"not_run": why} and returns when the mode cannot run here (:class:`ModeUnavailable`); then
+    per line: "run" -> {"t": seconds of one call}; "save FILE" -> the last disparity to FILE.npy
+    and {"peak_rss_mb"}; "quit".
     """
     import time
 
@@ -101,10 +151,19 @@ def serve(kind: str, path: str, threads: int, pair_file: str, dino: str | None, 
     z = np.load(pair_file)
     t0 = time.perf_counter()
     fn = _runner(kind, path, threads, z["left"], z["right"], dino, checkpoint)
-    t1 = time.perf_counter()
-    out = fn()
-    t2 = time.perf_counter()
-    print(json.dumps({"load_s": t1 - t0, "cold_start_s": t2 - t0}), flush=True)
+    load_s = time.perf_counter() - t0
+    reply = {"load_s": load_s}
+    if kind == "torch-compile":
+        try:
+            reply["compile_s"], first_s, out = compiled_first_call(fn)
+        except ModeUnavailable as e:
+            print(json.dumps({"not_run": str(e)}), flush=True)
+            return
+    else:
+        t1 = time.perf_counter()
+        out = fn()
+        first_s = time.perf_counter() - t1
+    print(json.dumps({**reply, "cold_start_s": load_s + first_s}), flush=True)
     for line in sys.stdin:
         cmd, _, arg = line.strip().partition(" ")
         if cmd == "run":
@@ -121,9 +180,9 @@ def serve(kind: str, path: str, threads: int, pair_file: str, dino: str | None, 
 class Worker:
     """One mode's process, driven line by line (so the modes' timed calls interleave)."""
 
-    def __init__(self, cmd: list[str], threads: int) -> None:
+    def __init__(self, cmd: list[str], threads: int, env: dict[str, str] | None = None) -> None:
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-                                     env={**os.environ, "OMP_NUM_THREADS": str(threads)})
+                                     env={**os.environ, "OMP_NUM_THREADS": str(threads), **(env or {})})
 
     def ask(self, line: str | None = None) -> dict:
         if line is not None:
@@ -147,14 +206,15 @@ class Worker:
 OV_PRECISION = {"openvino-fp32": "fp32", "openvino-nncf-int8": "fp32", "openvino-nncf-int8-bf16": "bf16", "openvino-bf16": "bf16",
                 "openvino-bf16-encoder": "bf16-encoder"}
 ORDER = ["onnx-fp32-plain", "onnx-fp32", "openvino-fp32", "onnx-int8-plain", "onnx-int8", "openvino-nncf-int8", "openvino-nncf-int8-bf16", "openvino-bf16-encoder",
-         "openvino-bf16", "torch-fp32", "torch-bf16", "sgbm"]
+         "openvino-bf16", "torch-fp32", "torch-compile", "torch-bf16", "sgbm"]
 LABELS = {"onnx-fp32-plain": "onnxruntime fp32 (plain graph)", "onnx-fp32": "onnxruntime fp32, fused attention + GELU",
           "onnx-int8-plain": "onnxruntime int8 (dynamic, encoder MatMuls)", "onnx-int8": "onnxruntime int8, fused attention + GELU",
           "openvino-fp32": "OpenVINO fp32, same fused file", "openvino-bf16": "OpenVINO bf16 (AMX), same fused file",
           "openvino-bf16-encoder": "OpenVINO bf16 ViT + fp32 head, same fused file",
           "openvino-nncf-int8": "OpenVINO int8 (NNCF static QDQ of the fused file)",
           "openvino-nncf-int8-bf16": "OpenVINO int8 (NNCF) + bf16 for the rest",
-          "torch-fp32": "torch eager fp32", "torch-bf16": "torch eager bf16 autocast", "sgbm": "OpenCV SGBM (8-path)"}
+          "torch-fp32": "torch eager fp32", "torch-compile": "torch.compile fp32 (inductor, default mode)",
+          "torch-bf16": "torch eager bf16 autocast", "sgbm": "OpenCV SGBM (8-path)"}
 
 
 def _dev(r: dict) -> str:
@@ -188,6 +248,13 @@ def _render_run(r: dict) -> str:
                      f"{m['ratio_to_ort_fp32']:.2f} | {m['cold_start_s']:.1f} | {m['peak_rss_mb']:.0f} | {_dev(m)} |")
     for kind, why in sorted(r.get("not_run", {}).items(), key=lambda kv: _order(kv[0])):
         lines.append(f"| {LABELS.get(mode_key(kind), kind)} | not run | | | | | | {why} |")
+    compiled = [(k, m["compile_s"]) for k, m in sorted(r["modes"].items(), key=lambda km: _order(km[0]))
+                if "compile_s" in m]
+    if compiled:
+        lines.append("\nCompile time, not in p50 or cold start: " + "; ".join(
+            f"{LABELS.get(mode_key(k), k)} {s:.1f} s" for k, s in compiled) +
+            " (the first call(s), which trace and compile from a fresh inductor cache, each with its run; "
+            "cold start is load + the first compiled call).")
     mach = r["machine"]
     lines.append(f"\nRun {r['label']!r}: {r['threads']} threads, input {r['input']}, {r['pair']}, p50/p90 of "
                  f"{r['runs']} interleaved rounds (mode order rotated each round); {mach['cpu']}, onnxruntime "
@@ -265,7 +332,19 @@ def _models(args, tmp: Path) -> tuple[dict[str, str], dict[str, str], int]:
     if "torch-bf16" not in models:
         not_run["torch-bf16"] = "no native bf16 on this CPU (autocast would emulate it)"
     models.update({"torch-fp32": "", "sgbm": ""})
+    if why := compiler_missing():
+        not_run["torch-compile"] = why
+    else:
+        models["torch-compile"] = ""
     return models, not_run, n
+
+
+def model_size(path: str) -> tuple[int, int]:
+    """(H, W) of the model's first input, which the exports bake in."""
+    import onnx
+
+    dims = onnx.load(path, load_external_data=False).graph.input[0].type.tensor_type.shape.dim
+    return dims[2].dim_value, dims[3].dim_value
 
 
 def main(argv=None) -> int:
@@ -286,13 +365,17 @@ def main(argv=None) -> int:
     p.add_argument("--serve", nargs=6, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.serve:
+        # run as a script, Python put benchmarks/ first on sys.path, where benchmarks/profile hides the standard
+        # library's profile module, which cProfile imports, which torch.compile imports
+        sys.path[:] = [d for d in sys.path if Path(d or ".").resolve() != HERE]
         w = args.serve
         serve(w[0], w[1], int(w[2]), w[3], w[4] or None, w[5] or None)
         return 0
 
     from dtd_runtime.bench.latency import Timing, machine_info, machine_slug
 
-    feeds = reference_feeds(192, 320)
+    height, width = model_size(args.model)
+    feeds = reference_feeds(height, width)
     left, right = feeds["left"], feeds["right"]
     tmp = Path(tempfile.mkdtemp(prefix="dtd-latency-"))
     pair_file = tmp / "pair.npz"
@@ -307,8 +390,14 @@ def main(argv=None) -> int:
             print(f"loading {kind} ...", file=sys.stderr, flush=True)
             workers[kind] = Worker([sys.executable, str(Path(__file__).resolve()), "--model", args.model, "--serve",
                                     kind, models[kind], str(args.threads), str(pair_file), args.dino, args.checkpoint],
-                                   args.threads)
-            info[kind] = {**workers[kind].ask(), "times": []}
+                                   args.threads, {"TORCHINDUCTOR_CACHE_DIR": str(tmp / "inductor")})  # a cold compile
+            reply = workers[kind].ask()
+            if "not_run" in reply:  # torch-compile when compiling fails
+                not_run[kind] = reply["not_run"]
+                workers.pop(kind).close()
+                continue
+            info[kind] = {**reply, "times": []}
+        kinds = [k for k in kinds if k in workers]
         for r in range(args.warmup + args.runs):
             order = kinds[r % len(kinds):] + kinds[:r % len(kinds)]  # rotate: no mode always runs first
             for kind in order:
@@ -323,6 +412,8 @@ def main(argv=None) -> int:
             results[kind] = {**asdict(Timing.of(info[kind]["times"])), "times": info[kind]["times"],
                              "peak_rss_mb": rss, "cold_start_s": info[kind]["cold_start_s"],
                              "load_s": info[kind]["load_s"], "_disp": np.load(tmp / f"{kind}.npy")}
+            if "compile_s" in info[kind]:
+                results[kind]["compile_s"] = info[kind]["compile_s"]
     finally:
         for w in workers.values():
             w.close()
@@ -336,9 +427,9 @@ def main(argv=None) -> int:
             r["vs_ort_fp32_mean_px"] = float(diff.mean())
             r["vs_ort_fp32_max_px"] = float(diff.max())
             r["vs_ort_fp32_share_gt_1px"] = float((diff > 1).mean())
-    record = {"machine": machine_info(), "label": args.label, "threads": args.threads, "input": "1x3x192x320",
+    record = {"machine": machine_info(), "label": args.label, "threads": args.threads, "input": f"1x3x{height}x{width}",
               "pair": "recorded oxford_night_00094 (dtd_reference.npz)"
-              if (REFERENCE / "dtd_reference.npz").is_file() else "synthetic",
+              if (REFERENCE / "dtd_reference.npz").is_file() and (height, width) == (192, 320) else "synthetic",
               "runs": args.runs, "warmup": args.warmup, "fused_ops": n, "baseline": "onnx-fp32-plain",
               "baseline_p50": base["p50"], "command": "python benchmarks/latency.py " + " ".join(sys.argv[1:] if argv is None else argv),
               "modes": results, "not_run": not_run}

@@ -40,3 +40,104 @@ def test_render_keeps_the_older_per_backend_files(tmp_path):
     table = latency.render_table(sorted(tmp_path.glob("*.json")))
     assert "| onnxruntime fp32 (plain graph) | 2.000 | 2.000 | 1.00 | n/a | 5 |" in table
     assert "| OpenCV SGBM (8-path) | 0.100 | 0.100 | 0.05 | n/a | 5 |" in table
+
+
+def _record(modes: dict, not_run: dict | None = None) -> dict:
+    return {"machine": {"cpu": "X", "onnxruntime": "1", "openvino": None, "date": "2026-01-01T00"}, "label": "c",
+            "threads": 2, "input": "1x3x64x96", "pair": "synthetic", "runs": 1, "command": "c", "modes": modes,
+            "not_run": not_run or {}}
+
+
+def _mode(p50: float, cold: float, **extra) -> dict:
+    return {"p50": p50, "p90": p50, "min": p50, "ratio_to_ort_fp32": p50, "cold_start_s": cold, "peak_rss_mb": 5,
+            **extra}
+
+
+def test_torch_compile_is_a_mode_and_its_compile_time_stays_out_of_the_row(tmp_path):
+    assert "torch-compile" in latency.LABELS and latency.mode_key("torch-compile") == "torch-compile"
+    assert latency.ORDER.index("torch-fp32") < latency.ORDER.index("torch-compile") < latency.ORDER.index("sgbm")
+    path = tmp_path / "latency_m_run-c_2026-01-01.json"
+    path.write_text(json.dumps(_record({"onnx-fp32-plain": _mode(1.0, 2.0),
+                                        "torch-compile": _mode(0.5, 3.0, compile_s=123.4)})))
+    table = latency.render_table([path])
+    row = next(line for line in table.splitlines() if line.startswith(f"| {latency.LABELS['torch-compile']} |"))
+    assert "| 0.500 | 0.500 | 0.500 | 0.50 | 3.0 |" in row and "123" not in row
+    assert f"Compile time, not in p50 or cold start: {latency.LABELS['torch-compile']} 123.4 s" in table
+    path.write_text(json.dumps(_record({"onnx-fp32-plain": _mode(1.0, 2.0)})))
+    assert "Compile time" not in latency.render_table([path])  # tables of runs without it stay as they were
+
+
+def test_no_cxx_compiler_lists_torch_compile_as_not_run(tmp_path, monkeypatch):
+    monkeypatch.setenv("CXX", "no-such-compiler-dtd")
+    assert "no-such-compiler-dtd" in latency.compiler_missing()
+    model = write_model(tmp_path / "plain.onnx", 48, 96, kind="absdiff", scale=10.0)
+    assert latency.main(["--model", str(model), "--modes", "onnx-fp32", "--runs", "1", "--warmup", "0", "--threads", "1",
+                         "--label", "t", "--out", str(tmp_path)]) == 0
+    (path,) = tmp_path.glob("latency_*_run-t_*.json")
+    r = json.loads(path.read_text())
+    assert r["input"] == "1x3x48x96" and r["pair"] == "synthetic"  # the feeds follow the model's size
+    assert "no C++ compiler 'no-such-compiler-dtd'" in r["not_run"]["torch-compile"]
+    assert f"| {latency.LABELS['torch-compile']} | not run |" in latency.render_table([path])
+
+
+def test_compile_time_counts_the_calls_that_compile():
+    torch = pytest.importorskip("torch")
+    torch._dynamo.reset()
+    f = torch.compile(lambda x: x * 2 + 1, backend="eager")  # dynamo's graph count, without inductor's build
+    shapes = iter([(2, 3), (4, 3), (4, 3), (4, 3)])  # a new shape: dynamo recompiles (dynamic) on the second call
+    calls = []
+
+    def fn():
+        calls.append(1)
+        return f(torch.ones(next(shapes)))
+
+    compile_s, first_s, out = latency.compiled_first_call(fn)
+    assert len(calls) == 3 and compile_s > 0 and first_s > 0 and out.shape == (4, 3)
+    with pytest.raises(latency.ModeUnavailable, match="still compiled new graphs on call 1"):
+        latency.compiled_first_call(lambda: f(torch.ones(7, 3, 2)), max_calls=1)
+
+
+def test_a_compile_failure_is_mode_unavailable():
+    torch = pytest.importorskip("torch")
+
+    def broken(gm, example_inputs):
+        raise RuntimeError("no compiler here")
+
+    torch._dynamo.reset()
+    f = torch.compile(lambda x: x + 1, backend=broken)
+    with pytest.raises(latency.ModeUnavailable, match="torch.compile failed: RuntimeError: no compiler here"):
+        latency.compiled_first_call(lambda: f(torch.ones(2)))
+
+
+def _tiny_torch_run(tmp_path, modes: str) -> dict:
+    """latency.py on a tiny random network (64x96) for the torch modes, against an absdiff baseline."""
+    pytest.importorskip("torch")
+    from dtd_testing.onnx_tiny import save_tiny_checkpoint
+
+    dino, ckpt = save_tiny_checkpoint(tmp_path)
+    model = write_model(tmp_path / "plain.onnx", 64, 96, kind="absdiff", scale=10.0)
+    assert latency.main(["--model", str(model), "--dino", str(dino), "--checkpoint", str(ckpt), "--modes", modes,
+                         "--runs", "2", "--warmup", "0", "--threads", "1", "--label", "t", "--out", str(tmp_path)]) == 0
+    (path,) = tmp_path.glob("latency_*_run-t_*.json")
+    return json.loads(path.read_text()) | {"path": str(path)}
+
+
+@pytest.mark.slow
+def test_torch_compile_row_of_a_tiny_network(tmp_path):
+    """A real inductor compile (tiny network): a few minutes on two shared cores."""
+    if latency.compiler_missing():
+        pytest.skip(latency.compiler_missing())
+    r = _tiny_torch_run(tmp_path, "torch-fp32,torch-compile")
+    eager, compiled = r["modes"]["torch-fp32"], r["modes"]["torch-compile"]
+    assert "compile_s" not in eager and compiled["compile_s"] > 0 and len(compiled["times"]) == 2
+    assert compiled["cold_start_s"] < compiled["load_s"] + compiled["compile_s"]  # compiling is not cold start
+    # the same network: the same deviation from the absdiff baseline, to fp32 rounding
+    assert abs(compiled["vs_ort_fp32_mean_px"] - eager["vs_ort_fp32_mean_px"]) < 1e-3 * max(1.0, eager["vs_ort_fp32_mean_px"])
+    assert "Compile time, not in p50 or cold start" in latency.render_table([r["path"]])
+
+
+@pytest.mark.slow
+def test_a_compile_that_fails_in_the_worker_is_not_run(tmp_path, monkeypatch):
+    monkeypatch.setenv("CXX", "false")  # on PATH, so the check passes; inductor's build then fails
+    r = _tiny_torch_run(tmp_path, "torch-compile")
+    assert set(r["modes"]) == {"onnx-fp32-plain"} and r["not_run"]["torch-compile"].startswith("torch.compile failed")
