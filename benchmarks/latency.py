@@ -233,8 +233,10 @@ def mode_key(kind: str) -> str:
     return RENAMED.get(kind, kind)
 
 
-def _order(kind: str) -> int:
+def _order(kind: str) -> float:
     kind = mode_key(kind)
+    if kind not in ORDER and kind.startswith("onnx-int8-"):  # another int8 file's mode (--int8-name)
+        return ORDER.index("onnx-int8") + 0.5
     return ORDER.index(kind) if kind in ORDER else 99
 
 
@@ -300,10 +302,10 @@ def _models(args, tmp: Path) -> tuple[dict[str, str], dict[str, str], int]:
     onnx.save(fused, tmp / "fp32_mha.onnx")
     models["onnx-fp32"] = str(tmp / "fp32_mha.onnx")
     if args.int8:
-        models["onnx-int8-plain"] = args.int8
+        models[f"{args.int8_name}-plain"] = args.int8
         fused8, _ = fuse_contrib_ops(onnx.load(args.int8))
         onnx.save(fused8, tmp / "int8_mha.onnx")
-        models["onnx-int8"] = str(tmp / "int8_mha.onnx")
+        models[args.int8_name] = str(tmp / "int8_mha.onnx")
     from dtd_runtime.backends.openvino import import_openvino, native_bf16, openvino_version
 
     if openvino_version():  # optional extra [openvino]
@@ -351,6 +353,9 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--model", required=True, help="fp32 ONNX export, dtd-export --no-fuse-attention (the baseline)")
     p.add_argument("--int8", help="int8 ONNX export of the same (dtd-export --no-fuse-attention --quantize int8)")
+    p.add_argument("--int8-name", default="onnx-int8", metavar="MODE",
+                   help="the fast contract's name of the --int8 file's mode (default onnx-int8; e.g. onnx-int8-rr for "
+                        "dtd-export --int8-reduce-range), so that the CPU class's speed order can name it")
     p.add_argument("--ov-int8", help="static int8 file for OpenVINO (dtd-export --quantize nncf-int8)")
     p.add_argument("--dino", default=str(REFERENCE / "dino_vits8_random_fp16.pth"))
     p.add_argument("--checkpoint", default=str(REFERENCE / "dtd_head_random.pth"))
