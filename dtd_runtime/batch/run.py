@@ -80,7 +80,8 @@ def init_ray(address: str | None, num_cpus: int | None) -> None:
     if address:
         ray.init(address=address, **kwargs)
     else:
-        ray.init(num_cpus=num_cpus or os.cpu_count(), include_dashboard=False, **kwargs)
+        # "local": a new cluster of its own, even where `ray start` left one (ray.init() would join that)
+        ray.init(address="local", num_cpus=num_cpus or os.cpu_count(), include_dashboard=False, **kwargs)
     from ray.data import DataContext
 
     ctx = DataContext.get_current()

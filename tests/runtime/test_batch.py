@@ -255,3 +255,34 @@ def test_the_decode_runs_in_the_actors_process(tmp_path):
     rows = list(ds.iter_rows())
     assert [r["status"] for r in rows] == ["done", "done"]
     assert "Map(_decode)->MapBatches(_Predict)" in ds.stats()
+
+
+CLUSTER_RUN = """
+import sys
+import ray
+from ray.cluster_utils import Cluster
+from dtd_runtime.cli.batch import main
+cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 2})
+cluster.add_node(num_cpus=1)
+cluster.wait_for_nodes()
+code = main([*sys.argv[1:], "--address", cluster.address])
+ray.shutdown()  # the driver leaves the cluster before its nodes go
+cluster.shutdown()
+sys.exit(code)
+"""
+
+
+def test_address_runs_on_an_existing_two_node_cluster(tmp_path, capsys):
+    """--address: a running cluster of two nodes (on this machine, ray.cluster_utils) instead of a local one started
+    by dtd-batch; the same bytes as dtd-infer, from two engines."""
+    left, right = _pairs(tmp_path, n=4)
+    opts = [*CALIB, "--backend", "sgm", "--num-disparities", "32", "--no-progress"]
+    assert infer_main([str(left), str(right), *opts, "--out-dir", str(tmp_path / "infer")]) == 0
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    done = subprocess.run([sys.executable, "-c", CLUSTER_RUN, str(left), str(right), *opts, "--out-dir",
+                           str(tmp_path / "batch"), "--workers", "2", "--threads", "1"], env=env, capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert _digests(tmp_path / "batch") == _digests(tmp_path / "infer")
+    assert "4 pairs done, 0 failed" in done.stdout
+    assert len({r["worker"] for r in _manifest(tmp_path / "batch")}) == 2
