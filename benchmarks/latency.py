@@ -370,9 +370,6 @@ def main(argv=None) -> int:
     p.add_argument("--serve", nargs=6, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.serve:
-        # run as a script, Python put benchmarks/ first on sys.path, where benchmarks/profile hides the standard
-        # library's profile module, which cProfile imports, which torch.compile imports
-        sys.path[:] = [d for d in sys.path if Path(d or ".").resolve() != HERE]
         w = args.serve
         serve(w[0], w[1], int(w[2]), w[3], w[4] or None, w[5] or None)
         return 0

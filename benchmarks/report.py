@@ -82,7 +82,7 @@ def latency_summary(machine: str) -> str:
 
 
 def stages(machine: str) -> str:
-    """onnxruntime profiler time per stage, unfused and fused fp32 (benchmarks/profile/stages.py)."""
+    """onnxruntime profiler time per stage, unfused and fused fp32 (benchmarks/profiling/stages.py)."""
     unfused, fused = _load(f"stages_{machine}_fp32-unfused_*.json"), _load(f"stages_{machine}_fp32_*.json")
     peak = fused["peak_gflops"]
     lines = ["| stage | unfused fp32 (ms) | fused fp32 (ms) | share | GFLOP | GFLOP/s (fused) | "
@@ -99,7 +99,7 @@ def stages(machine: str) -> str:
 
 
 def stages_openvino(machine: str) -> str:
-    """OpenVINO per-node counters per stage, fp32 and bf16 (benchmarks/profile/stages.py --backend openvino)."""
+    """OpenVINO per-node counters per stage, fp32 and bf16 (benchmarks/profiling/stages.py --backend openvino)."""
     f32, bf16 = _load(f"stages_{machine}_openvino-fp32_*.json"), _load(f"stages_{machine}_openvino-bf16_*.json")
     peak = f32["peak_gflops"]
 
@@ -122,7 +122,7 @@ def stages_openvino(machine: str) -> str:
 
 
 def ceiling(machine: str) -> str:
-    """Best isolated kernel time per stage (python -m benchmarks.profile.ceiling)."""
+    """Best isolated kernel time per stage (python -m benchmarks.profiling.ceiling)."""
     c = _load(f"ceiling_{machine}_*.json")
     lines = ["| stage | GFLOP | best kernels (ms) | GFLOP/s |", "|---|---|---|---|"]
     for r in c["stages"]:

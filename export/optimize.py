@@ -142,7 +142,7 @@ def _match_block(g: _Graph, transpose: onnx.NodeProto):
 def _keep_scope(source: onnx.NodeProto, *new: onnx.NodeProto) -> tuple[onnx.NodeProto, ...]:
     """``new`` nodes given the metadata of the ``source`` node they replace (all but its FX node): the
     exporter's torch module name scope, class hierarchy and stack trace, by which ``export.quantize``,
-    ``export.nncf_quantize``'s scope and ``benchmarks.profile.stages`` select and attribute nodes."""
+    ``export.nncf_quantize``'s scope and ``benchmarks.profiling.stages`` select and attribute nodes."""
     kept = [p for p in source.metadata_props if p.key != "pkg.torch.onnx.fx_node"]
     for node in new:
         node.metadata_props.extend(kept)

@@ -1,4 +1,4 @@
-"""benchmarks/profile/ceiling.py: one-node copies compute the same op, and the bound charges every FLOP node once."""
+"""benchmarks/profiling/ceiling.py: one-node copies compute the same op, and the bound charges every FLOP node once."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ import onnxruntime as ort
 import pytest
 from onnx import helper, numpy_helper
 
-from benchmarks.profile.ceiling import (ceiling, graph_constants, one_node_model, signature, time_onnxruntime,
+from benchmarks.profiling.ceiling import (ceiling, graph_constants, one_node_model, signature, time_onnxruntime,
                                 time_openvino, timers)
-from benchmarks.profile.stages import GROUPS, graph_shapes, graph_stages, node_flops
+from benchmarks.profiling.stages import GROUPS, graph_shapes, graph_stages, node_flops
 from dtd_runtime.backends.openvino import openvino_version
 from dtd_testing.onnx_tiny import export_tiny_model
 
@@ -93,7 +93,7 @@ def test_timers_return_a_positive_time(timer):
 
 def test_main_times_the_whole_graph_in_the_same_run(tmp_path):
     """--whole N: each runtime runs the whole file N times before and N after the kernels; JSON has both halves."""
-    from benchmarks.profile import ceiling as ceiling_mod
+    from benchmarks.profiling import ceiling as ceiling_mod
     from tests.runtime.test_model_cache import conv_model
 
     model = conv_model(tmp_path / "m.onnx")
@@ -109,7 +109,7 @@ def test_main_times_the_whole_graph_in_the_same_run(tmp_path):
 
 @pytest.mark.parametrize("flag", [["--rounds", "0"], ["--runs", "0"]])
 def test_main_refuses_no_rounds_or_runs(tmp_path, flag, capsys):
-    from benchmarks.profile import ceiling as ceiling_mod
+    from benchmarks.profiling import ceiling as ceiling_mod
 
     with pytest.raises(SystemExit) as exc:
         ceiling_mod.main([str(tmp_path / "m.onnx"), *flag])

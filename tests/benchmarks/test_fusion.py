@@ -1,4 +1,4 @@
-"""benchmarks/profile/fusion.py: generated kernels named back to the ATen ops they fused, put in patterns and
+"""benchmarks/profiling/fusion.py: generated kernels named back to the ATen ops they fused, put in patterns and
 categories that keep every millisecond, against onnxruntime's op types."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from benchmarks.profile import fusion
+from benchmarks.profiling import fusion
 
 torch = pytest.importorskip("torch")
 

@@ -1,7 +1,7 @@
 """Per-stage time (onnxruntime profiler) and FLOPs (from the exported graph) of a DTD ONNX model.
 
-    python -m benchmarks.profile.stages MODEL.onnx [--threads 2] [--runs 3] [--json out.json]
-    python -m benchmarks.profile.stages MODEL.onnx --backend openvino [--precision bf16]   # OpenVINO's PERF_COUNT
+    python -m benchmarks.profiling.stages MODEL.onnx [--threads 2] [--runs 3] [--json out.json]
+    python -m benchmarks.profiling.stages MODEL.onnx --backend openvino [--precision bf16]   # OpenVINO's PERF_COUNT
 
 Stages come from the module name scopes the torch exporter writes on every node:
 encoder blocks 1-6 / 7-12, projection, mask, transformer (both scales), global and
@@ -217,7 +217,7 @@ def main(argv=None) -> int:
         Path(args.json).write_text(json.dumps({"model": args.model, "backend": args.backend,
                                                "precision": args.precision, "threads": args.threads, "runs": args.runs,
                                                "stages": rows, "peak_gflops": args.peak_gflops,
-                                               "machine": machine_info(), "command": "python -m benchmarks.profile.stages " +
+                                               "machine": machine_info(), "command": "python -m benchmarks.profiling.stages " +
                                                " ".join(sys.argv[1:] if argv is None else argv)}, indent=2))
     return 0
 

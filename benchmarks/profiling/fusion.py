@@ -1,6 +1,6 @@
 """What torch.compile's inductor fuses that onnxruntime (and OpenVINO) do not: time per op type, side by side.
 
-    python -m benchmarks.profile.fusion [--dino D.pth] [--checkpoint C.pt] [--size 192 320] [--onnx MODEL.onnx]
+    python -m benchmarks.profiling.fusion [--dino D.pth] [--checkpoint C.pt] [--size 192 320] [--onnx MODEL.onnx]
                                         [--threads 2] [--runs 3] [--openvino] [--json out.json]
 
 The same network (``export.load_model(dino, checkpoint)``, the weights of benchmarks/latency.py's
@@ -367,7 +367,7 @@ def main(argv=None) -> int:
             "size": [height, width], "threads": args.threads, "runs": args.runs, "onnx": args.onnx or "exported here",
             "torch": torch.__version__, "machine": machine_info(), "onnxruntime_ops": ort_rows, "openvino_ops": ov_rows,
             "torch_compile": compiled, **summary,
-            "command": "python -m benchmarks.profile.fusion " + " ".join(sys.argv[1:] if argv is None else argv)},
+            "command": "python -m benchmarks.profiling.fusion " + " ".join(sys.argv[1:] if argv is None else argv)},
             indent=2) + "\n")
     return 0
 

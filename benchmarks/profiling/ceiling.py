@@ -1,6 +1,6 @@
 """Kernel ceiling: how fast the network's FLOP-carrying ops run on this machine, each op alone.
 
-    python -m benchmarks.profile.ceiling MODEL.onnx [--threads 2] [--runs 5] [--rounds 3] [--json out.json]
+    python -m benchmarks.profiling.ceiling MODEL.onnx [--threads 2] [--runs 5] [--rounds 3] [--json out.json]
 
 Every MatMul / Gemm / Conv / com.microsoft.MultiHeadAttention node of an fp32 export is copied
 into a one-node model with the same attributes and input shapes (random data; initializers keep
@@ -11,7 +11,7 @@ is timed in each of R rounds over all kernels and charged its best round, so a s
 shared VM (on the Zen 4 VM the same MatMul's best of 5 moved 42-50 ms between rounds a few seconds
 apart) does not stand in the bound.
 
-The sum over the nodes, grouped by stage as ``benchmarks/profile/stages.py`` groups them, bounds the
+The sum over the nodes, grouped by stage as ``benchmarks/profiling/stages.py`` groups them, bounds the
 whole network's fp32 latency from below for these runtimes' kernels. The bound leaves out every
 norm, elementwise op, copy and transpose, and it charges each kernel its best warm-cache run.
 A 2048^3 MatMul gives the machine's best dense fp32 rate for comparison. FLOPs are counted as
@@ -34,7 +34,7 @@ import onnx
 import onnxruntime as ort
 from onnx import TensorProto, helper, numpy_helper
 
-from benchmarks.profile.stages import GROUPS, graph_shapes, graph_stages, node_flops
+from benchmarks.profiling.stages import GROUPS, graph_shapes, graph_stages, node_flops
 
 log = logging.getLogger("ceiling")
 RESULTS = Path(__file__).resolve().parents[1] / "results"
@@ -246,7 +246,7 @@ def main(argv=None) -> int:
         result["reference_gemm"] = {"n": args.gemm,
                                     "gflops_per_s": reference_gemm(args.gemm, args.threads, args.runs, timers())}
     result["machine"] = machine_info()
-    result["command"] = "python -m benchmarks.profile.ceiling " + " ".join(sys.argv[1:] if argv is None else argv)
+    result["command"] = "python -m benchmarks.profiling.ceiling " + " ".join(sys.argv[1:] if argv is None else argv)
     print(f"{'stage':36s} {'GFLOP':>8s} {'best ms':>9s} {'GFLOP/s':>8s}")
     for r in result["stages"]:
         print(f"{r['stage']:36s} {r['gflop']:8.2f} {r['seconds'] * 1e3:9.1f} {r['gflops_per_s']:8.1f}")
