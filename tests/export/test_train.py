@@ -181,7 +181,16 @@ def test_train_config_refuses_bad_loss_weights():
 
 #: results files whose train_config TrainConfig.to_dict wrote before LossWeights (flat beta1, beta_coarse, ...)
 RESULTS = Path(__file__).resolve().parents[2] / "benchmarks" / "results"
-OLD_RESULTS = sorted(p.name for p in RESULTS.glob("train_*.json") if "train_config" in json.loads(p.read_text()))
+_CONFIGS = {p.name: json.loads(p.read_text()).get("train_config") for p in RESULTS.glob("train_*.json")}
+OLD_RESULTS = sorted(n for n, c in _CONFIGS.items() if c is not None and "loss" not in c)
+#: results files written since, with the LossWeights under "loss"
+NEW_RESULTS = sorted(n for n, c in _CONFIGS.items() if c is not None and "loss" in c)
+
+
+@pytest.mark.parametrize("name", NEW_RESULTS)
+def test_train_config_reads_the_recorded_results_with_loss_weights(name):
+    tc = TrainConfig.from_dict(_CONFIGS[name])
+    assert tc.to_dict() == _CONFIGS[name] and TrainConfig.from_dict(tc.to_dict()) == tc
 
 
 @pytest.mark.parametrize("name", OLD_RESULTS)
