@@ -110,13 +110,11 @@ class _Predict:
     """One StereoDepth per actor, built once from ``engine`` (StereoDepth's keyword arguments)."""
 
     def __init__(self, engine: Mapping[str, Any], keep_rgb: bool = True) -> None:
-        import socket
-
         from dtd_runtime.stereo import StereoDepth
 
         self.engine = StereoDepth(**engine)
         self.keep_rgb = keep_rgb  # the left image goes on to the writer only for a PLY's colours
-        self.worker = f"{socket.gethostname()}:{os.getpid()}"
+        self.worker = _worker()
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         out: dict[str, list] = {k: list(v) for k, v in batch.items() if k not in ("left_img", "right_img")}
