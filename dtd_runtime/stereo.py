@@ -40,7 +40,7 @@ from dtd_runtime.errors import InputError, UsageError
 from dtd_runtime.fast import new_fast_backend
 from dtd_runtime.geometry import disparity_to_depth, resize_disparity
 from dtd_runtime.io.image import check_image, pair_float_rgb
-from dtd_runtime.limits import DEFAULT_MAX_PIXELS
+from dtd_runtime.limits import DEFAULT_MAX_PIXELS, check_pixels
 from dtd_runtime.sgm import SGMParams, sgm_disparity
 
 if TYPE_CHECKING:
@@ -210,8 +210,7 @@ class StereoDepth:
         if left.dtype != right.dtype:
             raise InputError(f"left image is {left.dtype} but right image is {right.dtype}; they must match")
         h, w = left.shape[:2]
-        if h * w > self.max_pixels:
-            raise InputError(f"image of {w}x{h} pixels exceeds the limit of {self.max_pixels} pixels")
+        check_pixels(w, h, self.max_pixels)
         if min(h, w) < MIN_SIDE:
             raise InputError(f"image of {w}x{h} is too small (each side must be >= {MIN_SIDE} px)")
         return left, right

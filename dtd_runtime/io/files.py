@@ -17,7 +17,7 @@ from typing import Iterator
 import numpy as np
 
 from dtd_runtime.errors import DTDError, InputError, OutputError
-from dtd_runtime.limits import MAX_PFM_PIXELS
+from dtd_runtime.limits import MAX_PFM_PIXELS, check_pixels
 
 _PFM_HEADER = re.compile(rb"^(PF|Pf)\s+(\d+)\s+(\d+)\s+([-+0-9.eE]+)\s", re.ASCII)
 
@@ -94,10 +94,7 @@ def decode_pfm(data: bytes, *, source: str = "PFM") -> np.ndarray:
         scale = float(match.group(4))
     except ValueError:
         raise InputError(f"{source}: PFM scale {match.group(4)!r} is not a number") from None
-    if width <= 0 or height <= 0:
-        raise InputError(f"{source}: PFM size {width}x{height} must be positive")
-    if width * height > MAX_PFM_PIXELS:
-        raise InputError(f"{source}: PFM size {width}x{height} exceeds the limit of {MAX_PFM_PIXELS} pixels")
+    check_pixels(width, height, MAX_PFM_PIXELS, source, kind="PFM")
     if scale == 0 or not np.isfinite(scale):
         raise InputError(f"{source}: PFM scale {scale} must be non-zero and finite")
     dtype = "<f4" if scale < 0 else ">f4"

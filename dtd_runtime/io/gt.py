@@ -26,7 +26,7 @@ import numpy as np
 from dtd_runtime.errors import InputError
 from dtd_runtime.io.image import decode_image
 from dtd_runtime.io.files import checked_path, decode_pfm
-from dtd_runtime.limits import MAX_GT_FILE_BYTES, MAX_GT_PIXELS
+from dtd_runtime.limits import MAX_GT_FILE_BYTES, MAX_GT_PIXELS, check_pixels
 
 #: the encodings :func:`decode_gt` understands (``png_u8_div<N>`` for any integer N >= 1)
 ENCODINGS = ("png_u16_div256", "png_u16_depth_div256", "png_u8_div<N>", "pfm_float32", "npz_skimage", "npy_depth")
@@ -39,13 +39,6 @@ class GroundTruth:
 
     values: np.ndarray
     kind: str
-
-
-def _check_pixels(width: int, height: int, source: str) -> None:
-    if width <= 0 or height <= 0:
-        raise InputError(f"{source}: image size {width}x{height} must be positive")
-    if width * height > MAX_GT_PIXELS:
-        raise InputError(f"{source}: image size {width}x{height} exceeds the limit of {MAX_GT_PIXELS} pixels")
 
 
 def _decode_image(data: bytes, source: str) -> np.ndarray:
@@ -114,7 +107,7 @@ def as_map(values: np.ndarray, source: str) -> np.ndarray:
         raise InputError(f"{source}: expected a 2-D GT map (H, W), got shape {arr.shape}")
     if arr.dtype.kind not in "fiu":
         raise InputError(f"{source}: expected a numeric GT map, got dtype {arr.dtype}")
-    _check_pixels(arr.shape[1], arr.shape[0], source)
+    check_pixels(arr.shape[1], arr.shape[0], MAX_GT_PIXELS, source)
     with np.errstate(over="ignore", invalid="ignore"):  # values beyond float32 become inf, then invalid
         out = arr.astype(np.float32)
         out[~np.isfinite(out) | (out < 0)] = 0.0  # NaN, inf and negatives are invalid

@@ -34,7 +34,7 @@ import numpy as np
 
 from dtd_runtime.errors import InputError
 from dtd_runtime.io.files import checked_path
-from dtd_runtime.limits import DEFAULT_MAX_PIXELS, MAX_IMAGE_FILE_BYTES
+from dtd_runtime.limits import DEFAULT_MAX_PIXELS, MAX_IMAGE_FILE_BYTES, check_pixels
 
 _BIT_DEPTHS = (8, 10, 12, 14, 16)
 
@@ -143,13 +143,6 @@ def header_size(data: bytes) -> tuple[str, tuple[int, int] | None]:
     return "other", None
 
 
-def _check_pixels(w: int, h: int, max_pixels: int, source: str) -> None:
-    if w <= 0 or h <= 0:
-        raise InputError(f"{source}: image size {w}x{h} must be positive")
-    if w * h > max_pixels:
-        raise InputError(f"{source}: image of {w}x{h} pixels exceeds the limit of {max_pixels} pixels")
-
-
 def decode_image(data: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS, source: str = "image") -> np.ndarray:
     """Decode image bytes to uint8/uint16 gray, RGB or RGBA; see the module docstring."""
     if not data:
@@ -162,7 +155,7 @@ def decode_image(data: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS, source: s
         raise InputError(f"{source}: not an image file in a supported format ({', '.join(FORMATS)})")
     if size is None:
         raise InputError(f"{source}: {fmt} header is truncated or malformed")
-    _check_pixels(size[0], size[1], max_pixels, source)
+    check_pixels(size[0], size[1], max_pixels, source)
     if fmt == "PNG" and b"IEND" not in data[-32:]:
         raise InputError(f"{source}: PNG file is truncated (no IEND chunk)")
     if fmt == "JPEG" and b"\xff\xd9" not in data[-1024:]:
@@ -173,7 +166,7 @@ def decode_image(data: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS, source: s
         raise InputError(f"{source}: cannot decode image ({str(exc).strip().splitlines()[-1]})") from None
     if img is None or img.size == 0:
         raise InputError(f"{source}: {fmt} file is corrupt")
-    _check_pixels(img.shape[1], img.shape[0], max_pixels, source)
+    check_pixels(img.shape[1], img.shape[0], max_pixels, source)
     if img.dtype not in (np.uint8, np.uint16):
         raise InputError(f"{source}: {img.dtype} images are not supported (expected 8 or 16 bits per channel)")
     if img.ndim == 3:

@@ -42,6 +42,7 @@ import numpy as np
 from dtd_runtime.calibration import StereoCalibration
 from dtd_runtime.errors import InputError, OutputError
 from dtd_runtime.io.image import DEFAULT_MAX_PIXELS, decode_image
+from dtd_runtime.limits import check_pixels
 
 
 class UnsupportedEncodingError(InputError):
@@ -111,10 +112,7 @@ def _dimensions(msg: Any, topic: str, max_pixels: int) -> tuple[int, int, int]:
         h, w, step = int(msg.height), int(msg.width), int(msg.step)
     except (TypeError, ValueError):
         raise InputError(f"{topic}: height/width/step are not integers") from None
-    if h <= 0 or w <= 0:
-        raise InputError(f"{topic}: image size {w}x{h} must be positive")
-    if w * h > max_pixels:
-        raise InputError(f"{topic}: image of {w}x{h} pixels exceeds the limit of {max_pixels} pixels")
+    check_pixels(w, h, max_pixels, topic)
     return h, w, step
 
 
