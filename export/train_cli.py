@@ -84,7 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
 def add_loss_arguments(group) -> None:
     """Our loss terms' flags (:mod:`export.standin_losses`; the authors' weights have none), each
     with the :class:`LossWeights` field as its destination and that field's default. Also used by
-    benchmarks/train_standin.py. ``group``: a parser or an argument group."""
+    benchmarks/standin/train_standin.py. ``group``: a parser or an argument group."""
     d = LossWeights()
     group.add_argument("--distance-coarse", dest="distance_coarse_weight", type=float, default=d.distance_coarse_weight,
                        metavar="W",

@@ -39,7 +39,7 @@ from dtd_runtime.cli.common import (ArgumentParser, add_precision_arguments, add
 from dtd_runtime.backends import BACKENDS
 from dtd_runtime.model.contract import FAST, PRECISIONS
 from dtd_runtime.errors import UsageError
-from dtd_runtime.evaluation.evaluate import EvaluationResult, Method, evaluate, evaluate_authors_files, unique_names
+from dtd_runtime.evaluation.evaluate import EvaluationRun, Method, evaluate, evaluate_authors_files, unique_names
 from dtd_runtime.evaluation.metrics import AGGREGATIONS, AUTHORS_SCALE_FACTOR, EvalSettings
 from dtd_runtime.evaluation.paper import TABLES, published_table
 from dtd_runtime.evaluation.reporting import check_plot_path, format_published, format_table, write_reports
@@ -117,7 +117,7 @@ def methods_from_args(args: argparse.Namespace) -> list[Method]:
     return [dataclasses.replace(m, name=n) for n, m in zip(names, specs)]
 
 
-def _evaluate(args: argparse.Namespace) -> EvaluationResult:
+def _evaluate(args: argparse.Namespace) -> EvaluationRun:
     common = dict(bins=args.bins, min_depth=args.min_depth, max_depth=args.max_depth, fill_invalid=args.fill_invalid,
                   aggregation=args.aggregation, progress=False if args.no_progress else None)
     pred_files = [p for p in args.pred if not Path(p).is_dir()]

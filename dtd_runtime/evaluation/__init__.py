@@ -8,11 +8,11 @@ and plots; :mod:`.robotcar` and :mod:`.ms2` the authors' RobotCar and MS2 conven
 """
 
 from dtd_runtime.evaluation.datasets import Case, Dataset, discover
-from dtd_runtime.evaluation.evaluate import EvaluationResult, Method, evaluate, evaluate_authors_files
+from dtd_runtime.evaluation.evaluate import EvaluationResult, EvaluationRun, Method, evaluate, evaluate_authors_files  # EvaluationResult: the former name
 from dtd_runtime.evaluation.metrics import (AGGREGATIONS, METRIC_NAMES, DepthEvaluator, EvalSettings,
                                             EvaluationReport, ImageScores, MethodResult, aggregate, compute_errors,
                                             evaluate_authors, score_image)
 
 __all__ = ["AGGREGATIONS", "METRIC_NAMES", "Case", "Dataset", "DepthEvaluator", "EvalSettings", "EvaluationReport",
-           "EvaluationResult", "ImageScores", "Method", "MethodResult", "aggregate", "compute_errors", "discover",
+           "EvaluationRun", "ImageScores", "Method", "MethodResult", "aggregate", "compute_errors", "discover",
            "evaluate", "evaluate_authors", "evaluate_authors_files", "score_image"]

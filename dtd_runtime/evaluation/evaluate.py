@@ -105,9 +105,13 @@ class Method:
 
 
 @dataclass(frozen=True)
-class EvaluationResult:
-    """Both aggregations of one pass: ``report`` is the one asked for, ``other`` the other one
-    (they share the U rows, bins and disparity metrics; only W differs)."""
+class EvaluationRun:
+    """What :func:`evaluate` returns: one pass over a dataset, as an :class:`EvaluationReport` per
+    aggregation plus what each method ran. ``report`` is the aggregation asked for, ``other`` the
+    other one (they share the U rows, bins and disparity metrics; only W differs).
+
+    An :class:`EvaluationReport` is the scores of one aggregation; this is the run that made them.
+    (Formerly ``EvaluationResult``; that name still imports.)"""
 
     aggregation: str
     reports: Mapping[str, EvaluationReport]
@@ -122,6 +126,8 @@ class EvaluationResult:
     def other(self) -> EvaluationReport:
         return next(r for a, r in self.reports.items() if a != self.aggregation)
 
+
+EvaluationResult = EvaluationRun  # the former name, kept for existing code
 
 def unique_names(names: Sequence[str]) -> list[str]:
     """``names`` with repeats numbered: ["a", "a", "b"] -> ["a", "a#2", "b"]."""
@@ -140,8 +146,8 @@ def _settings(bins: int, min_depth: float, max_depth: float, fill_invalid: bool,
     return settings
 
 
-def _result(evaluator: DepthEvaluator, aggregation: str, methods: Sequence[Method] = ()) -> EvaluationResult:
-    return EvaluationResult(aggregation, {a: evaluator.report(a) for a in AGGREGATIONS},
+def _result(evaluator: DepthEvaluator, aggregation: str, methods: Sequence[Method] = ()) -> EvaluationRun:
+    return EvaluationRun(aggregation, {a: evaluator.report(a) for a in AGGREGATIONS},
                             {m.name: m.describe() for m in methods})
 
 
@@ -271,7 +277,7 @@ def _score_case(case: Case, methods: Sequence[Method], runners: Mapping[str, _Ru
 def evaluate(methods: Sequence[Method], dataset: Dataset | str | os.PathLike, *, bins: int = 10,
              min_depth: float = 1e-3, max_depth: float = 50.0, fill_invalid: bool = False,
              aggregation: str = "dataset-bins", progress: bool | None = False,
-             gt_file: str | os.PathLike | None = None, split_file: str | os.PathLike | None = None) -> EvaluationResult:
+             gt_file: str | os.PathLike | None = None, split_file: str | os.PathLike | None = None) -> EvaluationRun:
     """Score ``methods`` over ``dataset`` (a :class:`Dataset` or a folder for :func:`discover`, with
     ``gt_file`` / ``split_file`` for the RobotCar layout) in one pass on identical GT pixels.
 
@@ -303,7 +309,7 @@ def evaluate(methods: Sequence[Method], dataset: Dataset | str | os.PathLike, *,
 def evaluate_authors_files(pred_paths: Sequence[str | os.PathLike], gt_path: str | os.PathLike, *, bins: int = 10,
                            min_depth: float = 1e-3, max_depth: float = 50.0, fill_invalid: bool = False,
                            aggregation: str = "dataset-bins", scale_factor: float = AUTHORS_SCALE_FACTOR,
-                           progress: bool | None = False) -> EvaluationResult:
+                           progress: bool | None = False) -> EvaluationRun:
     """Score the authors' format: ``.npy`` disparities [N, h, w] (or [N, 1, h, w]) in their units, one
     file per method named by its stem, against the GT depths [N, H, W] of ``gt_path`` (memory-mapped)."""
     settings = _settings(bins, min_depth, max_depth, fill_invalid, aggregation)

@@ -9,7 +9,7 @@
 - :func:`render_plot`: PNG bytes of (a) the share of GT pixels per depth bin and per-bin curves of
   ``abs_rel`` and ``rmse`` per method (Figure 3 of the paper); needs matplotlib (imported on use,
   drawn on its Agg canvas without pyplot): ``pip install "dtd-runtime[plot]"``;
-- :func:`write_reports`: the requested files of an :class:`~dtd_runtime.evaluation.EvaluationResult`,
+- :func:`write_reports`: the requested files of an :class:`~dtd_runtime.evaluation.EvaluationRun`,
   each written atomically.
 """
 
@@ -29,7 +29,7 @@ from dtd_runtime.evaluation.metrics import DISPARITY_METRIC_NAMES, METRIC_NAMES,
 from dtd_runtime.evaluation.paper import CITATION, PAPER_SETTINGS, PublishedTable
 
 if TYPE_CHECKING:
-    from dtd_runtime.evaluation.evaluate import EvaluationResult
+    from dtd_runtime.evaluation.evaluate import EvaluationRun
 
 METRIC_LABELS = ("AbsRel", "SqRel", "RMSE", "RMSElog", "d<1.25", "d<1.25^2", "d<1.25^3")
 DISPARITY_LABELS = ("EPE", "bad-1", "bad-3")
@@ -114,7 +114,7 @@ def format_published(table: PublishedTable, width: int = 0, report: EvaluationRe
 def report_dict(report: EvaluationReport, other: EvaluationReport | None = None,
                 runs: Mapping[str, Mapping] | None = None, published: PublishedTable | None = None) -> dict:
     """Every number of the report as plain JSON types (no NaN: empty bins are null); ``runs``
-    (``EvaluationResult.runs``): what each method ran, its ``run`` entry (with ``fast``: the
+    (``EvaluationRun.runs``): what each method ran, its ``run`` entry (with ``fast``: the
     configuration ``precision="fast"`` chose and its contract figures); ``published``: the paper's
     rows, under the key ``published`` (:meth:`~dtd_runtime.evaluation.paper.PublishedTable.to_dict`),
     never in ``methods``."""
@@ -215,7 +215,7 @@ def check_plot_path(path: str | os.PathLike) -> None:
     require_matplotlib()
 
 
-def write_reports(result: "EvaluationResult", *, json_path: str | os.PathLike | None = None,
+def write_reports(result: "EvaluationRun", *, json_path: str | os.PathLike | None = None,
                   csv_path: str | os.PathLike | None = None, plot_path: str | os.PathLike | None = None,
                   published: PublishedTable | None = None) -> None:
     """Write the requested reports of ``result`` (JSON with both aggregations, and ``published`` under its

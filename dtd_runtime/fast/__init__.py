@@ -1,4 +1,6 @@
-"""``precision="fast"``: the accuracy contract table and the resolver that picks a configuration from it.
+"""``precision="fast"``: the fast contract (an accuracy table) and the resolver that picks a configuration from it.
+
+(Not the model contract, the ONNX metadata of :mod:`dtd_runtime.model.contract`.)
 
 This policy sits above :mod:`dtd_runtime.backends`: it reads the table (:mod:`dtd_runtime.fast.table`),
 asks the backends what this CPU runs, and builds the chosen backend

@@ -1,4 +1,6 @@
-"""The contract between an exported DTD ONNX model and the runtime.
+"""The model contract: what an exported DTD ONNX model carries for the runtime.
+
+(Not the fast contract, the accuracy table of :mod:`dtd_runtime.fast`.)
 
 ``dtd-export`` writes these keys into the ONNX ``metadata_props``; the runtime
 reads them back (through onnxruntime's ``custom_metadata_map``) and refuses a
@@ -71,7 +73,7 @@ KEY_QUANT_DEVIATION = PREFIX + "quantization_deviation"
 
 INPUT_LAYOUT = "NCHW float32 RGB in [0, 1]"
 #: what ``dtd.weights`` may say of the head: trained, "standin" (trained by
-#: benchmarks/train_standin.py on a random encoder, a measuring instrument and not a model for
+#: benchmarks/standin/train_standin.py on a random encoder, a measuring instrument and not a model for
 #: users), random, or "unknown" when the checkpoint cannot tell (the authors' flat layout); files
 #: written before "unknown" existed say one of the others
 WEIGHTS = ("trained", "standin", "random", "unknown")

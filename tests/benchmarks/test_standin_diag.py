@@ -1,4 +1,4 @@
-"""benchmarks/standin_diag.py: per-stage and per-GT-range errors of a trained head."""
+"""benchmarks/standin/standin_diag.py: per-stage and per-GT-range errors of a trained head."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from benchmarks.standin_diag import BINS, LARGE_PX, binned_errors, block_wta, diagnose, main, render, row_wta
+from benchmarks.standin.standin_diag import BINS, LARGE_PX, binned_errors, block_wta, diagnose, main, render, row_wta
 
 REPO = Path(__file__).resolve().parents[2]
 STANDIN = REPO / "models" / "standin" / "dtd_standin_head_fp16.pt"
@@ -62,7 +62,7 @@ def test_row_wta_finds_a_known_shift(shift):
 
 @pytest.fixture(scope="module")
 def standin_record(reference_dir):
-    from benchmarks.train_standin import held_back_set
+    from benchmarks.standin.train_standin import held_back_set
     from export.train import TrainConfig, build_model
 
     model, _ = build_model(None, TrainConfig(units="pixels"), reference_dir / "dino_vits8_random_fp16.pth",

@@ -1,13 +1,13 @@
-"""benchmarks/train_standin.py: the start of a run (an earlier stand-in's head, a scaled projection) and its
-training sets (disparity offsets)."""
+"""benchmarks/standin/train_standin.py: the start of a run (an earlier stand-in's head, a scaled projection) and its
+training set."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from benchmarks.train_standin import (TRAIN_SEED, _init_for, offset_seed, scaled_projection_init, training_parts,
-                                      write_head_fp16)
+from benchmarks.standin.train_standin import (TRAIN_SEED, _init_for, scaled_projection_init, training_set,
+                                              write_head_fp16)
 from export.config import DTDConfig
 from export.model import DTDNet
 from export.synthetic import SyntheticStereo
@@ -87,34 +87,13 @@ def test_scaled_projection_init_refuses_a_bad_scale(head_only, tmp_path, scale):
         scaled_projection_init(cfg, dino, scale, tmp_path / "init.pth")
 
 
-def test_training_parts_offset_zero_is_the_plain_set():
-    """``--disp-offsets 0`` (the default) is exactly the set the stand-ins were trained on before."""
-    (part,) = training_parts(3, (32, 96), 1.0, 8.0)
+def test_training_set_is_the_set_the_stand_ins_were_trained_on():
+    """Seed TRAIN_SEED, day and night, 8-bit, disparities within [min, max]; never a held-back seed."""
+    part = training_set(3, (32, 96), 1.0, 8.0)
     plain = SyntheticStereo(3, 32, 96, seed=TRAIN_SEED, lighting="mixed", quantize=True, max_disp=8.0, min_disp=1.0)
+    assert part.seed == TRAIN_SEED and TRAIN_SEED not in (1001, 2002)
     for i in range(3):
         for key in ("left", "right", "disp"):
             assert torch.equal(part[i][key], plain[i][key]), (i, key)
-
-
-@pytest.mark.parametrize("offsets", [(0, 4), (6,), (0, 3, 9)])
-def test_training_parts_shift_every_disparity_by_their_offset(offsets):
-    """One part of n pairs per offset K, its own seed, every valid GT disparity in [min + K, max + K]:
-    a matching that answers zero is wrong at every pixel of a shifted pair."""
-    parts = training_parts(2, (32, 96), 1.0, 8.0, offsets)
-    assert [len(p) for p in parts] == [2] * len(offsets)
-    assert len({offset_seed(k) for k in offsets} | {1001, 2002}) == len(offsets) + 2  # never a held-back seed
-    for k, part in zip(offsets, parts):
-        assert part.seed == offset_seed(k)
-        for i in range(2):
-            item = part[i]
-            d = item["disp"][item["valid"].bool()]
-            assert d.numel() > 0
-            assert float(d.min()) >= 1.0 + k - 1e-4 and float(d.max()) <= 8.0 + k + 1e-4, (k, i)
-            assert float(d.min()) > k  # no pixel left near zero
-
-
-@pytest.mark.parametrize("offsets, match", [((), "distinct"), ((4, 4), "distinct"), ((-2,), "distinct"),
-                                             ((40,), "half the width")])
-def test_training_parts_refuse_bad_offsets(offsets, match):
-    with pytest.raises(SystemExit, match=match):
-        training_parts(2, (32, 96), 1.0, 8.0, offsets)
+        d = part[i]["disp"][part[i]["valid"].bool()]
+        assert d.numel() > 0 and float(d.min()) >= 1.0 - 1e-4 and float(d.max()) <= 8.0 + 1e-4

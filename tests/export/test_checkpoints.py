@@ -170,7 +170,7 @@ def test_package_checkpoint_names_its_dino_file(tiny_files):
     ("package", 3, None, "trained"),  # the trainer took 3 optimizer steps
     ("package", 3, {"weights": "random"}, "random"),  # the writer's own claim wins
     ("package", 0, {"weights": "trained"}, "trained"),
-    ("package", 1040, {"weights": "standin"}, "standin"),  # benchmarks/train_standin.py's measuring instrument
+    ("package", 1040, {"weights": "standin"}, "standin"),  # benchmarks/standin/train_standin.py's measuring instrument
     ("package", 3, {"weights": "unknown"}, "trained"),  # "unknown" is no claim: the steps still count
     ("package", 0, {"weights": "bogus"}, "unknown"),  # an unknown claim is not believed
 ])

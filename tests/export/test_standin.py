@@ -17,7 +17,7 @@ from export.feature_cache import CachedFeatures, FeatureCache
 from export.model import DTDNet
 from export.synthetic import SyntheticStereo, render_night, render_pair, write_cases
 
-EVAL_SEED = 1001  # benchmarks/train_standin.py: the held-back set
+EVAL_SEED = 1001  # benchmarks/standin/train_standin.py: the held-back set
 
 
 # ------------------------------------------------------------------------------------------

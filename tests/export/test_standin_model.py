@@ -1,4 +1,4 @@
-"""The committed stand-in checkpoint (models/standin/, benchmarks/train_standin.py): loaded with the
+"""The committed stand-in checkpoint (models/standin/, benchmarks/standin/train_standin.py): loaded with the
 DINO fixture encoder it beats the untrained head on a held-back synthetic pair by a wide margin."""
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from export.train import TrainConfig, build_model
 
 REPO = Path(__file__).resolve().parents[2]
 STANDIN = REPO / "models" / "standin" / "dtd_standin_head_fp16.pt"
-EVAL_SEED = 1001  # benchmarks/train_standin.py: the held-back set
+EVAL_SEED = 1001  # benchmarks/standin/train_standin.py: the held-back set
 STANDIN_EPE_BOUND_PX = 3.0  # measured on this pair: stand-in 1.41 px, untrained head 14.63 px; the previous
 #                             stand-in (2026-12-18), position-locked, had 3.43 px (models/README.md)
 

@@ -224,6 +224,10 @@ def test_evaluate_from_python_matches_the_cli(dataset, tmp_path, capsys):
 
     data, good, noisy = dataset
     result = evaluate([Method.from_predictions(good), Method.from_predictions(noisy)], data, aggregation="per-image")
+    from dtd_runtime.evaluation import EvaluationReport, EvaluationResult, EvaluationRun
+
+    assert isinstance(result, EvaluationRun) and EvaluationResult is EvaluationRun  # the former name still imports
+    assert all(isinstance(r, EvaluationReport) for r in (result.report, result.other))  # one per aggregation
     assert [m.method for m in result.report.methods] == ["good", "noisy"]
     assert result.report.aggregation == "per-image" and result.other.aggregation == "dataset-bins"
     out = tmp_path / "r.json"

@@ -14,10 +14,7 @@ coarse branch, blocks 7-12 for N = 6) with the head: the cache then holds the to
 the first trained block and those blocks run every step (``DTDConfig.trainable_encoder_blocks``).
 ``--proj-init-scale K`` starts from a fresh head whose projection output layer is
 multiplied by K (:func:`scaled_projection_init`: with the random encoder the plain init leaves
-the coarse transformer input dominated by the position encoding). ``--disp-offsets K [K ...]``
-trains on one synthetic set per offset K, its disparities shifted to [min + K, max + K]
-(:func:`training_parts`: a matching that answers zero disparity is wrong everywhere in a
-shifted pair). ``--match-photo-weight W`` / ``--match-temperature T`` add dtd-train's term on
+the coarse transformer input dominated by the position encoding). ``--match-photo-weight W`` / ``--match-temperature T`` add dtd-train's term on
 the 1/8 matching itself (:func:`export.standin_losses.match_teacher_loss`: every candidate column scored
 by its 8x8 block difference). ``--lr-schedule cosine`` decays the lr to 0 over ``--steps``; without ``--steps`` the length is
 planned from the measured cached step rate and re-planned after each segment from the rate
@@ -28,7 +25,7 @@ night), never trained on, written to ``--eval-dir`` in the layout ``dtd-eval`` r
 the curve (choose settings on another ``--eval-seed``, never on it). The wall budget
 ``--minutes`` covers caching and training.
 
-    python benchmarks/train_standin.py --dino-weights ../shared/reference/dino_vits8_random_fp16.pth \\
+    python -m benchmarks.standin.train_standin --dino-weights ../shared/reference/dino_vits8_random_fp16.pth \\
         --real-pairs ../shared/data/stereo --cache /tmp/standin-cache --eval-dir /tmp/standin-eval
 
 Writes the head (with the trained encoder blocks, if any) as an fp16 package checkpoint
@@ -37,6 +34,10 @@ Writes the head (with the trained encoder blocks, if any) as an fp16 package che
 ``extra["train"]`` with the loss weights as ``"loss"``, ``LossWeights.to_dict()``: checkpoints of before
 hold them flat under old names, read by ``LossWeights.split_record``) and ``benchmarks/results/train_standin_<machine>_<date>.json`` (command, seed, data, the
 curve of steps / minutes / held-back EPE, cached and uncached step rates).
+
+Options of finished experiments were removed: ``--disp-offsets`` (training sets with shifted
+disparities) and ``--previous-log`` / ``--previous-phase`` (a two-phase curve); the last commit
+that had them is 0e6377a, and their runs' result files stay in ``benchmarks/results/``.
 """
 
 from __future__ import annotations
@@ -66,7 +67,7 @@ from export.synthetic import SyntheticStereo, write_cases
 from export.train import TrainConfig, build_model, evaluate, train
 from export.train_cli import add_loss_arguments, loss_weights
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 TRAIN_SEED, EVAL_SEED = 1, 1001
 #: the held-back set's rig: fx of the authors' K at 320 px and the RobotCar wide baseline
 EVAL_FOCAL_PX, EVAL_BASELINE_M = 245.761, 0.239983
@@ -134,29 +135,11 @@ def scaled_projection_init(cfg: DTDConfig, dino: Path | None, scale: float, path
     return path
 
 
-def offset_seed(offset: int) -> int:
-    """Seed of the synthetic training pairs shifted by ``offset`` px (``--disp-offsets``): TRAIN_SEED
-    for 0 (the plain set), else 100 + TRAIN_SEED + offset, never a held-back or validation seed."""
-    return TRAIN_SEED if offset == 0 else 100 + TRAIN_SEED + offset
-
-
-def training_parts(n: int, size: tuple[int, int], min_disp: float, max_disp: float,
-                   offsets=(0,)) -> list[SyntheticStereo]:
-    """The synthetic training sets: ``n`` pairs (day and night) per disparity offset K of
-    ``offsets``, with disparities in [min_disp + K, max_disp + K] px (seed :func:`offset_seed`).
-
-    Why offsets: the committed stand-in's 1/8 matching puts its argmax on the zero-disparity
-    candidate at every cell (models/README.md, stand-in); in a pair shifted by K px no pixel has a
-    disparity below K + min_disp, so a matching that matches position to itself is wrong everywhere
-    in it. Offset 0 alone is the plain set."""
-    offsets = list(offsets)
-    if not offsets or len(set(offsets)) != len(offsets) or any(int(k) != k or k < 0 for k in offsets):
-        raise SystemExit(f"--disp-offsets needs distinct whole numbers >= 0, got {offsets}")
-    if max_disp + max(offsets) >= size[1] / 2:
-        raise SystemExit(f"--disp-offsets {max(offsets)}: max_disp + offset = {max_disp + max(offsets):g} px "
-                         f"must stay below half the width ({size[1] / 2:g})")
-    return [SyntheticStereo(n, *size, seed=offset_seed(int(k)), lighting="mixed", quantize=True, cache=True,
-                            max_disp=max_disp + k, min_disp=min_disp + k) for k in offsets]
+def training_set(n: int, size: tuple[int, int], min_disp: float, max_disp: float) -> SyntheticStereo:
+    """The synthetic training pairs: ``n`` pairs (day and night alternating, seed ``TRAIN_SEED``),
+    disparities in [min_disp, max_disp] px, 8-bit like the held-back PNGs."""
+    return SyntheticStereo(n, *size, seed=TRAIN_SEED, lighting="mixed", quantize=True, cache=True,
+                           max_disp=max_disp, min_disp=min_disp)
 
 
 def write_head_fp16(path: Path, model, cfg: DTDConfig, step: int, extra: dict) -> None:
@@ -188,9 +171,6 @@ def _parser() -> argparse.ArgumentParser:
                    help="disparity range of the held-back set, px (default %(default)s)")
     p.add_argument("--max-disp", type=float, default=20.0, help="largest synthetic training disparity, px")
     p.add_argument("--min-disp", type=float, default=1.0, help="smallest synthetic training disparity, px")
-    p.add_argument("--disp-offsets", type=int, nargs="+", default=[0], metavar="K",
-                   help="one synthetic training set of --train-pairs pairs per offset K, disparities "
-                        "[min-disp + K, max-disp + K] px (default: 0, the plain set)")
     p.add_argument("--eval-pairs", type=int, default=16, help="held-back pairs (day and night)")
     p.add_argument("--batch-size", type=int, default=1)
     p.add_argument("--lr", type=float, default=2e-4, help="peak learning rate")
@@ -214,9 +194,6 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--proj-init-scale", type=float, default=1.0, metavar="K",
                    help="start from a fresh head whose projection output layer (projector.2, weight and bias) "
                         "is multiplied by K (default 1: the plain init); not with --init-checkpoint")
-    p.add_argument("--previous-log", type=Path,
-                   help="train_log.jsonl of that earlier phase: its validation curve leads the recorded curve")
-    p.add_argument("--previous-phase", default="", help="a description of the earlier phase, for the record")
     p.add_argument("--run-dir", type=Path, help="trainer output (last.pth, log); default a temporary folder")
     p.add_argument("--checkpoint-out", type=Path, default=REPO / "models" / "standin" / "dtd_standin_head_fp16.pt")
     p.add_argument("--out", type=Path, help="JSON (default benchmarks/results/train_standin_<machine>_<date>.json)")
@@ -274,10 +251,10 @@ def _train_in_segments(cfg: DTDConfig, tcfg: TrainConfig, train_set, held_back, 
     return result, segments
 
 
-def _curve(log_path: Path, t0: float, step0: int = 0, phase: int = 0) -> list[dict]:
+def _curve(log_path: Path, t0: float, step0: int = 0) -> list[dict]:
     records = [json.loads(x) for x in Path(log_path).read_text().splitlines()]
     return [{"step": step0 + r["step"], "minutes": round((r["time"] - t0) / 60, 2), "epe_px": r["val_epe_px"],
-             "val_total": r["val_total"], "phase": phase} for r in records if r["kind"] == "val"]
+             "val_total": r["val_total"], "phase": 0} for r in records if r["kind"] == "val"]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -296,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
             {"set": "standin held-back" if args.eval_seed == EVAL_SEED else "standin validation",
              "seed": args.eval_seed, "cases": names}, indent=1) + "\n").encode())
     size = tuple(args.train_size)
-    parts = training_parts(args.train_pairs, size, args.min_disp, args.max_disp, args.disp_offsets)
+    parts = [training_set(args.train_pairs, size, args.min_disp, args.max_disp)]
     real = CaseFolders(args.real_pairs, size=size) if args.real_pairs else None
     if real is not None:
         parts.append(real)
@@ -337,13 +314,8 @@ def main(argv: list[str] | None = None) -> int:
     result, segments = _train_in_segments(cfg, tcfg, train_set, held_back, dino, left_s - 90,
                                           args.segment_minutes * 60, args.threads,
                                           _init_for(cfg, init_path, run_dir, dino), replan=args.steps is None)
-    curve = []
     step0 = int(read_package_checkpoint(init_path)["step"]) if init_path else 0
-    if args.previous_log is not None:  # an earlier phase: its curve first, minutes from its start
-        first = next(json.loads(x) for x in args.previous_log.read_text().splitlines() if '"val"' in x)
-        t_train = first["time"]
-        curve = [c for c in _curve(args.previous_log, t_train, phase=0) if c["step"] <= step0]
-    curve += _curve(result.log_path, t_train, step0, phase=1 if curve else 0)
+    curve = _curve(result.log_path, t_train, step0)
 
     n_blocks = cfg.trainable_encoder_blocks
     encoder_note = (f"{dino.name if dino else 'seeded random encoder'}" + (
@@ -356,9 +328,8 @@ def main(argv: list[str] | None = None) -> int:
                        "lr_schedule": tcfg.lr_schedule, "warmup_steps": tcfg.warmup_steps,
                        "loss": tcfg.loss.to_dict(), "size": list(size),
                        "proj_init_scale": args.proj_init_scale,
-                       "data": f"SyntheticStereo(seed {TRAIN_SEED}, {args.train_pairs}, day+night) + unlabelled real"
-                               + (f", disparity offsets {args.disp_offsets} px" if args.disp_offsets != [0] else "")},
-             "note": "measurement stand-in (benchmarks/train_standin.py), not a model for users"}
+                       "data": f"SyntheticStereo(seed {TRAIN_SEED}, {args.train_pairs}, day+night) + unlabelled real"},
+             "note": "measurement stand-in (benchmarks/standin/train_standin.py), not a model for users"}
     write_head_fp16(args.checkpoint_out, result.model, result.config, step0 + result.step, extra)
     check, _ = build_model(None, TrainConfig(units="pixels"), dino, init_checkpoint=args.checkpoint_out)
     fp16_rec = evaluate(check, CachedFeatures(held_back, cache), tcfg)
@@ -367,13 +338,11 @@ def main(argv: list[str] | None = None) -> int:
     record = {
         "benchmark": "train_standin", "date": dt.date.today().isoformat(), "machine": platform.node(),
         "platform": platform.platform(), "cpu_count": os.cpu_count(), "torch_threads_requested": args.threads,
-        "torch": torch.__version__, "command": "python " + " ".join(shlex.quote(a) for a in sys.argv),
+        "torch": torch.__version__, "command": "python -m benchmarks.standin.train_standin " + shlex.join(sys.argv[1:] if argv is None else argv),
         "model_config": result.config.to_dict(), "train_config": tcfg.to_dict(),
         "encoder": str(dino) if dino else "random (seeded)", "encoder_sha256": digest, "encoder_note": encoder_note,
         "data": {"train_synthetic": {"seed": TRAIN_SEED, "pairs": args.train_pairs, "lighting": "mixed",
-                                     "size": list(size), "disp_range_px": [args.min_disp, args.max_disp],
-                                     "disp_offsets_px": list(args.disp_offsets),
-                                     "seeds": [offset_seed(k) for k in args.disp_offsets]},
+                                     "size": list(size), "disp_range_px": [args.min_disp, args.max_disp]},
                  "train_real_unlabelled": [p[0] for p in real.pairs] if real is not None else [],
                  "held_back": {"seed": args.eval_seed, "pairs": args.eval_pairs, "lighting": "mixed", "dir": str(args.eval_dir),
                                "size": list(args.model_size), "disp_range_px": list(args.eval_disp)}},
@@ -381,7 +350,6 @@ def main(argv: list[str] | None = None) -> int:
         "steps_per_s": rates, "steps_planned": planned, "steps_planned_from": "given" if args.steps else "rate",
         "segments": segments, "init_checkpoint": str(args.init_checkpoint or ""),
         "proj_init_scale": args.proj_init_scale,
-        "previous_phase": args.previous_phase,
         "steps": step0 + result.step, "steps_this_phase": result.step, "wall_minutes_this_phase": round((time.perf_counter() - t_start) / 60, 2),
         "epe_untrained_px": epe_untrained, "epe_final_px": curve[-1]["epe_px"],
         "epe_fp16_checkpoint_px": fp16_rec["val_epe_px"], "ratio": fp16_rec["val_epe_px"] / epe_untrained,

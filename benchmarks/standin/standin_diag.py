@@ -1,10 +1,10 @@
 """Where a trained DTD head loses accuracy: error per stage, per GT disparity range, and the 1/8 matching.
 
-    python -m benchmarks.standin_diag --checkpoint models/standin/dtd_standin_head_fp16.pt \\
+    python -m benchmarks.standin.standin_diag --checkpoint models/standin/dtd_standin_head_fp16.pt \\
         --dino-weights ../shared/reference/dino_vits8_random_fp16.pth [--seed 2002] [--pairs 12] [--out F.json]
 
 Runs the torch model (:meth:`export.model.DTDNet.stages`) on synthetic pairs of
-``benchmarks.train_standin.held_back_set`` (seed 2002 by default: the validation set for choices,
+``benchmarks.standin.train_standin.held_back_set`` (seed 2002 by default: the validation set for choices,
 not the held-back seed 1001) and reports, pooled over every valid GT pixel of all pairs:
 
 - each disparity stage (global matching, coarse propagation, the 1/8 result upsampled to 1/4,
@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-log = logging.getLogger("benchmarks.standin_diag")
+log = logging.getLogger("benchmarks.standin.standin_diag")
 
 #: (stage key of DTDNet.stages, its grid's downsampling factor)
 STAGES = (("global_match_disp", 8), ("disp_coarse_propagated", 8), ("disp_coarse_up2", 4),
@@ -217,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING)
     import torch
 
-    from benchmarks.train_standin import held_back_set
+    from benchmarks.standin.train_standin import held_back_set
     from export.train import TrainConfig, build_model
 
     torch.set_num_threads(args.threads)
@@ -230,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
     data = held_back_set(args.pairs, (cfg.input_height, cfg.input_width), args.max_disp, args.min_disp, args.seed)
     rec = diagnose(model, data)
     rec.update(checkpoint=str(args.checkpoint), fresh_head=args.fresh_head, seed=args.seed,
-               command="python -m benchmarks.standin_diag " + " ".join(argv if argv is not None else sys.argv[1:]))
+               command="python -m benchmarks.standin.standin_diag " + " ".join(argv if argv is not None else sys.argv[1:]))
     print(render(rec))
     if args.out:
         args.out.write_text(json.dumps(rec, indent=1) + "\n")
