@@ -7,6 +7,7 @@ import importlib.util
 import json
 import logging
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -210,13 +211,31 @@ def test_the_shipped_table_never_chooses_a_failing_mode(tmp_path, caps):
     write_int8(tmp_path / "m.int8.onnx")
     choice = resolve_fast(model, capabilities=caps)
     assert load_contract().modes[choice.mode].passes and choice.mode not in ("onnx-int8", "openvino-bf16")
-    want = {AMX: "openvino-bf16-encoder", AVX2: "openvino-fp32", VNNI: "openvino-fp32"}[caps] if HAS_OV else "onnx-fp32"
+    # AVX2 (and VNNI, which keeps its order): int8 of the MLPs with 7-bit weights passes and is fastest,
+    # but the file beside the model is the default recipe's, so measured-faster onnxruntime fp32 follows
+    want = {AMX: "openvino-bf16-encoder", AVX2: "onnx-fp32", VNNI: "onnx-fp32"}[caps] if HAS_OV else "onnx-fp32"
     assert choice.mode == want
     skipped = dict(choice.skipped)
     if caps is AMX and HAS_OV:  # full bf16 comes first and fails; bf16-encoder passes before int8 is reached
         assert skipped == {"openvino-bf16": "fails the contract: real EPE +9.18% > 2%"}
     else:
         assert skipped["onnx-int8"] == "fails the contract: held-back EPE +6.70% > 2%"
+        assert skipped["onnx-int8-rr"] == "fails the contract: held-back EPE +2.04% > 2%"
+        assert skipped["onnx-int8-mlp-rr"] == ("m.int8.onnx is quantized dynamic/?/encoder, the contract measured "
+                                               "dynamic/true/mlp")  # a default file records no reduce_range
+
+
+@pytest.mark.parametrize("caps", [AVX2, VNNI], ids=["avx2", "vnni"])
+def test_the_shipped_table_on_avx2_takes_the_mlp_int8_file(tmp_path, caps):
+    """dtd-export --quantize int8 --int8-scope mlp --int8-reduce-range beside the model: fast runs it on
+    onnxruntime (passes the contract, measured fastest on the AVX2 EPYC); the 7-bit encoder file fails."""
+    model = write_fp32(tmp_path / "m.onnx", encoder_outputs=True)
+    write_int8(tmp_path / "m.int8.onnx", scope="mlp", options={**DEFAULTS, "reduce_range": "true"})
+    choice = resolve_fast(model, capabilities=caps)
+    assert choice.mode == "onnx-int8-mlp-rr" and Path(choice.model).name == "m.int8.onnx" and choice.label == "onnx int8"
+    assert load_contract().modes["onnx-int8-mlp-rr"].passes
+    assert dict(choice.skipped) == {"onnx-int8-rr": "fails the contract: held-back EPE +2.04% > 2%",
+                                    "onnx-int8": "fails the contract: held-back EPE +6.70% > 2%"}
 
 
 @pytest.mark.skipif(not HAS_OV, reason="the bf16 and NNCF modes run on OpenVINO")
