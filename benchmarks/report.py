@@ -282,6 +282,21 @@ def fast_contract() -> str:
     return contract_markdown(json.loads(DEFAULT_CONTRACT.read_text()))
 
 
+def measured_contract(size: str) -> str:
+    """The newest int8_deviation results measured at ``size`` ("192x320") as a contract table that is not
+    shipped: per mode its figures and verdict, then the run's command (no speed order)."""
+    from dtd_runtime.bench.contract import build_contract, contract_markdown
+
+    runs = [(f, json.loads(f.read_text())) for f in sorted(RESULTS.glob("int8_deviation_*.json"))]
+    runs = [(f, r) for f, r in runs if r.get("input") == size and "task" in r["models"].get("fp32", {})]
+    if not runs:
+        raise FileNotFoundError(f"no int8_deviation results at {size} with task data")
+    f, r = max(runs, key=lambda fr: fr[1]["date"])
+    table = contract_markdown(build_contract([(f"benchmarks/results/{f.name}", r)], {})).split("\n\n| CPU class")[0]
+    return (f"{table}\n\nMeasured {r['date'][:10]} on {r['machine']} ({size}, weights: {r['weights']}); "
+            f"`benchmarks/results/{f.name}`; command `{r['command']}`")
+
+
 def on(render: Callable[[str], str], section: str) -> Callable[[], str]:
     """``render`` for the machine of ``section`` (a key of MACHINES)."""
     return functools.partial(render, MACHINES[section])
@@ -301,7 +316,9 @@ TABLES: dict[Path, dict[str, Callable[[], str]]] = {
                          "eval-sgm": eval_sgm, "sgm-accuracy": sgm_accuracy},
     HERE.parent / "README.md": {"latency-summary": on(latency_summary, "amd")},
     HERE.parent / "docs" / "model.md": {"parity": parity},
-    HERE.parent / "docs" / "fast-mode.md": {"fast_contract": fast_contract, "mode-table": _or_missing(mode_table)},
+    HERE.parent / "docs" / "fast-mode.md": {"fast_contract": fast_contract, "mode-table": _or_missing(mode_table),
+                                           "contract-192x320": _or_missing(functools.partial(measured_contract,
+                                                                                             "192x320"))},
 }
 
 

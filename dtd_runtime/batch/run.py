@@ -215,7 +215,7 @@ class _BagEngine:
         from dtd_runtime.ros.parts import run_part
 
         try:
-            r = run_part(parts, index, self.engine)
+            r = run_part(parts, index, self.engine, _worker())
         except DTDError as exc:
             return {"key": key, "error": str(exc), "exit_code": exc.exit_code}
         return {"key": key, "error": "", "pairs": r.pairs_done + r.skipped, "wall": r.wall_s}

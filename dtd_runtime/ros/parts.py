@@ -23,7 +23,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import socket
 import struct
 import time
 from dataclasses import dataclass
@@ -169,14 +168,14 @@ class PartResult:
     worker: str
 
 
-def run_part(parts: PartsPlan, index: int, engine: StereoDepth) -> PartResult:
+def run_part(parts: PartsPlan, index: int, engine: StereoDepth, worker: str = "") -> PartResult:
     """Run part ``index`` of ``parts`` with ``engine`` and write its part file (module docstring); a pair that
-    concerns the whole bag (left and right sizes, the calibration's) raises its error, as process_bag does."""
+    concerns the whole bag (left and right sizes, the calibration's) raises its error, as process_bag does.
+    ``worker``: who ran it, as the caller names its workers (dtd-batch: host:pid), in every pair's record."""
     check_args(engine, parts.output_ns, 0)
     part, t0 = parts.parts[index], time.perf_counter()
     types = ros.MessageTypes.from_typestore(typestore(parts.kind.ros_version))
     job = make_job(engine, parts.calibration, parts.topics, types)
-    worker = f"{socket.gethostname()}:{os.getpid()}"
     stats, sink = PairStats(), _PartSink(parts.kind)
     path = parts.part_file(index)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -68,7 +68,7 @@ def test_the_parts_in_any_order_give_process_bags_bag_and_summary(tmp_path, view
     order = list(range(n))
     random.Random(n).shuffle(order)
     engines = [engine(), engine()]
-    results = [run_part(parts, k, engines[k % 2]) for k in order]
+    results = [run_part(parts, k, engines[k % 2], f"w{k % 2}") for k in order]
     assert sum(r.pairs_done + r.skipped for r in results) == 8
     summary, rows = merge_parts(parts)
     assert digests(tmp_path / "b" / name) == digests(tmp_path / "a" / name)
@@ -77,6 +77,8 @@ def test_the_parts_in_any_order_give_process_bags_bag_and_summary(tmp_path, view
                                           ref.unmatched_right)
     assert ref.pairs_done == 6 and len(ref.skipped) == 3  # the short image, the info change; the garbage frame
     assert [r["left"] for r in rows] == [0, 1, 2, 3, 4, 6, 7, 8]
+    assert {r["worker"] for r in rows} == ({"w0", "w1"} if n > 1 else {"w0"})  # as the caller names it
+    assert [r.worker for r in results] == [f"w{k % 2}" for k in order]
     assert [r["status"] for r in rows] == ["done"] * 3 + ["failed"] + ["done"] * 2 + ["failed", "done"]
     assert not Path(parts.parts_dir).exists()
 
