@@ -8,7 +8,9 @@ and plots; :mod:`.robotcar` and :mod:`.ms2` the authors' RobotCar and MS2 conven
 """
 
 from dtd_runtime.evaluation.datasets import Case, Dataset, discover
-from dtd_runtime.evaluation.evaluate import EvaluationResult, EvaluationRun, Method, evaluate, evaluate_authors_files  # EvaluationResult: the former name
+# EvaluationResult: EvaluationRun's former name, importable but not in __all__
+from dtd_runtime.evaluation.evaluate import (EvaluationResult, EvaluationRun, Method, evaluate,  # noqa: F401
+                                             evaluate_authors_files)
 from dtd_runtime.evaluation.metrics import (AGGREGATIONS, METRIC_NAMES, DepthEvaluator, EvalSettings,
                                             EvaluationReport, ImageScores, MethodResult, aggregate, compute_errors,
                                             evaluate_authors, score_image)

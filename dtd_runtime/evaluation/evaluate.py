@@ -129,6 +129,7 @@ class EvaluationRun:
 
 EvaluationResult = EvaluationRun  # the former name, kept for existing code
 
+
 def unique_names(names: Sequence[str]) -> list[str]:
     """``names`` with repeats numbered: ["a", "a", "b"] -> ["a", "a#2", "b"]."""
     seen: dict[str, int] = {}
@@ -148,7 +149,7 @@ def _settings(bins: int, min_depth: float, max_depth: float, fill_invalid: bool,
 
 def _result(evaluator: DepthEvaluator, aggregation: str, methods: Sequence[Method] = ()) -> EvaluationRun:
     return EvaluationRun(aggregation, {a: evaluator.report(a) for a in AGGREGATIONS},
-                            {m.name: m.describe() for m in methods})
+                         {m.name: m.describe() for m in methods})
 
 
 # --------------------------------------------------------------------------- predictions
