@@ -261,7 +261,11 @@ CLUSTER_RUN = """
 import sys
 import ray
 from ray.cluster_utils import Cluster
+from ray.data import DataContext
 from dtd_runtime.cli.batch import main
+# both engines up before the pairs go out: 4 quick SGM pairs could all reach the first actor while
+# the second one is still starting (seen once in CI), which says nothing about --address
+DataContext.get_current().wait_for_min_actors_s = 120
 cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 2})
 cluster.add_node(num_cpus=1)
 cluster.wait_for_nodes()
