@@ -34,6 +34,12 @@ Checkpoints and results written before these names hold ``beta_coarse``, ``beta_
   over cells. The photometric loss of the expected disparity only says "a little more" or "a
   little less"; this term scores every candidate in the row. The random-encoder stand-in's
   matching otherwise keeps its argmax on the zero-disparity candidate (models/README.md).
+- ``supervised`` (``supervised_weight`` > 0, pixel units only): the mean over the predictions of
+  the L1 error against a batch's ground-truth disparity on its valid pixels
+  (:func:`supervised_disparity_loss`); 0 on a batch without ground truth (the unlabelled real
+  pairs). This is not self-supervision at all: it is for the 192x320 stand-in, whose
+  self-supervised loss fell while its held-back error rose (models/README.md), and it trains on the
+  synthetic training pairs only (the held-back set is another seed).
 """
 
 from __future__ import annotations
@@ -92,6 +98,7 @@ class LossWeights:
     photo_pyramid_weight: float = 1.0  # ours: weight of key photo_pyramid_sum (used only with factors)
     match_photo_weight: float = 0.0  # ours: weight of key match_photo (1/8 matching's block cost); 0: authors
     match_temperature: float = 0.0  # ours: 0: match_photo is the expected cost; > 0: cross-entropy to softmin(cost / T)
+    supervised_weight: float = 0.0  # ours: weight of key supervised (L1 to ground truth, px); 0: authors
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -119,6 +126,9 @@ class LossWeights:
         check_units(units)
         if self.photo_pyramid and units != "pixels":
             raise UsageError(f"photo_pyramid {self.photo_pyramid} needs units='pixels', got {units!r}")
+        if self.supervised_weight > 0 and units != "pixels":
+            raise UsageError(f"supervised_weight {self.supervised_weight} needs units='pixels' (ground truth "
+                             f"is in pixels), got {units!r}")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready fields (lists for the tuples); :meth:`from_dict` reads them back."""
@@ -271,11 +281,35 @@ def match_teacher_loss(prob: torch.Tensor, left: torch.Tensor, right: torch.Tens
     return -(target.to(prob.dtype) * log_p).sum(-1).mean()
 
 
+def supervised_disparity_loss(preds: Sequence[torch.Tensor], gt: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Mean over the predictions of the mean |prediction - gt| over the valid pixels (a scalar, px).
+
+    Not the authors' (our addition, ``dtd-train --supervised-weight``). ``preds``: each of shape
+    (B, 1, H, W) or (B, H, W), disparity in pixels (positive, left-referenced); ``gt`` (B, 1, H, W)
+    in the same units and ``valid`` (B, 1, H, W) bool. ``InputError`` when the shapes differ or
+    no pixel is valid.
+    """
+    gt, valid = as_b1hw(gt, "ground truth"), as_b1hw(valid, "valid mask").bool()  # [B, 1, H, W]
+    if gt.shape != valid.shape:
+        raise InputError(f"ground truth {tuple(gt.shape)} and valid mask {tuple(valid.shape)} differ in shape")
+    n = valid.sum()
+    if int(n) == 0:
+        raise InputError("no valid ground-truth pixel in the batch")
+    errs = []
+    for disp in preds:
+        disp = as_b1hw(disp, "prediction")  # [B, 1, H, W]
+        if disp.shape != gt.shape:
+            raise InputError(f"prediction {tuple(disp.shape)} does not match ground truth {tuple(gt.shape)}")
+        errs.append(((disp - gt).abs() * valid).sum() / n)
+    return torch.stack(errs).mean()
+
+
 def training_losses(preds: Sequence[torch.Tensor], left: torch.Tensor, right: torch.Tensor,
                     nn_distance_fine: torch.Tensor | None, *, units: str = "reference",
                     K: torch.Tensor | None = None, pose: torch.Tensor | None = None,
                     weights: LossWeights = LossWeights(), nn_distance_coarse: torch.Tensor | None = None,
-                    match_prob: torch.Tensor | None = None, match_block: int = 8) -> dict[str, torch.Tensor]:
+                    match_prob: torch.Tensor | None = None, match_block: int = 8,
+                    gt_disp: torch.Tensor | None = None, gt_valid: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """The loss ``dtd-train`` minimises: the authors' :func:`~export.losses.compute_losses` plus
     each of our terms that ``weights`` switches on (none by default: then it is the authors' loss).
 
@@ -288,13 +322,17 @@ def training_losses(preds: Sequence[torch.Tensor], left: torch.Tensor, right: to
             (``global_match_prob``); used only when ``weights.match_photo_weight`` > 0 (then required).
         match_block: f, the 1/8 matching's cell size in pixels of the input (2 x the patch stride:
             8 for ViT-S/8, 14 for DINOv2 ViT-S/14).
+        gt_disp, gt_valid: the batch's ground-truth disparity in pixels and its valid mask, both
+            (B, 1, H, W); used only when ``weights.supervised_weight`` > 0 (None: the term is 0).
 
     Returns:
         the dict of :func:`~export.losses.compute_losses`, its ``total`` plus
         ``distance_coarse_weight * distance_coarse`` () (a key present only when that weight is > 0),
         ``photo_pyramid_weight * photo_pyramid_sum`` () with ``photo_pyramid`` (N, S) per prediction
         and factor (keys present only when ``photo_pyramid`` is not empty), and
-        ``match_photo_weight * match_photo`` () (a key present only when that weight is > 0).
+        ``match_photo_weight * match_photo`` () (a key present only when that weight is > 0) and
+        ``supervised_weight * supervised`` () (present only when that weight is > 0; 0 for a batch
+        without ground truth).
     """
     weights.check_units(units)
     if weights.distance_coarse_weight > 0 and nn_distance_coarse is None:
@@ -317,4 +355,8 @@ def training_losses(preds: Sequence[torch.Tensor], left: torch.Tensor, right: to
         out["match_photo"] = (match_teacher_loss(match_prob, left, right, match_block, t) if t > 0
                               else match_photometric_loss(match_prob, left, right, match_block))
         out["total"] = out["total"] + weights.match_photo_weight * out["match_photo"]
+    if weights.supervised_weight > 0:
+        out["supervised"] = (supervised_disparity_loss(preds, gt_disp, gt_valid) if gt_disp is not None
+                             else out["total"].new_zeros(()))
+        out["total"] = out["total"] + weights.supervised_weight * out["supervised"]
     return out

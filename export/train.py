@@ -182,7 +182,8 @@ def training_intrinsics(cfg: DTDConfig, height: int, width: int, batch: int = 1,
 def step_losses(model: torch.nn.Module, cfg: DTDConfig, left: torch.Tensor, right: torch.Tensor, *,
                 units: str, weights: LossWeights = LossWeights(), K: torch.Tensor | None = None,
                 pose: torch.Tensor | None = None,
-                features: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[dict[str, torch.Tensor], dict]:
+                features: tuple[torch.Tensor, torch.Tensor] | None = None,
+                gt: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[dict[str, torch.Tensor], dict]:
     """Training forward and every loss term for one batch.
 
     Args:
@@ -194,6 +195,8 @@ def step_losses(model: torch.nn.Module, cfg: DTDConfig, left: torch.Tensor, righ
         K, pose: reference units only; default ``training_intrinsics`` and the unit-baseline pose.
         features: the batch's cached encoder features (:func:`export.feature_cache.batch_features`),
             None to run the encoder.
+        gt: (ground-truth disparity in pixels, valid mask), each (B, 1, H, W), for the supervised
+            term (``weights.supervised_weight`` > 0, our addition); None: no ground truth.
 
     Returns (losses of :func:`export.standin_losses.training_losses`, the model's output dict).
     """
@@ -204,8 +207,19 @@ def step_losses(model: torch.nn.Module, cfg: DTDConfig, left: torch.Tensor, righ
     losses = training_losses(out["preds"], left, right, out["nn_distance_fine"], units=units, K=K, pose=pose,
                              weights=weights, nn_distance_coarse=out["nn_distance_coarse"],
                              match_prob=out["global_match_prob"] if weights.match_photo_weight > 0 else None,
-                             match_block=2 * cfg.patch_stride)  # a 1/8 cell: two strided patches
+                             match_block=2 * cfg.patch_stride,  # a 1/8 cell: two strided patches
+                             gt_disp=gt[0] if gt is not None else None, gt_valid=gt[1] if gt is not None else None)
     return losses, out
+
+
+def batch_gt(batch: Mapping[str, torch.Tensor], device) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """(``disp`` in pixels, ``valid``), each (B, 1, H, W), of a collated batch whose every item has
+    ground truth; None otherwise (:func:`collate_pairs` drops them when one item lacks them)."""
+    if "disp" not in batch:
+        return None
+    disp = batch["disp"].to(device)  # [B, 1, H, W] pixels, positive, left-referenced
+    valid = batch["valid"].to(device) if "valid" in batch else torch.ones_like(disp, dtype=torch.bool)
+    return disp, valid
 
 
 def loss_record(losses: Mapping[str, torch.Tensor], prefix: str = "") -> dict[str, float]:
@@ -390,7 +404,7 @@ def evaluate(model: DTDNet, dataset: Dataset, train_cfg: TrainConfig, device: to
     for batch in loader:
         left, right = batch["left"].to(device), batch["right"].to(device)
         losses, out = step_losses(model, model.config, left, right, units=train_cfg.units, weights=train_cfg.loss,
-                                  features=batch_features(batch, device))
+                                  features=batch_features(batch, device), gt=batch_gt(batch, device))
         b = left.shape[0]
         for k, v in loss_record(losses, "val_").items():
             sums[k] = sums.get(k, 0.0) + v * b
@@ -641,7 +655,7 @@ class _Run:
         for group in self.optimizer.param_groups:
             group["lr"] = self.lr
         losses, _ = step_losses(self.net, self.cfg, left, right, units=tc.units, weights=tc.loss,
-                                features=batch_features(batch, dev))
+                                features=batch_features(batch, dev), gt=batch_gt(batch, dev))
         losses["total"].backward()
         self.optimizer.step()
         self.state.step += 1

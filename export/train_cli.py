@@ -102,6 +102,10 @@ def add_loss_arguments(group) -> None:
     group.add_argument("--match-temperature", type=float, default=d.match_temperature, metavar="T",
                        help="> 0: that term is the cross-entropy to the block costs' softmin at temperature T "
                             "instead of the expected cost (default 0)")
+    group.add_argument("--supervised-weight", type=float, default=d.supervised_weight, metavar="W",
+                       help="add the L1 error to the ground-truth disparity (pixel units; data with ground truth "
+                            "only, e.g. --synthetic; 0 on batches without it). Not self-supervised: default 0, "
+                            "the authors' loss")
 
 
 def loss_weights(args: argparse.Namespace) -> LossWeights:

@@ -20,6 +20,7 @@ from export.standin_losses import (
     match_photometric_loss,
     match_teacher_loss,
     pyramid_photometric_loss,
+    supervised_disparity_loss,
     training_losses,
 )
 
@@ -86,7 +87,8 @@ def test_loss_weights_are_frozen_and_normalised():
 #: each weight of our terms, the key it weighs in the loss dict, and the LossWeights that switch the term on
 WEIGHED = [("distance_coarse_weight", "distance_coarse", {}),
            ("photo_pyramid_weight", "photo_pyramid_sum", {"photo_pyramid": (2,)}),
-           ("match_photo_weight", "match_photo", {})]
+           ("match_photo_weight", "match_photo", {}),
+           ("supervised_weight", "supervised", {})]
 
 
 def test_every_weight_of_ours_is_in_the_table():
@@ -103,7 +105,8 @@ def test_a_weight_named_term_weight_weighs_the_key_term(name, key, switch):
     preds = [torch.full((1, 1, 16, 32), v) for v in (1.0, 2.0, 3.0, 4.0)]
     fine = torch.rand(1, 32, generator=torch.Generator().manual_seed(1))
     extra = dict(nn_distance_coarse=torch.tensor([[0.1, 0.3, 0.6, 0.9]]),
-                 match_prob=torch.rand(1, 2, 4, 4, generator=torch.Generator().manual_seed(2)).softmax(-1))
+                 match_prob=torch.rand(1, 2, 4, 4, generator=torch.Generator().manual_seed(2)).softmax(-1),
+                 gt_disp=torch.full((1, 1, 16, 32), 2.5), gt_valid=torch.ones(1, 1, 16, 32, dtype=torch.bool))
     one = training_losses(preds, left, right, fine, units="pixels", weights=LossWeights(**switch, **{name: 1.0}),
                           **extra)
     three = training_losses(preds, left, right, fine, units="pixels", weights=LossWeights(**switch, **{name: 3.0}),
@@ -346,3 +349,43 @@ def test_match_teacher_is_the_cross_entropy_to_the_block_costs_softmin():
                           weights=LossWeights(match_photo_weight=1.0, match_temperature=t))
     assert math.isclose(float(out["match_photo"].detach()), float(loss.detach()), rel_tol=1e-6)
     assert torch.all(torch.as_tensor(target).argmax(-1)[:, 3:] == (i[3:] - 3))  # the teacher knows the truth here
+
+
+# ------------------------------------------------------------------------------------------
+# supervised: L1 to the ground truth (the 192x320 stand-in)
+
+
+def test_supervised_term_is_the_mean_l1_over_valid_pixels_and_predictions():
+    gt = torch.tensor([[[[1.0, 2.0], [3.0, 40.0]]]])  # [1, 1, 2, 2] px
+    valid = torch.tensor([[[[True, True], [True, False]]]])  # the 40 px pixel is not valid
+    preds = [gt + 1.0, gt - 3.0, torch.zeros_like(gt)]  # errors 1, 3 and (1 + 2 + 3) / 3 = 2 on the valid pixels
+    assert math.isclose(float(supervised_disparity_loss(preds, gt, valid)), (1.0 + 3.0 + 2.0) / 3, rel_tol=1e-6)
+    assert float(supervised_disparity_loss([gt], gt, valid)) == 0.0
+    # its gradient on a prediction is sign(error) / (valid pixels x predictions), 0 where not valid
+    p = (gt + torch.tensor([[[[0.5, -0.5], [2.0, 9.0]]]])).requires_grad_(True)
+    supervised_disparity_loss([p, gt], gt, valid).backward()
+    assert torch.allclose(p.grad, torch.tensor([[[[1.0, -1.0], [1.0, 0.0]]]]) / (3 * 2))
+
+
+def test_supervised_term_adds_to_the_total_is_zero_without_ground_truth_and_is_checked():
+    left, right = _block_shifted_pair(2, h=16, w=32)
+    preds = [torch.full((1, 1, 16, 32), v) for v in (1.0, 2.0, 3.0, 4.0)]
+    fine = torch.rand(1, 32, generator=torch.Generator().manual_seed(1))
+    gt, valid = torch.full((1, 1, 16, 32), 2.0), torch.ones(1, 1, 16, 32, dtype=torch.bool)
+    base = training_losses(preds, left, right, fine, units="pixels", gt_disp=gt, gt_valid=valid)
+    assert "supervised" not in base  # the authors' loss by default, even with ground truth given
+    w = LossWeights(supervised_weight=0.5)
+    out = training_losses(preds, left, right, fine, units="pixels", weights=w, gt_disp=gt, gt_valid=valid)
+    assert math.isclose(float(out["supervised"]), (1 + 0 + 1 + 2) / 4, rel_tol=1e-6)
+    assert math.isclose(float(out["total"]), float(base["total"]) + 0.5 * 1.0, rel_tol=1e-6)
+    unlabelled = training_losses(preds, left, right, fine, units="pixels", weights=w)  # an unlabelled batch
+    assert float(unlabelled["supervised"]) == 0.0 and torch.equal(unlabelled["total"], base["total"])
+    with pytest.raises(UsageError, match="supervised_weight 0.5 needs units='pixels'"):
+        training_losses(preds, left, right, fine, units="reference", weights=w)
+    with pytest.raises(InputError, match="no valid ground-truth pixel"):
+        supervised_disparity_loss(preds, gt, torch.zeros_like(valid))
+    with pytest.raises(InputError, match="does not match ground truth"):
+        supervised_disparity_loss([preds[0][..., :8]], gt, valid)
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(UsageError, match="supervised_weight"):
+            LossWeights(supervised_weight=bad)

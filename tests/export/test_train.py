@@ -165,6 +165,41 @@ def test_match_photo_term_is_trained_and_logged(tmp_path):
     assert float(prob.detach().triu(1).abs().max()) == 0.0  # no candidate right of the query
 
 
+def test_supervised_term_is_trained_logged_and_lowers_the_error_to_ground_truth(tmp_path):
+    """``supervised_weight`` > 0: the batch's ground truth reaches the loss (the logged term is the
+    mean L1 of the predictions), and the same steps get closer to it than the self-supervised loss."""
+    pairs = tiny_pairs(4)
+    gt = torch.stack([pairs[i]["disp"] for i in range(4)])  # [4, 1, H, W] px
+    valid = torch.stack([pairs[i]["valid"] for i in range(4)])  # [4, 1, H, W]
+    epe = {}
+    for w in (0.0, 1.0):
+        run = tmp_path / f"w{w}"
+        weights = LossWeights(supervised_weight=w)
+        res = train(tiny_cfg(), tcfg(run, batch_size=4, max_steps=20, lr=2e-3, loss=weights), pairs)
+        lines = [json.loads(s) for s in (run / "train_log.jsonl").read_text().splitlines()]
+        assert all(("supervised" in r) == (w > 0) for r in lines if r["kind"] == "train")
+        left = torch.stack([pairs[i]["left"] for i in range(4)])
+        right = torch.stack([pairs[i]["right"] for i in range(4)])
+        with torch.no_grad():
+            losses, out = step_losses(res.model.train(), res.config, left, right, units="pixels", weights=weights,
+                                      gt=(gt, valid))
+        if w > 0:
+            want = torch.stack([((p - gt).abs() * valid).sum() / valid.sum() for p in out["preds"]]).mean()
+            torch.testing.assert_close(losses["supervised"], want)
+        epe[w] = float(((out["preds"][-1] - gt).abs() * valid).sum() / valid.sum())
+    assert epe[1.0] < 0.8 * epe[0.0], epe
+
+
+def test_batch_gt_is_none_unless_every_item_has_ground_truth():
+    from export.train import batch_gt, collate_pairs
+
+    item = tiny_pairs(1)[0]
+    unlabelled = {k: item[k] for k in ("left", "right")}
+    disp, valid = batch_gt(collate_pairs([item, item]), "cpu")
+    assert disp.shape == valid.shape == (2, 1, *item["disp"].shape[-2:]) and valid.dtype == torch.bool
+    assert batch_gt(collate_pairs([item, unlabelled]), "cpu") is None
+
+
 def test_train_config_refuses_bad_loss_weights():
     for bad in (-1.0, float("nan")):
         with pytest.raises(UsageError, match="distance_coarse_weight"):
@@ -189,8 +224,11 @@ NEW_RESULTS = sorted(n for n, c in _CONFIGS.items() if c is not None and "loss" 
 
 @pytest.mark.parametrize("name", NEW_RESULTS)
 def test_train_config_reads_the_recorded_results_with_loss_weights(name):
+    """Each recorded config reads back as written; a weight added since (supervised_weight) takes its
+    default, the authors' loss."""
     tc = TrainConfig.from_dict(_CONFIGS[name])
-    assert tc.to_dict() == _CONFIGS[name] and TrainConfig.from_dict(tc.to_dict()) == tc
+    recorded = {**_CONFIGS[name], "loss": {**LossWeights().to_dict(), **_CONFIGS[name]["loss"]}}
+    assert tc.to_dict() == recorded and TrainConfig.from_dict(tc.to_dict()) == tc
 
 
 @pytest.mark.parametrize("name", OLD_RESULTS)
