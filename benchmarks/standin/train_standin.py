@@ -16,7 +16,8 @@ the first trained block and those blocks run every step (``DTDConfig.trainable_e
 multiplied by K (:func:`scaled_projection_init`: with the random encoder the plain init leaves
 the coarse transformer input dominated by the position encoding). ``--match-photo-weight W`` / ``--match-temperature T`` add dtd-train's term on
 the 1/8 matching itself (:func:`export.standin_losses.match_teacher_loss`: every candidate column scored
-by its 8x8 block difference). ``--lr-schedule cosine`` decays the lr to 0 over ``--steps``; without ``--steps`` the length is
+by its 8x8 block difference). ``--supervised-weight W`` adds the L1 error to the synthetic pairs' ground
+truth (:func:`export.standin_losses.supervised_disparity_loss`; the 192x320 stand-in). ``--lr-schedule cosine`` decays the lr to 0 over ``--steps``; without ``--steps`` the length is
 planned from the measured cached step rate and re-planned after each segment from the rate
 measured over it (load and pauses included), so the schedule ends near the wall budget. Training data: synthetic pairs (``SyntheticStereo`` seed 1, day and night
 renderings alternating) plus the real pairs without ground truth of ``--real-pairs`` (unlabelled;
