@@ -205,9 +205,10 @@ class Worker:
 #: latency.py backend -> OpenVinoBackend precision
 OV_PRECISION = {"openvino-fp32": "fp32", "openvino-nncf-int8": "fp32", "openvino-nncf-int8-bf16": "bf16", "openvino-bf16": "bf16",
                 "openvino-bf16-encoder": "bf16-encoder"}
-ORDER = ["onnx-fp32-plain", "onnx-fp32", "openvino-fp32", "onnx-int8-plain", "onnx-int8", "openvino-nncf-int8", "openvino-nncf-int8-bf16", "openvino-bf16-encoder",
+ORDER = ["onnx-fp32-plain", "onnx-fp32", "onnx-fp32-skipln", "openvino-fp32", "onnx-int8-plain", "onnx-int8", "openvino-nncf-int8", "openvino-nncf-int8-bf16", "openvino-bf16-encoder",
          "openvino-bf16", "torch-fp32", "torch-compile", "torch-bf16", "sgbm"]
 LABELS = {"onnx-fp32-plain": "onnxruntime fp32 (plain graph)", "onnx-fp32": "onnxruntime fp32, fused attention + GELU",
+          "onnx-fp32-skipln": "onnxruntime fp32, fused attention + GELU + SkipLayerNorm (residual adds)",
           "onnx-int8-plain": "onnxruntime int8 (dynamic, encoder MatMuls)", "onnx-int8": "onnxruntime int8, fused attention + GELU",
           "openvino-fp32": "OpenVINO fp32, same fused file", "openvino-bf16": "OpenVINO bf16 (AMX), same fused file",
           "openvino-bf16-encoder": "OpenVINO bf16 ViT + fp32 head, same fused file",
@@ -295,12 +296,15 @@ def _models(args, tmp: Path) -> tuple[dict[str, str], dict[str, str], int]:
     """mode -> model file for the modes this machine can run; mode -> why not for the others; fused op count."""
     import onnx
 
-    from export.optimize import fuse_contrib_ops
+    from export.optimize import fuse_contrib_ops, fuse_skip_layernorm
 
     models, not_run = {"onnx-fp32-plain": args.model}, {}
     fused, n = fuse_contrib_ops(onnx.load(args.model))
     onnx.save(fused, tmp / "fp32_mha.onnx")
     models["onnx-fp32"] = str(tmp / "fp32_mha.onnx")
+    skipln, _ = fuse_skip_layernorm(fuse_contrib_ops(onnx.load(args.model))[0])  # not in the default export
+    onnx.save(skipln, tmp / "fp32_skipln.onnx")
+    models["onnx-fp32-skipln"] = str(tmp / "fp32_skipln.onnx")
     if args.int8:
         models[f"{args.int8_name}-plain"] = args.int8
         fused8, _ = fuse_contrib_ops(onnx.load(args.int8))

@@ -16,7 +16,17 @@ maths; float rounding differs at the 1e-6 level).
 by ``com.microsoft.BiasGelu(MatMul(...), bias)`` (or ``Gelu(x)`` when x has no 1-D bias
 Add in front): the same x * 0.5 * (1 + erf(x / sqrt 2)) in one pass instead of five.
 
-``fuse_contrib_ops`` applies both (the default export). Only patterns that match exactly are
+``fuse_skip_layernorm`` replaces each residual sum that feeds a layer norm
+
+    s = Add(x, Add(MatMul(...), bias)) -> LayerNormalization(s, gamma, beta)
+
+by ``com.microsoft.SkipLayerNormalization(x, MatMul(...), gamma, beta, bias)``, whose fourth output
+is ``s`` where the residual stream reads it on: the bias add, the residual add and the norm in one
+pass over the tokens instead of three (what inductor fuses as "layer norm + residual add"). Shapes:
+``x`` and the skip of rank 3 and the same static shape (from the graph's value_info), the norm over
+the last axis. Not part of the default export (its measured effect: benchmarks/README.md).
+
+``fuse_contrib_ops`` applies the first two (the default export). Only patterns that match exactly are
 rewritten; everything else is left alone. The new nodes keep the torch name scope of the nodes
 they replace (``pkg.torch.onnx.name_scopes`` metadata).
 """
@@ -245,6 +255,76 @@ def fuse_gelu(model: onnx.ModelProto) -> tuple[onnx.ModelProto, int]:
                  if id(n) in replacement or id(n) not in removed]
     _set_nodes(model, new_nodes)
     log.info("fused %d GELUs into BiasGelu/Gelu", len(found))
+    return model, len(found)
+
+
+def _static_shape(vi: dict, name: str) -> tuple[int, ...] | None:
+    v = vi.get(name)
+    if v is None or not v.type.HasField("tensor_type"):
+        return None
+    dims = v.type.tensor_type.shape.dim
+    if not dims or any(not d.HasField("dim_value") for d in dims):
+        return None
+    return tuple(int(d.dim_value) for d in dims)
+
+
+def _match_skip_layernorm(g: _Graph, vi: dict, inits: set[str], ln: onnx.NodeProto):
+    """Return (input, skip, bias or None, sum output or None, nodes to remove) for one norm, or None.
+    gamma, beta and the bias must be initializers (defined before any node)."""
+    if g.attr(ln, "axis", -1) not in (-1, 2) or len(ln.input) < 3 or any(i not in inits for i in ln.input[1:3]):
+        return None
+    if len(ln.output) > 1 and any(ln.output[1:]):  # mean / inv std read: not expressible
+        return None
+    add = g.producer.get(ln.input[0])
+    if add is None or add.op_type != "Add" or len(add.input) != 2 or any(i in g.consts for i in add.input):
+        return None
+    shapes = [_static_shape(vi, i) for i in (*add.input, add.output[0])]
+    if shapes[0] is None or len(shapes[0]) != 3 or len(set(shapes)) != 1:
+        return None
+    hidden = shapes[0][-1]
+    if any(g.consts[i].shape != (hidden,) for i in ln.input[1:3]):
+        return None
+    x, skip = add.input
+    remove, bias = [add, ln], None
+    for first, second in ((x, skip), (skip, x)):  # fold a 1-D bias Add in front of either input
+        pre = g.producer.get(second)
+        if pre is not None and pre.op_type == "Add" and len(g.consumers[second]) == 1:
+            b = next((i for i in pre.input if i in inits and g.consts[i].shape == (hidden,)), None)
+            if b is not None and _static_shape(vi, _other_input(pre, b)) == shapes[0]:
+                x, skip, bias = first, _other_input(pre, b), b
+                remove.append(pre)
+                break
+    others = [n for n in g.consumers[add.output[0]] if n is not ln]
+    return x, skip, bias, add.output[0] if others else None, remove
+
+
+def fuse_skip_layernorm(model: onnx.ModelProto) -> tuple[onnx.ModelProto, int]:
+    """Rewrite every residual Add (and the bias Add before it) feeding a LayerNormalization into
+    SkipLayerNormalization; returns (model, count). Needs the graph's value_info (shape inference
+    runs when it has none); a norm whose shapes are not known is left alone."""
+    if not model.graph.value_info:
+        model = onnx.shape_inference.infer_shapes(model)
+    vi = {v.name: v for v in (*model.graph.value_info, *model.graph.input, *model.graph.output)}
+    g = _Graph(model.graph)
+    inits = {i.name for i in model.graph.initializer}
+    found = [(n, m) for n in model.graph.node if n.op_type == "LayerNormalization"
+             and (m := _match_skip_layernorm(g, vi, inits, n))]
+    if not found:
+        return model, 0
+    removed: set[int] = set()
+    replacement: dict[int, onnx.NodeProto] = {}
+    for ln, (x, skip, bias, total, nodes) in found:
+        removed.update(id(n) for n in nodes)
+        inputs = [x, skip, ln.input[1], ln.input[2]] + ([bias] if bias else [])
+        outputs = [ln.output[0]] + (["", "", total] if total else [])
+        fused = helper.make_node("SkipLayerNormalization", inputs, outputs, name=ln.output[0] + "_skipln",
+                                 domain=MS_DOMAIN, epsilon=float(g.attr(ln, "epsilon", 1e-5)))
+        _keep_scope(ln, fused)
+        replacement[id(nodes[0])] = fused  # at the residual Add: its inputs are defined, its readers follow
+    new_nodes = [replacement.get(id(n), n) for n in model.graph.node
+                 if id(n) in replacement or id(n) not in removed]
+    _set_nodes(model, new_nodes)
+    log.info("fused %d residual adds + layer norms into SkipLayerNormalization", len(found))
     return model, len(found)
 
 

@@ -9,7 +9,7 @@ import onnx
 import onnxruntime as ort
 import pytest
 
-from export.optimize import MS_DOMAIN, fuse_encoder_attention, fuse_gelu
+from export.optimize import MS_DOMAIN, fuse_contrib_ops, fuse_encoder_attention, fuse_gelu, fuse_skip_layernorm
 from dtd_testing.onnx_tiny import export_tiny_model
 
 
@@ -106,6 +106,60 @@ def test_gelu_without_bias_add_becomes_gelu():
 def _run_one(model: onnx.ModelProto, x):
     sess = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
     return sess.run(["y"], {"x": x})[0]
+
+
+def _residual_norms(model: onnx.ModelProto) -> list[onnx.NodeProto]:
+    """The LayerNormalizations that read an Add of two computed tensors (not of a constant)."""
+    inits = {i.name for i in model.graph.initializer}
+    producer = {o: n for n in model.graph.node for o in n.output}
+    out = []
+    for n in model.graph.node:
+        add = producer.get(n.input[0]) if n.op_type == "LayerNormalization" else None
+        if add is not None and add.op_type == "Add" and not set(add.input) & inits:
+            out.append(n)
+    return out
+
+
+@pytest.mark.parametrize("after_contrib", [False, True])
+def test_fused_skip_layernorm_matches(tiny_path, after_contrib):
+    """Each residual Add feeding a norm, with the bias Add in front of it, becomes one
+    SkipLayerNormalization; the sum the residual stream reads on is its 4th output."""
+    plain = onnx.load(tiny_path)
+    want = len(_residual_norms(plain))
+    # 4 ViT blocks x 2 norms, less block 0's first (patch tokens + position, a constant) and the first
+    # of the coarse branch (block 2: it reads a Concat of the tokens)
+    assert want == 6
+    base = fuse_contrib_ops(onnx.load(tiny_path))[0] if after_contrib else onnx.load(tiny_path)
+    n_base = len(base.graph.node)
+    fused, count = fuse_skip_layernorm(base)
+    assert count == want
+    nodes = [n for n in fused.graph.node if n.op_type == "SkipLayerNormalization"]
+    assert len(nodes) == want and all(n.domain == MS_DOMAIN and len(n.input) == 5 for n in nodes)  # bias folded
+    consumers = {i for n in fused.graph.node for i in n.input}
+    for n in nodes:  # the sum is an output exactly where something reads it
+        assert (len(n.output) == 4 and n.output[3] in consumers) or len(n.output) == 1
+    assert sum(len(n.output) == 4 for n in nodes) >= want - 1  # all but the last norm feed a residual on
+    assert len(fused.graph.node) == n_base - 2 * want  # Add + Add + LayerNorm -> 1
+    assert all(_scopes(n) for n in nodes)
+    _assert_same_outputs(plain, fused, seed=3)
+    again, count = fuse_skip_layernorm(fused)
+    assert count == 0 and len(again.graph.node) == len(fused.graph.node)
+
+
+def test_skip_layernorm_leaves_unknown_shapes_alone():
+    from onnx import TensorProto, helper, numpy_helper
+
+    consts = [numpy_helper.from_array(np.ones(4, np.float32), "gamma"), numpy_helper.from_array(np.zeros(4, np.float32), "beta")]
+    nodes = [helper.make_node("Add", ["x", "y"], ["s"]),
+             helper.make_node("LayerNormalization", ["s", "gamma", "beta"], ["z"], axis=-1)]
+    dims = ["n", 3, 4]  # a symbolic batch: not a static shape
+    graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info(k, TensorProto.FLOAT, dims) for k in "xy"],
+                              [helper.make_tensor_value_info("z", TensorProto.FLOAT, dims)], consts,
+                              value_info=[helper.make_tensor_value_info("s", TensorProto.FLOAT, dims)])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    assert fuse_skip_layernorm(model)[1] == 0
+    graph.input[0].type.tensor_type.shape.dim[0].dim_value = 2  # static, but x and y now differ
+    assert fuse_skip_layernorm(model)[1] == 0
 
 
 @pytest.mark.parametrize("rewrite", ["plain", "attention", "gelu"])
