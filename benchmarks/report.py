@@ -282,19 +282,16 @@ def fast_contract() -> str:
     return contract_markdown(json.loads(DEFAULT_CONTRACT.read_text()))
 
 
-def measured_contract(size: str) -> str:
-    """The newest int8_deviation results measured at ``size`` ("192x320") as a contract table that is not
-    shipped: per mode its figures and verdict, then the run's command (no speed order)."""
-    from dtd_runtime.bench.contract import build_contract, contract_markdown
+def shipped_contract(size: str) -> str:
+    """The shipped table measured at ``size`` ("192x320", ``dtd_runtime/fast/fast_contract_<size>.json``)."""
+    from benchmarks.standin.int8_deviation import contract_markdown
+    from dtd_runtime.fast.table import SHIPPED_CONTRACTS
 
-    runs = [(f, json.loads(f.read_text())) for f in sorted(RESULTS.glob("int8_deviation_*.json"))]
-    runs = [(f, r) for f, r in runs if r.get("input") == size and "task" in r["models"].get("fp32", {})]
-    if not runs:
-        raise FileNotFoundError(f"no int8_deviation results at {size} with task data")
-    f, r = max(runs, key=lambda fr: fr[1]["date"])
-    table = contract_markdown(build_contract([(f"benchmarks/results/{f.name}", r)], {})).split("\n\n| CPU class")[0]
-    return (f"{table}\n\nMeasured {r['date'][:10]} on {r['machine']} ({size}, weights: {r['weights']}); "
-            f"`benchmarks/results/{f.name}`; command `{r['command']}`")
+    path = next((p for p in SHIPPED_CONTRACTS if json.loads(p.read_text()).get("measurements") and
+                 {m.get("input") for m in json.loads(p.read_text())["measurements"].values()} == {size}), None)
+    if path is None:
+        raise FileNotFoundError(f"no shipped contract table measured at {size}")
+    return contract_markdown(json.loads(path.read_text()))
 
 
 def on(render: Callable[[str], str], section: str) -> Callable[[], str]:
@@ -317,7 +314,7 @@ TABLES: dict[Path, dict[str, Callable[[], str]]] = {
     HERE.parent / "README.md": {"latency-summary": on(latency_summary, "amd")},
     HERE.parent / "docs" / "model.md": {"parity": parity},
     HERE.parent / "docs" / "fast-mode.md": {"fast_contract": fast_contract, "mode-table": _or_missing(mode_table),
-                                           "contract-192x320": _or_missing(functools.partial(measured_contract,
+                                           "contract-192x320": _or_missing(functools.partial(shipped_contract,
                                                                                              "192x320"))},
 }
 

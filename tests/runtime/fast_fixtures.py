@@ -27,9 +27,11 @@ VNNI = CpuCapabilities("Intel Core (simulated)", frozenset({"avx_vnni", "avx2", 
 H, W = 48, 96
 
 
-def write_fp32(path: Path, *, encoder_outputs: bool = False, scale: float = 10.0) -> Path:
-    """The tiny absdiff model; ``encoder_outputs``: nodes named like dtd-export's encoder features."""
-    model = build_model(H, W, scale=scale)
+def write_fp32(path: Path, *, encoder_outputs: bool = False, scale: float = 10.0, height: int = H,
+               width: int = W) -> Path:
+    """The tiny absdiff model (``height`` x ``width``, the input size its metadata records);
+    ``encoder_outputs``: nodes named like dtd-export's encoder features."""
+    model = build_model(height, width, scale=scale)
     if encoder_outputs:  # live Identity nodes producing encoder_coarse / encoder_fine, read by the rest
         # (dangling ones would be dropped as dead code by OpenVINO's reader, and bf16-encoder's
         # split finds no such tensor: seen on the first CPU with native bf16 that ran this)

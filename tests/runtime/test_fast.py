@@ -238,6 +238,44 @@ def test_the_shipped_table_on_avx2_takes_the_mlp_int8_file(tmp_path, caps):
                                     "onnx-int8": "fails the contract: held-back EPE +6.70% > 2%"}
 
 
+SHIPPED_192 = Path(fast.DEFAULT_CONTRACT).with_name("fast_contract_192x320.json")
+
+
+def test_a_table_is_shipped_at_192x320_and_each_verdict_follows_its_figures():
+    """The 192x320 stand-in's table (2026-12-24): every measurement at 192x320, each verdict recomputed
+    from its figures; the int8 verdicts that differ from the 96x160 table's, as measured."""
+    t = load_contract(SHIPPED_192)
+    assert t.input == "192x320" and fast.shipped_contracts()["192x320"].path == str(SHIPPED_192)
+    raw = json.loads(SHIPPED_192.read_text())["modes"]
+    for name, mode in t.modes.items():
+        assert mode.passes == fast.judge(raw[name], list(t.task_sets), t.limits)[0], name
+    small = load_contract()
+    # held-back +8.86 % at 192x320 (+1.18 % at 96x160); the default int8 file: -0.04 % (+6.70 %)
+    assert small.modes["onnx-int8-mlp-rr"].passes and not t.modes["onnx-int8-mlp-rr"].passes
+    assert not small.modes["onnx-int8"].passes and t.modes["onnx-int8"].passes
+    # not measured at 192x320 (no CPU with native bf16 was at hand): absent, so never chosen there
+    assert not {"openvino-bf16", "openvino-bf16-encoder", "openvino-nncf-int8-bf16"} & set(t.modes)
+    assert all(set(o.modes) <= set(t.modes) for o in t.speed_orders.values())
+
+
+@pytest.mark.parametrize("caps", [AVX2, VNNI], ids=["avx2", "vnni"])
+def test_a_192x320_model_takes_the_192x320_verdicts(tmp_path, caps, caplog):
+    """A model of the deployed size: the 192x320 table decides, without the size warning. On AVX2 the
+    default int8 file passes there and runs; the MLP-int8 file of the 96x160 choice fails there."""
+    model = write_fp32(tmp_path / "m.onnx", encoder_outputs=True, height=192, width=320)
+    write_int8(tmp_path / "m.int8.onnx", height=192, width=320)
+    with caplog.at_level(logging.WARNING, logger="dtd_runtime"):
+        choice = resolve_fast(model, capabilities=caps)
+    assert choice.measured_input == "192x320" and not choice.size_note
+    assert not [r for r in caplog.records if "no verdicts measured" in r.getMessage()]
+    assert choice.mode == "onnx-int8" and Path(choice.model).name == "m.int8.onnx"
+    assert dict(choice.skipped) == {"onnx-int8-rr": "fails the contract: held-back bad-3 +1.22 points > 0.5"}
+    write_int8(tmp_path / "m.int8.onnx", height=192, width=320, scope="mlp", options={**DEFAULTS, "reduce_range": "true"})
+    choice = resolve_fast(model, capabilities=caps)
+    assert choice.mode == "onnx-fp32"
+    assert dict(choice.skipped)["onnx-int8-mlp-rr"] == "fails the contract: held-back EPE +8.86% > 2%"
+
+
 @pytest.mark.skipif(not HAS_OV, reason="the bf16 and NNCF modes run on OpenVINO")
 def test_the_shipped_table_on_a_native_bf16_cpu_takes_the_nncf_file_with_bf16(tmp_path):
     """Class avx512-bf16: int8 + bf16 is measured fastest and passes; without the NNCF file full bf16 fails
