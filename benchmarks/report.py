@@ -285,13 +285,12 @@ def fast_contract() -> str:
 def shipped_contract(size: str) -> str:
     """The shipped table measured at ``size`` ("192x320", ``dtd_runtime/fast/fast_contract_<size>.json``)."""
     from benchmarks.standin.int8_deviation import contract_markdown
-    from dtd_runtime.fast.table import SHIPPED_CONTRACTS
+    from dtd_runtime.fast.table import shipped_contracts
 
-    path = next((p for p in SHIPPED_CONTRACTS if json.loads(p.read_text()).get("measurements") and
-                 {m.get("input") for m in json.loads(p.read_text())["measurements"].values()} == {size}), None)
-    if path is None:
+    table = shipped_contracts().get(size)
+    if table is None:
         raise FileNotFoundError(f"no shipped contract table measured at {size}")
-    return contract_markdown(json.loads(path.read_text()))
+    return contract_markdown(json.loads(Path(table.path).read_text()))
 
 
 def on(render: Callable[[str], str], section: str) -> Callable[[], str]:

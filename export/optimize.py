@@ -268,9 +268,10 @@ def _static_shape(vi: dict, name: str) -> tuple[int, ...] | None:
     return tuple(int(d.dim_value) for d in dims)
 
 
-def _match_skip_layernorm(g: _Graph, vi: dict, inits: set[str], ln: onnx.NodeProto):
+def _match_skip_layernorm(g: _Graph, vi: dict, inits: set[str], graph_out: set[str], ln: onnx.NodeProto):
     """Return (input, skip, bias or None, sum output or None, nodes to remove) for one norm, or None.
-    gamma, beta and the bias must be initializers (defined before any node)."""
+    gamma, beta and the bias must be initializers (defined before any node); the sum is an output
+    when another node or the graph's outputs read it."""
     if g.attr(ln, "axis", -1) not in (-1, 2) or len(ln.input) < 3 or any(i not in inits for i in ln.input[1:3]):
         return None
     if len(ln.output) > 1 and any(ln.output[1:]):  # mean / inv std read: not expressible
@@ -294,8 +295,8 @@ def _match_skip_layernorm(g: _Graph, vi: dict, inits: set[str], ln: onnx.NodePro
                 x, skip, bias = first, _other_input(pre, b), b
                 remove.append(pre)
                 break
-    others = [n for n in g.consumers[add.output[0]] if n is not ln]
-    return x, skip, bias, add.output[0] if others else None, remove
+    read = add.output[0] in graph_out or any(n is not ln for n in g.consumers[add.output[0]])
+    return x, skip, bias, add.output[0] if read else None, remove
 
 
 def fuse_skip_layernorm(model: onnx.ModelProto) -> tuple[onnx.ModelProto, int]:
@@ -307,8 +308,9 @@ def fuse_skip_layernorm(model: onnx.ModelProto) -> tuple[onnx.ModelProto, int]:
     vi = {v.name: v for v in (*model.graph.value_info, *model.graph.input, *model.graph.output)}
     g = _Graph(model.graph)
     inits = {i.name for i in model.graph.initializer}
+    graph_out = {o.name for o in model.graph.output}
     found = [(n, m) for n in model.graph.node if n.op_type == "LayerNormalization"
-             and (m := _match_skip_layernorm(g, vi, inits, n))]
+             and (m := _match_skip_layernorm(g, vi, inits, graph_out, n))]
     if not found:
         return model, 0
     removed: set[int] = set()

@@ -162,6 +162,26 @@ def test_skip_layernorm_leaves_unknown_shapes_alone():
     assert fuse_skip_layernorm(model)[1] == 0
 
 
+def test_skip_layernorm_keeps_a_sum_the_graph_outputs():
+    from onnx import TensorProto, helper, numpy_helper
+
+    consts = [numpy_helper.from_array(np.full(4, 2.0, np.float32), "gamma"), numpy_helper.from_array(np.ones(4, np.float32), "beta")]
+    nodes = [helper.make_node("Add", ["x", "y"], ["s"]),
+             helper.make_node("LayerNormalization", ["s", "gamma", "beta"], ["z"], axis=-1)]
+    info = [helper.make_tensor_value_info(k, TensorProto.FLOAT, [2, 3, 4]) for k in "xysz"]
+    graph = helper.make_graph(nodes, "g", info[:2], info[2:], consts, value_info=[])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    rng = np.random.default_rng(4)
+    feeds = {k: rng.normal(size=(2, 3, 4)).astype(np.float32) for k in "xy"}
+    want = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"]).run(["s", "z"], feeds)
+    fused, count = fuse_skip_layernorm(model)
+    assert count == 1 and [n.op_type for n in fused.graph.node] == ["SkipLayerNormalization"]
+    assert list(fused.graph.node[0].output) == ["z", "", "", "s"]
+    got = ort.InferenceSession(fused.SerializeToString(), providers=["CPUExecutionProvider"]).run(["s", "z"], feeds)
+    for a, b in zip(got, want):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+
 @pytest.mark.parametrize("rewrite", ["plain", "attention", "gelu"])
 def test_no_initializer_is_left_unread(tiny_path, rewrite):
     """The rewrites drop the constants only the removed nodes read (onnxruntime would warn
