@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import importlib.util
 
 import numpy as np
 import onnx
@@ -144,6 +145,22 @@ def test_fused_skip_layernorm_matches(tiny_path, after_contrib):
     _assert_same_outputs(plain, fused, seed=3)
     again, count = fuse_skip_layernorm(fused)
     assert count == 0 and len(again.graph.node) == len(fused.graph.node)
+
+
+@pytest.mark.skipif(importlib.util.find_spec("openvino") is None, reason="extra [openvino] not installed")
+def test_openvino_reads_the_skip_layernorm_file(tiny_path, tmp_path):
+    import openvino as ov
+
+    plain = onnx.load(tiny_path)
+    fused, count = fuse_skip_layernorm(fuse_contrib_ops(onnx.load(tiny_path))[0])
+    assert count == 6
+    onnx.save(fused, str(tmp_path / "skipln.onnx"))
+    rng = np.random.default_rng(5)
+    feeds = {k: rng.random((1, 3, 64, 96), dtype=np.float32) for k in ("left", "right")}
+    want = _run(plain, feeds)[0]
+    compiled = ov.Core().compile_model(str(tmp_path / "skipln.onnx"), "CPU")
+    got = compiled(feeds)[compiled.output("disparity")]
+    assert np.abs(got - want).max() <= 1e-3
 
 
 def test_skip_layernorm_leaves_unknown_shapes_alone():
