@@ -403,15 +403,15 @@ def evaluate(model: DTDNet, dataset: Dataset, train_cfg: TrainConfig, device: to
     n_pairs, err_sum, err_count = 0, 0.0, 0
     for batch in loader:
         left, right = batch["left"].to(device), batch["right"].to(device)
+        truth = batch_gt(batch, device)  # (disp [B, 1, H, W] px, valid) or None
         losses, out = step_losses(model, model.config, left, right, units=train_cfg.units, weights=train_cfg.loss,
-                                  features=batch_features(batch, device), gt=batch_gt(batch, device))
+                                  features=batch_features(batch, device), gt=truth)
         b = left.shape[0]
         for k, v in loss_record(losses, "val_").items():
             sums[k] = sums.get(k, 0.0) + v * b
         n_pairs += b
-        if "disp" in batch:
-            gt = batch["disp"].to(device)  # [B, 1, H, W] pixels
-            valid = batch["valid"].to(device) if "valid" in batch else torch.ones_like(gt, dtype=torch.bool)
+        if truth is not None:
+            gt, valid = truth
             err = (out["disparity"] - gt).abs()[valid]
             err_sum += float(err.double().sum())
             err_count += int(err.numel())
