@@ -90,7 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--opset", type=int, default=18, help="ONNX opset (>= 18)")
     p.add_argument("--no-fuse-attention", action="store_true",
                    help="keep the plain ONNX graph (default: ViT attention fused into com.microsoft."
-                        "MultiHeadAttention and GELUs into BiasGelu, same maths)")
+                        "MultiHeadAttention, GELUs into BiasGelu, constant-index lookups as row copies; same maths)")
     p.add_argument("-o", "--output", type=Path, required=True, help="output .onnx path")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     return p

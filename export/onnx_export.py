@@ -229,8 +229,9 @@ def build_onnx(model_or_loaded: DTDNet | LoadedModel, *, height: int | None = No
         from export.optimize import fuse_contrib_ops
 
         proto, fused = fuse_contrib_ops(proto)
-        log.info("fused %d ViT attention blocks into MultiHeadAttention and %d GELUs into BiasGelu",
-                 fused["attention"], fused["gelu"])
+        log.info("fused %d ViT attention blocks into MultiHeadAttention and %d GELUs into BiasGelu; rewrote %d "
+                 "GridSamples and %d Gathers as row copies", fused["attention"], fused["gelu"], fused["grid_sample"],
+                 fused["gather"])
     check_graph_signature(proto, height, width)
     meta = build_metadata(config=cfg.to_dict(), zeta=cfg.zeta, input_height=height, input_width=width,
                           weights=weights, package_version=__version__, precision="fp32",
@@ -259,9 +260,10 @@ def export_onnx(model_or_loaded: DTDNet | LoadedModel, path: str | os.PathLike, 
         sources: {file name: sha256} of the weight files, for the metadata.
         parity_pairs: optional (left, right) pairs of shape (1, 3, height, width) in [0, 1];
             each is run through torch and onnxruntime and the report carries the worst case.
-        fuse_attention: rewrite the ViT attention into com.microsoft.MultiHeadAttention and the
-            GELUs into com.microsoft.BiasGelu (:func:`export.optimize.fuse_contrib_ops`: same
-            maths; faster and half the peak memory in onnxruntime, see README "Latency").
+        fuse_attention: rewrite the ViT attention into com.microsoft.MultiHeadAttention, the
+            GELUs into com.microsoft.BiasGelu and the constant-index lookups into row copies
+            (:func:`export.optimize.fuse_contrib_ops`: same maths; faster and half the peak
+            memory in onnxruntime, see README "Latency").
 
     The network itself is left as it was (its baked embedding and train/eval mode restored).
     Raises UsageError (bad size, opset, weights), OutputError (unwritable path), ModelError.

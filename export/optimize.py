@@ -26,7 +26,8 @@ pass over the tokens instead of three (what inductor fuses as "layer norm + resi
 ``x`` and the skip of rank 3 and the same static shape (from the graph's value_info), the norm over
 the last axis. Not part of the default export (its measured effect: benchmarks/README.md).
 
-``fuse_contrib_ops`` applies the first two (the default export). Only patterns that match exactly are
+``fuse_contrib_ops`` applies the first two and then ``export.optimize_lookup.rewrite_lookups``
+(constant-index GridSample and Gather as row copies): the default export. Only patterns that match exactly are
 rewritten; everything else is left alone. The new nodes keep the torch name scope of the nodes
 they replace (``pkg.torch.onnx.name_scopes`` metadata).
 """
@@ -35,67 +36,18 @@ from __future__ import annotations
 
 import logging
 import math
-from collections import defaultdict
 
 import numpy as np
 import onnx
 from onnx import helper, numpy_helper
 
+from export._onnx_graph import MS_DOMAIN, Graph, keep_scope, set_nodes, static_shape
+from export.optimize_lookup import rewrite_lookups
+
 log = logging.getLogger(__name__)
 
-MS_DOMAIN = "com.microsoft"
 
-
-class _Graph:
-    def __init__(self, graph: onnx.GraphProto) -> None:
-        self.graph = graph
-        self.producer = {o: n for n in graph.node for o in n.output}
-        self.consumers: dict[str, list[onnx.NodeProto]] = defaultdict(list)
-        for n in graph.node:
-            for i in n.input:
-                self.consumers[i].append(n)
-        self.consts = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
-        for n in graph.node:
-            if n.op_type == "Constant" and n.attribute and n.attribute[0].name == "value":
-                self.consts[n.output[0]] = numpy_helper.to_array(n.attribute[0].t)
-
-    def only_consumer(self, name: str, op: str) -> onnx.NodeProto | None:
-        users = self.consumers.get(name, [])
-        return users[0] if len(users) == 1 and users[0].op_type == op else None
-
-    def attr(self, node: onnx.NodeProto, name: str, default=None):
-        for a in node.attribute:
-            if a.name == name:
-                return helper.get_attribute_value(a)
-        return default
-
-
-def _names_read(graph: onnx.GraphProto) -> set[str]:
-    """Every tensor name a node of ``graph`` (or of a subgraph in its attributes) reads, and its outputs."""
-    names = {o.name for o in graph.output}
-    for node in graph.node:
-        names.update(node.input)
-        for a in node.attribute:
-            for sub in ([a.g] if a.HasField("g") else []) + list(a.graphs):
-                names |= _names_read(sub)
-    return names
-
-
-def _set_nodes(model: onnx.ModelProto, nodes: list[onnx.NodeProto]) -> None:
-    """Replace the graph's node list (kept in topological order), import com.microsoft and drop the
-    initializers no node reads any more (the removed nodes' shapes and indices)."""
-    del model.graph.node[:]
-    model.graph.node.extend(nodes)
-    if not any(op.domain == MS_DOMAIN for op in model.opset_import):
-        model.opset_import.append(helper.make_opsetid(MS_DOMAIN, 1))
-    read = _names_read(model.graph)
-    kept = [i for i in model.graph.initializer if i.name in read]
-    if len(kept) != len(model.graph.initializer):
-        del model.graph.initializer[:]
-        model.graph.initializer.extend(kept)
-
-
-def _match_block(g: _Graph, transpose: onnx.NodeProto):
+def _match_block(g: Graph, transpose: onnx.NodeProto):
     """Return (qkv name, heads, scale, output name, nodes to remove) for one attention, or None."""
     if g.attr(transpose, "perm") != [2, 0, 3, 1, 4]:
         return None
@@ -149,19 +101,9 @@ def _match_block(g: _Graph, transpose: onnx.NodeProto):
     return reshape.input[0], heads, head_dim, scale, out_r.output[0], remove
 
 
-def _keep_scope(source: onnx.NodeProto, *new: onnx.NodeProto) -> tuple[onnx.NodeProto, ...]:
-    """``new`` nodes given the metadata of the ``source`` node they replace (all but its FX node): the
-    exporter's torch module name scope, class hierarchy and stack trace, by which ``export.quantize``,
-    ``export.nncf_quantize``'s scope and ``benchmarks.profiling.stages`` select and attribute nodes."""
-    kept = [p for p in source.metadata_props if p.key != "pkg.torch.onnx.fx_node"]
-    for node in new:
-        node.metadata_props.extend(kept)
-    return new
-
-
 def fuse_encoder_attention(model: onnx.ModelProto) -> tuple[onnx.ModelProto, int]:
     """Rewrite every matching ViT attention into MultiHeadAttention; returns (model, count)."""
-    g = _Graph(model.graph)
+    g = Graph(model.graph)
     rewrites = []
     for node in model.graph.node:
         if node.op_type == "Transpose":
@@ -185,15 +127,15 @@ def fuse_encoder_attention(model: onnx.ModelProto) -> tuple[onnx.ModelProto, int
             split = helper.make_node("Split", [qkv, sizes], [q, k, v], name=split_name, axis=-1)
             mha = helper.make_node("MultiHeadAttention", [q, k, v], [out], name=out + "_mha",
                                    domain=MS_DOMAIN, num_heads=heads, scale=scale)
-            new_nodes.extend(_keep_scope(pattern[6], split, mha))  # pattern[6]: MatMul(q, k^T)
+            new_nodes.extend(keep_scope(pattern[6], split, mha))  # pattern[6]: MatMul(q, k^T)
         if id(node) not in removed:
             new_nodes.append(node)
-    _set_nodes(model, new_nodes)
+    set_nodes(model, new_nodes)
     log.info("fused %d encoder attention blocks into MultiHeadAttention", len(rewrites))
     return model, len(rewrites)
 
 
-def _scalar(g: _Graph, name: str) -> float | None:
+def _scalar(g: Graph, name: str) -> float | None:
     c = g.consts.get(name)
     return float(c) if c is not None and c.size == 1 else None
 
@@ -203,7 +145,7 @@ def _other_input(node: onnx.NodeProto, name: str) -> str | None:
     return b if a == name else a if b == name else None
 
 
-def _match_gelu(g: _Graph, erf: onnx.NodeProto):
+def _match_gelu(g: Graph, erf: onnx.NodeProto):
     """Return (x, output name, nodes to remove) for one erf GELU, or None."""
     div = g.producer.get(erf.input[0])
     if div is None or div.op_type not in ("Div", "Mul") or len(g.consumers[div.output[0]]) != 1:
@@ -231,7 +173,7 @@ def _match_gelu(g: _Graph, erf: onnx.NodeProto):
 
 def fuse_gelu(model: onnx.ModelProto) -> tuple[onnx.ModelProto, int]:
     """Rewrite every erf GELU into BiasGelu (bias Add absorbed) or Gelu; returns (model, count)."""
-    g = _Graph(model.graph)
+    g = Graph(model.graph)
     found = [m for n in model.graph.node if n.op_type == "Erf" and (m := _match_gelu(g, n))]
     if not found:
         return model, 0
@@ -249,26 +191,16 @@ def fuse_gelu(model: onnx.ModelProto) -> tuple[onnx.ModelProto, int]:
                                      name=out + "_biasgelu", domain=MS_DOMAIN)
         else:
             fused = helper.make_node("Gelu", [x], [out], name=out + "_gelu", domain=MS_DOMAIN)
-        _keep_scope(nodes[1], fused)  # nodes[1]: the Erf
+        keep_scope(nodes[1], fused)  # nodes[1]: the Erf
         replacement[id(nodes[-1])] = fused  # at the pattern's last node: inputs are all defined
     new_nodes = [replacement.get(id(n), n) for n in model.graph.node
                  if id(n) in replacement or id(n) not in removed]
-    _set_nodes(model, new_nodes)
+    set_nodes(model, new_nodes)
     log.info("fused %d GELUs into BiasGelu/Gelu", len(found))
     return model, len(found)
 
 
-def _static_shape(vi: dict, name: str) -> tuple[int, ...] | None:
-    v = vi.get(name)
-    if v is None or not v.type.HasField("tensor_type"):
-        return None
-    dims = v.type.tensor_type.shape.dim
-    if not dims or any(not d.HasField("dim_value") for d in dims):
-        return None
-    return tuple(int(d.dim_value) for d in dims)
-
-
-def _match_skip_layernorm(g: _Graph, vi: dict, inits: set[str], graph_out: set[str], ln: onnx.NodeProto):
+def _match_skip_layernorm(g: Graph, vi: dict, inits: set[str], graph_out: set[str], ln: onnx.NodeProto):
     """Return (input, skip, bias or None, sum output or None, nodes to remove) for one norm, or None.
     gamma, beta and the bias must be initializers (defined before any node); the sum is an output
     when another node or the graph's outputs read it."""
@@ -279,7 +211,7 @@ def _match_skip_layernorm(g: _Graph, vi: dict, inits: set[str], graph_out: set[s
     add = g.producer.get(ln.input[0])
     if add is None or add.op_type != "Add" or len(add.input) != 2 or any(i in g.consts for i in add.input):
         return None
-    shapes = [_static_shape(vi, i) for i in (*add.input, add.output[0])]
+    shapes = [static_shape(vi, i) for i in (*add.input, add.output[0])]
     if shapes[0] is None or len(shapes[0]) != 3 or len(set(shapes)) != 1:
         return None
     hidden = shapes[0][-1]
@@ -291,7 +223,7 @@ def _match_skip_layernorm(g: _Graph, vi: dict, inits: set[str], graph_out: set[s
         pre = g.producer.get(second)
         if pre is not None and pre.op_type == "Add" and len(g.consumers[second]) == 1:
             b = next((i for i in pre.input if i in inits and g.consts[i].shape == (hidden,)), None)
-            if b is not None and _static_shape(vi, _other_input(pre, b)) == shapes[0]:
+            if b is not None and static_shape(vi, _other_input(pre, b)) == shapes[0]:
                 x, skip, bias = first, _other_input(pre, b), b
                 remove.append(pre)
                 break
@@ -306,7 +238,7 @@ def fuse_skip_layernorm(model: onnx.ModelProto) -> tuple[onnx.ModelProto, int]:
     if not model.graph.value_info:
         model = onnx.shape_inference.infer_shapes(model)
     vi = {v.name: v for v in (*model.graph.value_info, *model.graph.input, *model.graph.output)}
-    g = _Graph(model.graph)
+    g = Graph(model.graph)
     inits = {i.name for i in model.graph.initializer}
     graph_out = {o.name for o in model.graph.output}
     found = [(n, m) for n in model.graph.node if n.op_type == "LayerNormalization"
@@ -321,17 +253,19 @@ def fuse_skip_layernorm(model: onnx.ModelProto) -> tuple[onnx.ModelProto, int]:
         outputs = [ln.output[0]] + (["", "", total] if total else [])
         fused = helper.make_node("SkipLayerNormalization", inputs, outputs, name=ln.output[0] + "_skipln",
                                  domain=MS_DOMAIN, epsilon=float(g.attr(ln, "epsilon", 1e-5)))
-        _keep_scope(ln, fused)
+        keep_scope(ln, fused)
         replacement[id(nodes[0])] = fused  # at the residual Add: its inputs are defined, its readers follow
     new_nodes = [replacement.get(id(n), n) for n in model.graph.node
                  if id(n) in replacement or id(n) not in removed]
-    _set_nodes(model, new_nodes)
+    set_nodes(model, new_nodes)
     log.info("fused %d residual adds + layer norms into SkipLayerNormalization", len(found))
     return model, len(found)
 
 
 def fuse_contrib_ops(model: onnx.ModelProto) -> tuple[onnx.ModelProto, dict[str, int]]:
-    """Both rewrites of this module; returns (model, {"attention": n, "gelu": m})."""
+    """The default export's rewrites: attention and GELU here, then ``export.optimize_lookup``'s
+    constant lookups; returns (model, {"attention": n, "gelu": m, "grid_sample": k, "gather": l})."""
     model, attention = fuse_encoder_attention(model)
     model, gelu = fuse_gelu(model)
-    return model, {"attention": attention, "gelu": gelu}
+    model, lookups = rewrite_lookups(model)
+    return model, {"attention": attention, "gelu": gelu, **lookups}

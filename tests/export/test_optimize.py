@@ -12,6 +12,7 @@ import pytest
 
 from export.optimize import MS_DOMAIN, fuse_contrib_ops, fuse_encoder_attention, fuse_gelu, fuse_skip_layernorm
 from dtd_testing.onnx_tiny import export_tiny_model
+from export.optimize_lookup import rewrite_lookups
 
 
 @pytest.fixture(scope="module")
@@ -199,13 +200,18 @@ def test_skip_layernorm_keeps_a_sum_the_graph_outputs():
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("rewrite", ["plain", "attention", "gelu"])
+def _lookups(model: onnx.ModelProto) -> tuple[onnx.ModelProto, int]:
+    model, counts = rewrite_lookups(model)
+    return model, sum(counts.values())
+
+
+@pytest.mark.parametrize("rewrite", ["plain", "attention", "gelu", "lookups"])
 def test_no_initializer_is_left_unread(tiny_path, rewrite):
     """The rewrites drop the constants only the removed nodes read (onnxruntime would warn
     "Removing initializer ..." for each); the plain export has none either."""
     model = onnx.load(tiny_path)
     if rewrite != "plain":
-        model, count = (fuse_encoder_attention if rewrite == "attention" else fuse_gelu)(model)
+        model, count = {"attention": fuse_encoder_attention, "gelu": fuse_gelu, "lookups": _lookups}[rewrite](model)
         assert count > 0
     read = {i for n in model.graph.node for i in n.input} | {o.name for o in model.graph.output}
     assert [i.name for i in model.graph.initializer if i.name not in read] == []
