@@ -7,8 +7,10 @@ Each mode runs in its own process (so peak RSS is its own), all loaded at once a
 by round: every round times one call of every mode, in an order rotated each round, so drift
 on a shared machine hits every mode alike. Modes: the straightforward export
 (``dtd-export --no-fuse-attention``) on onnxruntime, the baseline of every ratio; the same graph
-with the default export's fusions (attention in com.microsoft.MultiHeadAttention, GELUs in
-BiasGelu; export/optimize.py) on onnxruntime and on OpenVINO fp32; OpenVINO bf16 and
+with the default export's rewrites (attention in com.microsoft.MultiHeadAttention, GELUs in
+BiasGelu, constant-index lookups as row copies; export/optimize.py, export/optimize_lookup.py) on
+onnxruntime and on OpenVINO fp32, and on onnxruntime without the lookup rewrites
+(``onnx-fp32-no-lookup``: their effect) or with SkipLayerNormalization (``onnx-fp32-skipln``); OpenVINO bf16 and
 bf16-encoder where the CPU has native bf16 (else listed as not run, with why); int8 (dynamic,
 the dtd-export kind) plain and fused; a static int8 file on OpenVINO (``--ov-int8``; also with the
 bf16 hint for its other ops, ``openvino-nncf-int8-bf16``, where the CPU has native bf16); the same
@@ -20,7 +22,8 @@ compile are timed apart (``compile_s``: tracing + inductor's codegen and C++ bui
 cache, plus that call's run) and left out of its cold start (load + the first compiled call) and of
 its timed rounds. Input: at the baseline model's size; the recorded Oxford night pair of
 ../shared/reference at 192x320 (else a synthetic pair); deviations are vs the baseline in input
-pixels.
+pixels. With torch-compile in the run, each mode's time is also divided by torch.compile's in the
+same round (``paired_vs_torch_compile``: median, min, max over the rounds).
 Writes ``latency_<machine>_run-<label>_<date>.json`` and prints its markdown table
 (``render_table``), which benchmarks/README.md shows.
 """
@@ -205,9 +208,10 @@ class Worker:
 #: latency.py backend -> OpenVinoBackend precision
 OV_PRECISION = {"openvino-fp32": "fp32", "openvino-nncf-int8": "fp32", "openvino-nncf-int8-bf16": "bf16", "openvino-bf16": "bf16",
                 "openvino-bf16-encoder": "bf16-encoder"}
-ORDER = ["onnx-fp32-plain", "onnx-fp32", "onnx-fp32-skipln", "openvino-fp32", "onnx-int8-plain", "onnx-int8", "openvino-nncf-int8", "openvino-nncf-int8-bf16", "openvino-bf16-encoder",
+ORDER = ["onnx-fp32-plain", "onnx-fp32-no-lookup", "onnx-fp32", "onnx-fp32-skipln", "openvino-fp32", "onnx-int8-plain", "onnx-int8", "openvino-nncf-int8", "openvino-nncf-int8-bf16", "openvino-bf16-encoder",
          "openvino-bf16", "torch-fp32", "torch-compile", "torch-bf16", "sgbm"]
 LABELS = {"onnx-fp32-plain": "onnxruntime fp32 (plain graph)", "onnx-fp32": "onnxruntime fp32, fused attention + GELU",
+          "onnx-fp32-no-lookup": "onnxruntime fp32, fused attention + GELU, lookups left as exported",
           "onnx-fp32-skipln": "onnxruntime fp32, fused attention + GELU + SkipLayerNorm (residual adds)",
           "onnx-int8-plain": "onnxruntime int8 (dynamic, encoder MatMuls)", "onnx-int8": "onnxruntime int8, fused attention + GELU",
           "openvino-fp32": "OpenVINO fp32, same fused file", "openvino-bf16": "OpenVINO bf16 (AMX), same fused file",
@@ -241,13 +245,36 @@ def _order(kind: str) -> float:
     return ORDER.index(kind) if kind in ORDER else 99
 
 
+#: modes whose file has the default export's rewrites: their label names the lookups where the run's had them
+_DEFAULT_REWRITES = {"onnx-fp32", "onnx-fp32-skipln", "openvino-fp32", "onnx-int8"}
+
+
+def _label(kind: str, r: dict) -> str:
+    """A mode's row label; a run from before the lookup rewrites (no ``grid_sample`` count) keeps its old one."""
+    label = LABELS.get(mode_key(kind), kind)
+    lookups = isinstance(r.get("fused_ops"), dict) and r["fused_ops"].get("grid_sample", 0) + r["fused_ops"].get("gather", 0)
+    if lookups and (mode_key(kind) in _DEFAULT_REWRITES or mode_key(kind).startswith("onnx-int8-") and not kind.endswith("-plain")):
+        label = label.replace("fused attention + GELU", "fused attention + GELU + lookups")
+    return label
+
+
+def _paired_line(r: dict) -> str:
+    """Each mode's time over torch.compile's in the same round: median (min-max) over the rounds."""
+    rows = [(k, m["paired_vs_torch_compile"]) for k, m in sorted(r["modes"].items(), key=lambda km: _order(km[0]))
+            if "paired_vs_torch_compile" in m and k != "torch-compile"]
+    if not rows:
+        return ""
+    return ("\nTime over torch.compile's in the same round, median (min-max) of the rounds: " + "; ".join(
+        f"{_label(k, r)} {p['median']:.2f} ({p['min']:.2f}-{p['max']:.2f})" for k, p in rows) + ".")
+
+
 def _render_run(r: dict) -> str:
     """One interleaved run (a ``latency_<machine>_run-<label>_<date>.json``)."""
     lines = ["| mode | p50 (s) | p90 (s) | min (s) | ratio to the plain export on ORT (p50) | cold start (s) | "
              "peak RSS (MB) | mean / max diff vs ORT fp32 (px) |", "|---|---|---|---|---|---|---|---|"]
     for kind in sorted(r["modes"], key=_order):
         m = r["modes"][kind]
-        lines.append(f"| {LABELS.get(mode_key(kind), kind)} | {m['p50']:.3f} | {m['p90']:.3f} | {m['min']:.3f} | "
+        lines.append(f"| {_label(kind, r)} | {m['p50']:.3f} | {m['p90']:.3f} | {m['min']:.3f} | "
                      f"{m['ratio_to_ort_fp32']:.2f} | {m['cold_start_s']:.1f} | {m['peak_rss_mb']:.0f} | {_dev(m)} |")
     for kind, why in sorted(r.get("not_run", {}).items(), key=lambda kv: _order(kv[0])):
         lines.append(f"| {LABELS.get(mode_key(kind), kind)} | not run | | | | | | {why} |")
@@ -258,6 +285,8 @@ def _render_run(r: dict) -> str:
             f"{LABELS.get(mode_key(k), k)} {s:.1f} s" for k, s in compiled) +
             " (the first call(s), which trace and compile from a fresh inductor cache, each with its run; "
             "cold start is load + the first compiled call).")
+    if paired := _paired_line(r):
+        lines.append(paired)
     mach = r["machine"]
     lines.append(f"\nRun {r['label']!r}: {r['threads']} threads, input {r['input']}, {r['pair']}, p50/p90 of "
                  f"{r['runs']} interleaved rounds (mode order rotated each round); {mach['cpu']}, onnxruntime "
@@ -296,12 +325,15 @@ def _models(args, tmp: Path) -> tuple[dict[str, str], dict[str, str], int]:
     """mode -> model file for the modes this machine can run; mode -> why not for the others; fused op count."""
     import onnx
 
-    from export.optimize import fuse_contrib_ops, fuse_skip_layernorm
+    from export.optimize import fuse_contrib_ops, fuse_encoder_attention, fuse_gelu, fuse_skip_layernorm
 
     models, not_run = {"onnx-fp32-plain": args.model}, {}
     fused, n = fuse_contrib_ops(onnx.load(args.model))
     onnx.save(fused, tmp / "fp32_mha.onnx")
     models["onnx-fp32"] = str(tmp / "fp32_mha.onnx")
+    no_lookup, _ = fuse_gelu(fuse_encoder_attention(onnx.load(args.model))[0])  # the default less the lookups
+    onnx.save(no_lookup, tmp / "fp32_no_lookup.onnx")
+    models["onnx-fp32-no-lookup"] = str(tmp / "fp32_no_lookup.onnx")
     skipln, _ = fuse_skip_layernorm(fuse_contrib_ops(onnx.load(args.model))[0])  # not in the default export
     onnx.save(skipln, tmp / "fp32_skipln.onnx")
     models["onnx-fp32-skipln"] = str(tmp / "fp32_skipln.onnx")
@@ -343,6 +375,12 @@ def _models(args, tmp: Path) -> tuple[dict[str, str], dict[str, str], int]:
     else:
         models["torch-compile"] = ""
     return models, not_run, n
+
+
+def paired_ratio(times, reference) -> dict[str, float]:
+    """Round r's time over the reference's in round r: median, min and max over the rounds."""
+    per_round = np.asarray(times, float) / np.asarray(reference, float)
+    return {"median": float(np.median(per_round)), "min": float(per_round.min()), "max": float(per_round.max())}
 
 
 def model_size(path: str) -> tuple[int, int]:
@@ -427,6 +465,8 @@ def main(argv=None) -> int:
     ref_disp = base["_disp"]
     for kind, r in results.items():
         r["ratio_to_ort_fp32"] = r["p50"] / base["p50"]
+        if "torch-compile" in results:  # round by round: a slow stretch of the machine hits both alike
+            r["paired_vs_torch_compile"] = paired_ratio(r["times"], results["torch-compile"]["times"])
         d = r.pop("_disp").reshape(ref_disp.shape)
         if kind != "sgbm":
             diff = np.abs(d - ref_disp)

@@ -124,11 +124,14 @@ def stages_openvino(machine: str) -> str:
 def ceiling(machine: str) -> str:
     """Best isolated kernel time per stage (python -m benchmarks.profiling.ceiling)."""
     c = _load(f"ceiling_{machine}_*.json")
-    lines = ["| stage | GFLOP | best kernels (ms) | GFLOP/s |", "|---|---|---|---|"]
+    torch = "torch_total_seconds" in c  # --torch: the same kernels as torch's ATen ops, a column apart
+    lines = ["| stage | GFLOP | best kernels (ms) | GFLOP/s |" + (" torch's kernels (ms) |" if torch else ""),
+             "|---|---|---|---|" + ("---|" if torch else "")]
     for r in c["stages"]:
-        lines.append(f"| {r['stage']} | {r['gflop']:.1f} | {r['seconds'] * 1e3:.0f} | {r['gflops_per_s']:.0f} |")
+        lines.append(f"| {r['stage']} | {r['gflop']:.1f} | {r['seconds'] * 1e3:.0f} | {r['gflops_per_s']:.0f} |"
+                     + (f" {r['torch_seconds'] * 1e3:.0f} |" if torch else ""))
     lines.append(f"| total (lower bound) | {c['total_gflop']:.1f} | {c['total_seconds'] * 1e3:.0f} | "
-                 f"{c['total_gflops_per_s']:.0f} |")
+                 f"{c['total_gflops_per_s']:.0f} |" + (f" {c['torch_total_seconds'] * 1e3:.0f} |" if torch else ""))
     return "\n".join(lines)
 
 
@@ -139,6 +142,9 @@ def ceiling_run(machine: str) -> str:
     for name, w in c.get("whole_graph", {}).items():
         lines.append(f"- whole graph on {name}, same run: p50 {w['p50']:.3f} s = **{w['ratio_to_ceiling']:.2f}x** "
                      f"the ceiling ({c['total_seconds']:.3f} s)")
+    if "torch_total_seconds" in c:
+        lines.append(f"- the runtimes' kernel ceiling is **{c['total_seconds'] / c['torch_total_seconds']:.2f}x** of "
+                     f"torch's ATen kernels on the same nodes ({c['torch_total_seconds']:.3f} s)")
     gemm = c.get("reference_gemm")
     if gemm:
         lines.append(f"- reference {gemm['n']}^3 MatMul: " + ", ".join(

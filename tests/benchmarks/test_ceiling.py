@@ -11,8 +11,8 @@ import onnxruntime as ort
 import pytest
 from onnx import helper, numpy_helper
 
-from benchmarks.profiling.ceiling import (ceiling, graph_constants, one_node_model, signature, time_onnxruntime,
-                                time_openvino, timers)
+from benchmarks.profiling.ceiling import (ceiling, graph_constants, one_node_model, random_feeds, signature,
+                                         time_onnxruntime, time_openvino, timers, torch_node)
 from benchmarks.profiling.stages import GROUPS, graph_shapes, graph_stages, node_flops
 from dtd_runtime.backends.openvino import openvino_version
 from dtd_testing.onnx_tiny import export_tiny_model
@@ -79,6 +79,39 @@ def test_bound_charges_every_flop_node_once(tiny):
     charged = sum(k["count"] * k["seconds"][k["best"]] for k in r["kernels"])
     assert r["total_seconds"] == pytest.approx(charged, rel=1e-9)
     assert r["backends"] == list(timers()) == (["onnxruntime", "openvino"] if openvino_version() else ["onnxruntime"])
+
+
+def test_torch_kernels_compute_each_exported_node(tiny):
+    """torch's op for every FLOP node kind of the export (MatMul, Conv with its strides and pads,
+    MultiHeadAttention with its scale and heads) gives onnxruntime's output for the same inputs."""
+    torch = pytest.importorskip("torch")
+    model = onnx.load(tiny)
+    shapes, constants = graph_shapes(model), graph_constants(model)
+    checked = set()
+    for node in _flop_nodes(model, shapes):
+        one = one_node_model(node, shapes, constants, model.opset_import)
+        feeds = random_feeds(one)
+        want = ort.InferenceSession(one.SerializeToString(), providers=["CPUExecutionProvider"]).run(None, feeds)[0]
+        with torch.no_grad():
+            got = torch_node(one, feeds)().numpy()
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4 * max(1.0, float(np.abs(want).max())))
+        checked.add(node.op_type)
+    assert {"MatMul", "Conv", "MultiHeadAttention"} <= checked
+
+
+def test_torch_gemm_follows_the_transposes():
+    node = helper.make_node("Gemm", ["a", "w", "b"], ["y"], transB=1, alpha=0.5)
+    one = one_node_model(node, {"a": [4, 6], "w": [3, 6], "b": [3], "y": [4, 3]}, {"w", "b"}, [helper.make_opsetid("", 17)])
+    feeds = random_feeds(one)
+    w, b = (numpy_helper.to_array(i) for i in one.graph.initializer)
+    np.testing.assert_allclose(torch_node(one, feeds)().numpy(), 0.5 * feeds["a"] @ w.T + b, rtol=1e-5, atol=1e-6)
+
+
+def test_the_torch_ceiling_is_kept_apart(tiny):
+    r = ceiling(tiny, threads=1, runs=1, rounds=1, torch=True)
+    assert "torch" not in r["backends"] and all(k["best"] != "torch" and k["seconds"]["torch"] > 0 for k in r["kernels"])
+    assert r["torch_total_seconds"] == pytest.approx(sum(k["count"] * k["seconds"]["torch"] for k in r["kernels"]))
+    assert r["torch_total_seconds"] == pytest.approx(sum(row["torch_seconds"] for row in r["stages"]))
 
 
 @pytest.mark.parametrize("timer", [time_onnxruntime, time_openvino], ids=["onnxruntime", "openvino"])

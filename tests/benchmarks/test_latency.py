@@ -67,6 +67,29 @@ def test_torch_compile_is_a_mode_and_its_compile_time_stays_out_of_the_row(tmp_p
     assert "Compile time" not in latency.render_table([path])  # tables of runs without it stay as they were
 
 
+def test_time_over_torch_compile_is_taken_round_by_round(tmp_path):
+    """Rounds 2 s / 1 s and 4 s / 8 s: ratios 2 and 0.5 (median 1.25), where the p50s (3 s, 4.5 s) give 0.67."""
+    assert latency.paired_ratio([2.0, 4.0], [1.0, 8.0]) == {"median": 1.25, "min": 0.5, "max": 2.0}
+    path = tmp_path / "latency_m_run-c_2026-01-01.json"
+    path.write_text(json.dumps(_record({"onnx-fp32-plain": _mode(1.0, 2.0, paired_vs_torch_compile={"median": 0.9, "min": 0.8, "max": 1.1}),
+                                        "torch-compile": _mode(0.5, 3.0, paired_vs_torch_compile={"median": 1, "min": 1, "max": 1})})))
+    table = latency.render_table([path])
+    assert (f"Time over torch.compile's in the same round, median (min-max) of the rounds: "
+            f"{latency.LABELS['onnx-fp32-plain']} 0.90 (0.80-1.10).") in table
+
+
+def test_rows_name_the_lookup_rewrites_only_in_runs_that_had_them(tmp_path):
+    path = tmp_path / "latency_m_run-c_2026-01-01.json"
+    modes = {"onnx-fp32-plain": _mode(1.0, 2.0), "onnx-fp32": _mode(0.9, 2.0), "onnx-fp32-no-lookup": _mode(0.95, 2.0)}
+    path.write_text(json.dumps(_record(modes) | {"fused_ops": {"attention": 12, "gelu": 24}}))  # before the rewrites
+    table = latency.render_table([path])
+    assert "| onnxruntime fp32, fused attention + GELU |" in table and "lookups |" not in table.replace("exported |", "")
+    path.write_text(json.dumps(_record(modes) | {"fused_ops": {"attention": 12, "gelu": 24, "grid_sample": 1, "gather": 3}}))
+    table = latency.render_table([path])
+    assert "| onnxruntime fp32, fused attention + GELU + lookups |" in table
+    assert f"| {latency.LABELS['onnx-fp32-no-lookup']} |" in table
+
+
 def test_no_cxx_compiler_lists_torch_compile_as_not_run(tmp_path, monkeypatch):
     monkeypatch.setenv("CXX", "no-such-compiler-dtd")
     assert "no-such-compiler-dtd" in latency.compiler_missing()
