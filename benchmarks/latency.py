@@ -245,15 +245,12 @@ def _order(kind: str) -> float:
     return ORDER.index(kind) if kind in ORDER else 99
 
 
-#: modes whose file has the default export's rewrites: their label names the lookups where the run's had them
-_DEFAULT_REWRITES = {"onnx-fp32", "onnx-fp32-skipln", "openvino-fp32", "onnx-int8"}
-
-
 def _label(kind: str, r: dict) -> str:
-    """A mode's row label; a run from before the lookup rewrites (no ``grid_sample`` count) keeps its old one."""
+    """A mode's row label. The fused files of a run whose rewrites found lookups (``fused_ops``) are
+    labelled with them; a run from before the lookup rewrites keeps its old labels."""
     label = LABELS.get(mode_key(kind), kind)
-    lookups = isinstance(r.get("fused_ops"), dict) and r["fused_ops"].get("grid_sample", 0) + r["fused_ops"].get("gather", 0)
-    if lookups and (mode_key(kind) in _DEFAULT_REWRITES or mode_key(kind).startswith("onnx-int8-") and not kind.endswith("-plain")):
+    fused = r.get("fused_ops") if isinstance(r.get("fused_ops"), dict) else {}
+    if fused.get("grid_sample", 0) + fused.get("gather", 0) and mode_key(kind) != "onnx-fp32-no-lookup":
         label = label.replace("fused attention + GELU", "fused attention + GELU + lookups")
     return label
 

@@ -118,16 +118,21 @@ def random_feeds(model: onnx.ModelProto) -> dict[str, np.ndarray]:
 
 def torch_node(model: onnx.ModelProto, feeds: dict[str, np.ndarray]):
     """() -> output: the one node of ``model`` on ``feeds`` as the ATen kernel torch runs for it (what
-    torch.compile calls too: mm / bmm for MatMul, addmm for Gemm, convolution, flash attention for
+    torch.compile calls too: a MatMul by a constant as nn.Linear runs it, with the weight stored
+    [out, in]; mm / bmm for the other MatMuls, addmm for Gemm, convolution, flash attention for
     MultiHeadAttention, with its head split and merge)."""
     import torch
     import torch.nn.functional as F
 
     node = model.graph.node[0]
     vals = {i.name: torch.from_numpy(numpy_helper.to_array(i).copy()) for i in model.graph.initializer}
+    consts = set(vals)
     vals.update({name: torch.from_numpy(a) for name, a in feeds.items()})
     x = [vals[n] if n else None for n in node.input]
     attrs = {a.name: helper.get_attribute_value(a) for a in node.attribute}
+    if node.op_type == "MatMul" and node.input[1] in consts and x[1].dim() == 2:  # a Linear: weight [N, K] as stored
+        weight = x[1].T.contiguous()
+        return lambda: F.linear(x[0], weight)
     if node.op_type == "MatMul":
         return lambda: torch.matmul(x[0], x[1])
     if node.op_type == "Gemm":

@@ -46,8 +46,12 @@ def test_fused_attention_matches(tiny_path):
 
 
 def test_export_fuses_by_default(tmp_path):
-    ops = [n.op_type for n in onnx.load(export_tiny_model(tmp_path)).graph.node]
+    nodes = onnx.load(export_tiny_model(tmp_path)).graph.node
+    ops = [n.op_type for n in nodes]
     assert ops.count("MultiHeadAttention") == 4 and ops.count("BiasGelu") + ops.count("Gelu") == 8 and "Erf" not in ops
+    # the lookups too (export.optimize_lookup): the matching window's GridSample and the three unfolds
+    assert ops.count("GridSample") == 1 and sum(n.name.endswith("_lookup") for n in nodes) == 1
+    assert sum(n.name.endswith("_slices") for n in nodes) == 3
 
 
 def _scopes(node: onnx.NodeProto) -> str:
